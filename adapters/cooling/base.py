@@ -1,0 +1,48 @@
+"""The cooling-unit interface: RCU supply-air setpoint and airflow, with a heartbeat.
+
+Implementations: ``adapters.cooling.modbus`` (real protocol) and ``adapters.cooling.sim``.
+Loss of the unit is a fault (:class:`CoolingUnitUnreachable`), never silent success.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+
+class CoolingUnitError(Exception):
+    """Base class of cooling-unit adapter errors."""
+
+
+class CoolingUnitUnreachable(CoolingUnitError):
+    """The unit did not answer (network, timeout, protocol error)."""
+
+
+class CoolingUnitRejected(CoolingUnitError):
+    """The unit refused a write (out of range, read-only register)."""
+
+
+@dataclass(frozen=True, slots=True)
+class CoolingReading:
+    supply_c: float
+    return_c: float
+    airflow_m3s: float
+    supply_setpoint_c: float
+    airflow_setpoint_m3s: float
+    power_w: float | None = None
+
+
+class CoolingUnit(abc.ABC):
+    @abc.abstractmethod
+    def read(self) -> CoolingReading: ...
+
+    @abc.abstractmethod
+    def write_setpoints(self, supply_c: float, airflow_m3s: float) -> None:
+        """Write both setpoints; skips the write when unchanged (the heartbeat still runs)."""
+
+    @abc.abstractmethod
+    def heartbeat(self) -> None:
+        """Refresh the supervisor watchdog (BMS timeout) so the unit keeps our setpoints."""
+
+    @abc.abstractmethod
+    def close(self) -> None: ...

@@ -1,0 +1,73 @@
+"""The ``coolserve`` command line: one CLI, subcommands discovered in ``daemon.commands``."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import pkgutil
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from daemon import commands
+from daemon.config import ConfigError
+
+
+class CommandError(Exception):
+    """A user-facing error: printed without a traceback, exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="coolserve",
+        description="Co-optimize compute and cooling for LLM inference beside vLLM.",
+    )
+    parser.add_argument(
+        "--config", metavar="FILE", default=None, help="YAML config file (env: COOLSERVE__...)"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
+        mod = importlib.import_module(f"daemon.commands.{info.name}")
+        mod.register(sub)
+    return parser
+
+
+def print_json(obj: Any) -> None:
+    """Print one JSON object on one line (the last line of a --json command)."""
+    sys.stdout.write(json.dumps(obj, separators=(",", ":"), default=_json_default) + "\n")
+    sys.stdout.flush()
+
+
+def _json_default(o: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except (ConfigError, CommandError) as e:
+        sys.stderr.write(f"coolserve: error: {e}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("coolserve: interrupted\n")
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

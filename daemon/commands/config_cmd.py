@@ -1,0 +1,30 @@
+"""``coolserve config check|show``: validate a config and print the effective values."""
+
+from __future__ import annotations
+
+import argparse
+
+from daemon.config import load_config
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("config", help="validate and show the effective configuration")
+    p.add_argument("action", choices=["check", "show"])
+    p.add_argument("--json", action="store_true", help="print the effective config as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from daemon.cli import print_json
+
+    cfg = load_config(args.config)
+    if args.action == "check":
+        print("config ok")
+        return 0
+    if args.json:
+        print_json(cfg.model_dump(mode="json"))
+    else:
+        import yaml
+
+        print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    return 0

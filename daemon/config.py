@@ -1,0 +1,257 @@
+"""The one typed, validated coolserve configuration: YAML file + environment overrides.
+
+Load with :func:`load_config`. Every field has a unit in its name and an allowed range; an
+invalid value is rejected before anything starts, with a message naming the field path and the
+allowed range. Environment overrides use ``COOLSERVE__<SECTION>__<FIELD>=value`` (double
+underscores separate nesting levels; the value is parsed as a YAML scalar), e.g.
+``COOLSERVE__PLANT__RACK__N_SERVERS=8``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from daemon.job_classes import ClassThresholds
+from simplant.params import PlantParams
+
+ENV_PREFIX = "COOLSERVE__"
+
+
+class ConfigError(ValueError):
+    """Raised for an invalid configuration; the message lists every offending field."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class LimitsConfig(_Section):
+    """Actuator bounds and thermal limits. Thermal limits outrank every optimizer and override."""
+
+    supply_min_c: float = Field(18.0, ge=5.0, le=35.0)
+    supply_max_c: float = Field(27.0, ge=5.0, le=35.0)
+    airflow_min_m3s: float = Field(0.9, gt=0.0, le=20.0)
+    airflow_max_m3s: float = Field(3.0, gt=0.0, le=20.0)
+    # Cold aisle / server inlet limit (ASHRAE recommended 27, allowable A1 32).
+    cold_max_c: float = Field(27.0, ge=10.0, le=45.0)
+    return_max_c: float = Field(45.0, ge=20.0, le=90.0)
+    # GPU die temperature: soft limit used by the optimizers, hard limit that forces safe mode.
+    gpu_max_c: float = Field(55.0, ge=30.0, le=95.0)
+    gpu_hard_max_c: float = Field(80.0, ge=30.0, le=95.0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> LimitsConfig:
+        if self.supply_min_c > self.supply_max_c:
+            raise ValueError("supply_min_c must be <= supply_max_c")
+        if self.airflow_min_m3s > self.airflow_max_m3s:
+            raise ValueError("airflow_min_m3s must be <= airflow_max_m3s")
+        if self.gpu_max_c > self.gpu_hard_max_c:
+            raise ValueError("gpu_max_c must be <= gpu_hard_max_c")
+        return self
+
+
+class DvfsConfig(_Section):
+    profile_path: str | None = None  # None: the shipped V100 / Llama-2-7B profile
+    solver: Literal["enumerate", "milp"] = "enumerate"
+    min_hold_s: float = Field(2.0, ge=0.0, le=600.0)
+    hysteresis_mhz: float = Field(50.0, ge=0.0, le=1000.0)
+    # Clock of a GPU that belongs to an active server but to no pool.
+    idle_clock: Literal["min", "default"] = "min"
+
+
+class TpConfig(_Section):
+    window_s: float = Field(300.0, ge=10.0, le=3600.0)
+    modes: tuple[int, ...] = (2, 4, 8)
+    solver: Literal["cbc", "highs", "auto"] = "auto"
+    # Time a pool needs to start (vLLM server restart), charged against a switch's saving.
+    reconfig_cost_s: float = Field(60.0, ge=0.0, le=3600.0)
+    # Target utilisation of a pool's profiled capacity when covering forecast demand.
+    capacity_headroom_frac: float = Field(0.15, ge=0.0, le=0.9)
+
+
+class SizingConfig(_Section):
+    period_s: float = Field(1800.0, ge=60.0, le=86400.0)
+    headroom_frac: float = Field(0.15, ge=0.0, le=2.0)
+    min_servers: int = Field(1, ge=0, le=64)
+
+
+class MpcConfig(_Section):
+    sample_s: float = Field(30.0, ge=1.0, le=600.0)
+    horizon_steps: int = Field(2, ge=1, le=50)
+    supply_slew_c_per_step: float = Field(2.0, gt=0.0, le=20.0)
+    airflow_slew_m3s_per_step: float = Field(0.5, gt=0.0, le=20.0)
+    max_iterations: int = Field(100, ge=5, le=10_000)
+
+
+class PidConfig(_Section):
+    """PID on return-air temperature driving the supply-air setpoint (gains per second)."""
+
+    kp: float = Field(4.5, ge=0.0, le=1000.0)
+    ki_per_s: float = Field(0.18, ge=0.0, le=1000.0)
+    kd_s: float = Field(0.1, ge=0.0, le=1000.0)
+    return_setpoint_c: float = Field(32.0, ge=15.0, le=80.0)
+    sample_s: float = Field(30.0, ge=1.0, le=600.0)
+    fixed_airflow_m3s: float = Field(2.5, gt=0.0, le=20.0)
+
+
+class ServingConfig(_Section):
+    backend: Literal["sim", "vllm"] = "sim"
+    model: str = "llama-2-7b"
+    served_model_name: str = "llama-2-7b"
+    launch_command: tuple[str, ...] = ("python", "-m", "vllm.entrypoints.openai.api_server")
+    extra_args: tuple[str, ...] = ()
+    base_port: int = Field(8100, ge=1024, le=65000)
+    health_timeout_s: float = Field(300.0, gt=0.0, le=3600.0)
+    drain_timeout_s: float = Field(600.0, gt=0.0, le=7200.0)
+    restart_backoff_s: float = Field(2.0, gt=0.0, le=600.0)
+    restart_backoff_max_s: float = Field(60.0, gt=0.0, le=3600.0)
+    log_dir: str = "runs/vllm-logs"
+
+
+class ProxyConfig(_Section):
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=1, le=65535)
+    max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, le=1 << 30)
+    upstream_timeout_s: float = Field(600.0, gt=0.0, le=86400.0)
+    retry_after_s: int = Field(5, ge=1, le=3600)
+
+
+class ForecasterConfig(_Section):
+    model_path: str | None = None
+    fallback: Literal["persistence", "ridge"] = "ridge"
+
+
+class ClassifierConfig(_Section):
+    kind: Literal["default", "transformer", "length"] = "default"
+    model_path: str | None = None
+    client_history: bool = True
+
+
+class GpuAdapterConfig(_Section):
+    adapter: Literal["sim", "nvml"] = "sim"
+    device_indices: tuple[int, ...] | None = None
+
+
+class CoolingAdapterConfig(_Section):
+    adapter: Literal["sim", "modbus"] = "sim"
+    host: str = "127.0.0.1"
+    port: int = Field(502, ge=1, le=65535)
+    unit_id: int = Field(1, ge=0, le=247)
+    heartbeat_s: float = Field(10.0, gt=0.0, le=3600.0)
+    timeout_s: float = Field(3.0, gt=0.0, le=60.0)
+
+
+class ApiConfig(_Section):
+    host: str = "127.0.0.1"
+    port: int = Field(8090, ge=1, le=65535)
+
+
+class CoolserveConfig(_Section):
+    plant: PlantParams = PlantParams()
+    limits: LimitsConfig = LimitsConfig()
+    classes: ClassThresholds = ClassThresholds()
+    dvfs: DvfsConfig = DvfsConfig()
+    tp: TpConfig = TpConfig()
+    sizing: SizingConfig = SizingConfig()
+    mpc: MpcConfig = MpcConfig()
+    pid: PidConfig = PidConfig()
+    serving: ServingConfig = ServingConfig()
+    proxy: ProxyConfig = ProxyConfig()
+    forecaster: ForecasterConfig = ForecasterConfig()
+    classifier: ClassifierConfig = ClassifierConfig()
+    gpu: GpuAdapterConfig = GpuAdapterConfig()
+    cooling_unit: CoolingAdapterConfig = CoolingAdapterConfig()
+    api: ApiConfig = ApiConfig()
+
+    @model_validator(mode="after")
+    def _cross(self) -> CoolserveConfig:
+        for m in self.tp.modes:
+            if m < 1 or m > self.plant.rack.gpus_per_server or self.plant.rack.gpus_per_server % m:
+                raise ValueError(
+                    f"tp.modes entry {m} must divide plant.rack.gpus_per_server "
+                    f"({self.plant.rack.gpus_per_server})"
+                )
+        if self.sizing.min_servers > self.plant.rack.n_servers:
+            raise ValueError("sizing.min_servers must be <= plant.rack.n_servers")
+        return self
+
+
+def _env_overrides(environ: Mapping[str, str]) -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for key, raw in environ.items():
+        if not key.startswith(ENV_PREFIX):
+            continue
+        path = [p.lower() for p in key[len(ENV_PREFIX) :].split("__") if p]
+        if not path:
+            continue
+        node = tree
+        for p in path[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"environment variable {key}: conflicting override path")
+        try:
+            node[path[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"environment variable {key}: cannot parse value {raw!r}: {e}") from e
+    return tree
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _merge(dict(out[k]), v)
+        else:
+            out[k] = v
+    return out
+
+
+def format_validation_error(err: ValidationError) -> str:
+    lines = ["invalid configuration:"]
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(root)"
+        msg = e["msg"]
+        ctx = e.get("ctx") or {}
+        bounds = [f"{k} {ctx[k]}" for k in ("ge", "gt", "le", "lt") if k in ctx]
+        rng = f" (allowed: {', '.join(bounds)})" if bounds else ""
+        got = e.get("input")
+        got_s = "" if isinstance(got, dict) else f"; got {got!r}"
+        lines.append(f"  {loc}: {msg}{rng}{got_s}")
+    return "\n".join(lines)
+
+
+def config_from_mapping(data: Mapping[str, Any]) -> CoolserveConfig:
+    try:
+        return CoolserveConfig.model_validate(dict(data))
+    except ValidationError as e:
+        raise ConfigError(format_validation_error(e)) from None
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None, environ: Mapping[str, str] | None = None
+) -> CoolserveConfig:
+    """Load and validate the config: defaults < YAML file < environment overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as e:
+            raise ConfigError(f"cannot read config file {p}: {e.strerror}") from None
+        try:
+            loaded = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {p} is not valid YAML: {e}") from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"config file {p}: top level must be a mapping of sections")
+        data = loaded
+    data = _merge(data, _env_overrides(os.environ if environ is None else environ))
+    return config_from_mapping(data)

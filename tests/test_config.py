@@ -1,0 +1,64 @@
+import pytest
+
+from daemon.config import ConfigError, config_from_mapping, load_config
+
+
+def test_defaults_are_valid():
+    cfg = load_config(environ={})
+    assert cfg.plant.rack.n_servers == 10
+    assert cfg.limits.supply_min_c == 18.0
+
+
+def test_out_of_range_names_field_and_range():
+    with pytest.raises(ConfigError) as e:
+        config_from_mapping({"plant": {"rack": {"n_servers": 0}}})
+    msg = str(e.value)
+    assert "plant.rack.n_servers" in msg
+    assert "ge 1" in msg
+
+
+def test_unknown_field_rejected():
+    with pytest.raises(ConfigError, match="limits.bogus"):
+        config_from_mapping({"limits": {"bogus": 1}})
+
+
+def test_cross_field_checks():
+    with pytest.raises(ConfigError, match="supply_min_c"):
+        config_from_mapping({"limits": {"supply_min_c": 26, "supply_max_c": 20}})
+    with pytest.raises(ConfigError, match="tp.modes"):
+        config_from_mapping({"tp": {"modes": [3]}})
+
+
+def test_yaml_file_and_env_override(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("plant:\n  rack:\n    n_servers: 6\nmpc:\n  horizon_steps: 3\n")
+    cfg = load_config(f, environ={"COOLSERVE__MPC__HORIZON_STEPS": "4"})
+    assert cfg.plant.rack.n_servers == 6
+    assert cfg.mpc.horizon_steps == 4
+
+
+def test_bad_yaml_and_missing_file(tmp_path):
+    f = tmp_path / "bad.yaml"
+    f.write_text("plant: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(f, environ={})
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        load_config(tmp_path / "missing.yaml", environ={})
+    f.write_text("- a\n- b\n")
+    with pytest.raises(ConfigError, match="mapping"):
+        load_config(f, environ={})
+
+
+def test_bad_env_value():
+    with pytest.raises(ConfigError, match="plant.rack.n_servers"):
+        load_config(environ={"COOLSERVE__PLANT__RACK__N_SERVERS": "many"})
+
+
+def test_cli_config_check_reports_error(tmp_path, capsys):
+    from daemon.cli import main
+
+    f = tmp_path / "c.yaml"
+    f.write_text("limits:\n  gpu_max_c: 200\n")
+    assert main(["--config", str(f), "config", "check"]) == 2
+    err = capsys.readouterr().err
+    assert "limits.gpu_max_c" in err and "le 95" in err
