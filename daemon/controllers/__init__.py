@@ -1,0 +1,1 @@
+"""Pure decision layers: numbers in, a decision out (no I/O, no clocks, no globals)."""
