@@ -1,0 +1,121 @@
+"""Profile file format: round trip, shipped profile, validation errors naming the field."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from daemon.job_classes import CLASSES, JobClass
+from daemon.profile import (
+    DEFAULT_PROFILE_PATH,
+    ProfileError,
+    load_default_profile,
+    load_profile,
+    profile_from_dict,
+)
+
+
+@pytest.fixture(scope="module")
+def doc() -> dict:
+    return json.loads(DEFAULT_PROFILE_PATH.read_text())
+
+
+def test_default_profile_loads_with_every_table():
+    p = load_default_profile()
+    assert p.tps == (2, 4, 8)
+    assert p.clocks_mhz == (1000, 1200, 1400, 1600, 1800)
+    for tp in p.tps:
+        for c in CLASSES:
+            t = p.dvfs_table(tp, c)
+            assert t.latency_s.shape == t.power_w.shape == t.temp_c.shape == (5,)
+        pool = p.pool(tp)
+        assert pool.tp == tp
+        assert pool.idle_power_w <= pool.busy_power_w
+    assert set(p.latency_bound_s) == set(CLASSES)
+
+
+def test_tp2_rows_are_table_ii(doc):
+    p = load_default_profile()
+    # Paper Table II, 3047 tokens -> L, 2373 -> M, 935 -> S (TP2).
+    np.testing.assert_allclose(
+        p.dvfs_table(2, JobClass.L).latency_s, [4.169, 3.811, 3.780, 3.732, 3.712]
+    )
+    np.testing.assert_allclose(
+        p.dvfs_table(2, JobClass.M).power_w, [68.90, 152.78, 187.50, 193.97, 194.85]
+    )
+    np.testing.assert_allclose(p.dvfs_table(2, JobClass.S).temp_c, [40, 40, 43, 43, 43])
+
+
+def test_round_trip(tmp_path, doc):
+    p = profile_from_dict(doc)
+    path = tmp_path / "p.json"
+    path.write_text(p.to_json())
+    q = load_profile(path)
+    assert q.to_dict() == p.to_dict()
+    assert q.pool(8) == p.pool(8)
+    np.testing.assert_array_equal(q.dvfs_table(4, JobClass.M).power_w, p.dvfs_table(4, 1).power_w)
+
+
+def test_arrays_are_read_only():
+    t = load_default_profile().dvfs_table(2, JobClass.S)
+    with pytest.raises(ValueError):
+        t.latency_s[0] = 0.0
+
+
+def test_missing_table_lookup_names_tp():
+    p = load_default_profile()
+    with pytest.raises(KeyError, match="TP16"):
+        p.pool(16)
+    with pytest.raises(KeyError, match="TP3"):
+        p.dvfs_table(3, JobClass.S)
+
+
+def _mutate(doc: dict, fn) -> dict:
+    d = copy.deepcopy(doc)
+    fn(d)
+    return d
+
+
+@pytest.mark.parametrize(
+    ("mutation", "message"),
+    [
+        (lambda d: d.update(format="other"), "format"),
+        (lambda d: d.update(version=2), "version"),
+        (lambda d: d.pop("pools"), r"missing field\(s\) \['pools'\]"),
+        (lambda d: d.update(colour="blue"), "unknown top-level"),
+        (lambda d: d.update(clocks_mhz=[1000, 1000, 1400, 1600, 1800]), "ascending"),
+        (lambda d: d.update(clocks_mhz=[1000.5, 1200, 1400, 1600, 1800]), r"clocks_mhz\[0\]"),
+        (lambda d: d["latency_bound_s"].pop("M"), r"latency_bound_s\.M: missing"),
+        (lambda d: d["latency_bound_s"].update(M=-1), r"latency_bound_s\.M"),
+        (lambda d: d["latency_bound_s"].update(X=1.0), "unknown job class"),
+        (lambda d: d["dvfs"]["4"]["L"]["power_w"].pop(), r"dvfs\.4\.L\.power_w: has 4 values"),
+        (lambda d: d["dvfs"]["4"]["L"].update(power_w="hot"), r"dvfs\.4\.L\.power_w"),
+        (lambda d: d["dvfs"]["2"]["S"]["temp_c"].__setitem__(1, None), r"temp_c\[1\]"),
+        (lambda d: d["dvfs"]["2"].pop("S"), r"dvfs\.2\.S: missing"),
+        (lambda d: d["dvfs"].update(two=d["dvfs"]["2"]), "not an integer"),
+        (lambda d: d["pools"]["8"].pop("busy_power_w"), r"pools\.8\.busy_power_w: missing"),
+        (lambda d: d["pools"]["8"].update(capacity_tokens_per_s=0), "capacity_tokens_per_s"),
+        (lambda d: d["pools"]["8"].update(idle_power_w=1e4), "idle_power_w"),
+        (lambda d: d["pools"].pop("8"), "same TP degrees"),
+        (lambda d: d["pools"]["2"].update(speed=1), "unknown field"),
+    ],
+)
+def test_validation_errors_name_the_field(doc, mutation, message):
+    with pytest.raises(ProfileError, match=message):
+        profile_from_dict(_mutate(doc, mutation))
+
+
+def test_load_profile_file_errors(tmp_path):
+    with pytest.raises(ProfileError, match="cannot read profile"):
+        load_profile(tmp_path / "absent.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ProfileError, match="not valid JSON"):
+        load_profile(bad)
+    wrong = tmp_path / "wrong.json"
+    wrong.write_text(json.dumps({"format": "coolserve-profile"}))
+    with pytest.raises(ProfileError, match=r"wrong\.json: missing field"):
+        load_profile(wrong)
