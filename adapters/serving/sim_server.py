@@ -1,0 +1,356 @@
+"""A simulated pool: an OpenAI-compatible server whose timing follows a serving model.
+
+Serves ``/v1/completions`` and ``/v1/chat/completions`` (streaming with per-token delays and
+the usage chunk, or whole), ``/v1/models``, ``/health`` and ``/metrics`` (vLLM metric names), so
+the proxy, the pool manager and the scraper can be exercised without vLLM. Each request
+generates ``max_tokens`` tokens (``default_max_tokens`` when unset).
+
+Timing: :class:`FixedTiming` (constant TTFT and inter-token delay: fast tests, the proxy bench),
+or :class:`ModelTiming` (per-token latency from the simplant serving model when it is present,
+else a documented parametric fallback), scaled by ``time_scale`` (0: no delays at all).
+Failure injection for tests: :meth:`SimPoolApp.inject`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from daemon.proxy.errors import ProxyError, not_found
+from daemon.proxy.parse import CHAT, COMPLETIONS, parse_request
+
+
+class SimTiming(Protocol):
+    def ttft_s(self, prompt_tokens: int, running: int) -> float: ...
+
+    def token_s(self, prompt_tokens: int, running: int) -> float: ...
+
+
+@dataclass(frozen=True, slots=True)
+class FixedTiming:
+    first_token_s: float = 0.0
+    inter_token_s: float = 0.002
+
+    def ttft_s(self, prompt_tokens: int, running: int) -> float:
+        return self.first_token_s
+
+    def token_s(self, prompt_tokens: int, running: int) -> float:
+        return self.inter_token_s
+
+
+@dataclass(frozen=True, slots=True)
+class ModelTiming:
+    """Latency of a TP pool at a clock; uses ``simplant.serving_model`` when available.
+
+    Fallback (parametric, Llama-2-7B-on-V100-like magnitudes): decode
+    ``decode_s * (ref/clock) / tp**tp_exp * (1 + batch_slowdown * running)`` per token, prefill
+    ``prefill_s_per_token * prompt * (ref/clock) / tp``.
+    """
+
+    tp: int = 1
+    clock_mhz: float = 1530.0
+    ref_clock_mhz: float = 1530.0
+    decode_s: float = 0.030
+    tp_exp: float = 0.7
+    batch_slowdown: float = 0.02
+    prefill_s_per_token: float = 0.0002
+
+    def _model(self) -> Any:
+        try:
+            from simplant.serving_model import ServingModel  # type: ignore[import-not-found]
+        except ImportError:
+            return None
+        try:
+            return ServingModel()
+        except TypeError:
+            return None
+
+    def ttft_s(self, prompt_tokens: int, running: int) -> float:
+        m = self._model()
+        if m is not None:
+            return float(
+                m.request_latency_s(self.tp, self.clock_mhz, prompt_tokens, 1, running + 1)
+            )
+        ratio = self.ref_clock_mhz / self.clock_mhz
+        return self.prefill_s_per_token * prompt_tokens * ratio / self.tp
+
+    def token_s(self, prompt_tokens: int, running: int) -> float:
+        m = self._model()
+        if m is not None:
+            b = running + 1
+            t1 = m.request_latency_s(self.tp, self.clock_mhz, prompt_tokens, 1, b)
+            t2 = m.request_latency_s(self.tp, self.clock_mhz, prompt_tokens, 101, b)
+            return max(0.0, float(t2 - t1) / 100.0)
+        ratio = self.ref_clock_mhz / self.clock_mhz
+        return self.decode_s * ratio / self.tp**self.tp_exp * (1.0 + self.batch_slowdown * running)
+
+
+@dataclass(slots=True)
+class SimCounters:
+    running: int = 0
+    requests_total: int = 0
+    success_total: int = 0
+    cancelled_total: int = 0  # requests whose client went away (the proxy cancelled them)
+    failed_total: int = 0  # injected failures
+    prompt_tokens_total: int = 0
+    generation_tokens_total: int = 0
+
+
+@dataclass(slots=True)
+class SimPoolConfig:
+    model: str = "llama-2-7b"
+    timing: SimTiming = field(default_factory=FixedTiming)
+    time_scale: float = 1.0
+    default_max_tokens: int = 16
+    max_model_len: int = 4096
+    engine: str = "0"
+
+
+_JSON = [(b"content-type", b"application/json")]
+_SSE = [(b"content-type", b"text/event-stream; charset=utf-8"), (b"cache-control", b"no-cache")]
+FAIL_MODES = ("status_500", "drop_before_first_byte", "drop_mid_stream", "hang")
+
+
+class SimPoolApp:
+    """The ASGI app of one simulated pool."""
+
+    def __init__(self, config: SimPoolConfig | None = None) -> None:
+        self.config = config or SimPoolConfig()
+        self.counters = SimCounters()
+        self._ids = itertools.count(1)
+        self._faults: deque[str] = deque()
+        self.healthy = True
+
+    def inject(self, *modes: str) -> None:
+        """Make the next requests fail, one mode per request (see ``FAIL_MODES``)."""
+        for m in modes:
+            if m not in FAIL_MODES:
+                raise ValueError(f"unknown fail mode {m!r}; expected one of {FAIL_MODES}")
+        self._faults.extend(modes)
+
+    async def __call__(self, scope: dict[str, Any], receive: Callable, send: Callable) -> None:
+        if scope["type"] == "lifespan":
+            while True:
+                msg = await receive()
+                if msg["type"] == "lifespan.startup":
+                    await send({"type": "lifespan.startup.complete"})
+                elif msg["type"] == "lifespan.shutdown":
+                    await send({"type": "lifespan.shutdown.complete"})
+                    return
+        if scope["type"] != "http":
+            return
+        path = scope["path"]
+        try:
+            if path == "/v1/completions":
+                await self._generate(receive, send, COMPLETIONS)
+            elif path == "/v1/chat/completions":
+                await self._generate(receive, send, CHAT)
+            elif path == "/health":
+                await _simple(send, 200 if self.healthy else 503, b"", [])
+            elif path == "/metrics":
+                await _simple(
+                    send, 200, self.metrics_text().encode(), [(b"content-type", b"text/plain")]
+                )
+            elif path == "/v1/models":
+                body = {"object": "list", "data": [{"id": self.config.model, "object": "model"}]}
+                await _simple(send, 200, json.dumps(body).encode(), _JSON)
+            else:
+                raise not_found(f"no route {path}")
+        except ProxyError as e:
+            await _simple(send, e.status, e.body(), _JSON)
+
+    async def _read(self, receive: Callable) -> bytes:
+        parts = []
+        while True:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                raise asyncio.CancelledError
+            parts.append(msg.get("body", b""))
+            if not msg.get("more_body", False):
+                return b"".join(parts)
+
+    async def _generate(self, receive: Callable, send: Callable, endpoint: str) -> None:
+        cfg = self.config
+        raw = await self._read(receive)
+        req = parse_request(raw, endpoint)
+        if req.model != cfg.model:
+            raise not_found(f"The model `{req.model}` does not exist.")
+        fault = self._faults.popleft() if self._faults else None
+        if fault == "status_500":
+            self.counters.failed_total += 1
+            raise ProxyError(500, "injected failure", "InternalServerError")
+        if fault == "drop_before_first_byte":
+            self.counters.failed_total += 1  # headers, then the connection drops
+            await send({"type": "http.response.start", "status": 200, "headers": _SSE})
+            raise ConnectionAbortedError("injected: drop before first byte")
+        n_gen = req.max_tokens if req.max_tokens is not None else cfg.default_max_tokens
+        n_gen = max(0, min(n_gen, cfg.max_model_len - req.prompt_tokens_est))
+        c = self.counters
+        c.requests_total += 1
+        c.running += 1
+        task = asyncio.current_task()
+        state = {"done": False, "cancelled": False}
+
+        async def watch() -> None:
+            msg = await receive()
+            if msg["type"] == "http.disconnect" and not state["done"] and task is not None:
+                state["cancelled"] = True
+                task.cancel()
+
+        watcher = asyncio.ensure_future(watch())
+        try:
+            if req.stream:
+                await self._stream(req, send, n_gen, fault, state)
+            else:
+                await self._whole(req, send, n_gen, state)
+            c.success_total += 1
+            c.prompt_tokens_total += req.prompt_tokens_est
+            c.generation_tokens_total += n_gen
+        except asyncio.CancelledError:
+            if not state["cancelled"]:
+                raise
+            if task is not None:
+                task.uncancel()
+            c.cancelled_total += 1
+        finally:
+            c.running -= 1
+            if not watcher.done():
+                watcher.cancel()
+
+    async def _sleep(self, s: float) -> None:
+        d = s * self.config.time_scale
+        if d > 0:
+            await asyncio.sleep(d)
+
+    def _ids_for(self, endpoint: str) -> tuple[str, str, int]:
+        kind = "chatcmpl" if endpoint == CHAT else "cmpl"
+        return f"{kind}-sim{next(self._ids)}", self.config.model, int(time.time())
+
+    async def _whole(self, req: Any, send: Callable, n_gen: int, state: dict) -> None:
+        timing = self.config.timing
+        running = self.counters.running - 1
+        await self._sleep(timing.ttft_s(req.prompt_tokens_est, running))
+        if n_gen > 1:
+            await self._sleep(timing.token_s(req.prompt_tokens_est, running) * (n_gen - 1))
+        text = "".join(f" t{i}" for i in range(n_gen))
+        rid, model, created = self._ids_for(req.endpoint)
+        usage = _usage(req.prompt_tokens_est, n_gen)
+        if req.endpoint == CHAT:
+            choice = {
+                "index": 0,
+                "message": {"role": "assistant", "content": text},
+                "logprobs": None,
+                "finish_reason": "length",
+            }
+            obj = "chat.completion"
+        else:
+            choice = {"index": 0, "text": text, "logprobs": None, "finish_reason": "length"}
+            obj = "text_completion"
+        body = {
+            "id": rid,
+            "object": obj,
+            "created": created,
+            "model": model,
+            "choices": [choice],
+            "usage": usage,
+        }
+        state["done"] = True
+        await _simple(send, 200, json.dumps(body, separators=(",", ":")).encode(), _JSON)
+
+    async def _stream(
+        self, req: Any, send: Callable, n_gen: int, fault: str | None, state: dict
+    ) -> None:
+        timing = self.config.timing
+        rid, model, created = self._ids_for(req.endpoint)
+        chat = req.endpoint == CHAT
+        obj = "chat.completion.chunk" if chat else "text_completion"
+        head = f'data: {{"id":"{rid}","object":"{obj}","created":{created},"model":"{model}",'
+        head_b = head.encode()
+        await send({"type": "http.response.start", "status": 200, "headers": _SSE})
+        running = self.counters.running - 1
+        await self._sleep(timing.ttft_s(req.prompt_tokens_est, running))
+        if chat:
+            first = b'"choices":[{"index":0,"delta":{"role":"assistant","content":""},'
+            await _body(send, head_b + first + b'"logprobs":null,"finish_reason":null}]}\n\n')
+        for i in range(n_gen):
+            if i:
+                await self._sleep(timing.token_s(req.prompt_tokens_est, running))
+            if fault == "drop_mid_stream" and i == n_gen // 2:
+                self.counters.failed_total += 1
+                raise ConnectionAbortedError("injected: drop mid-stream")
+            if fault == "hang" and i == n_gen // 2:
+                await asyncio.sleep(3600)
+            fin = b'"length"' if i == n_gen - 1 else b"null"
+            tok = f" t{i}".encode()
+            if chat:
+                part = b'"choices":[{"index":0,"delta":{"content":"' + tok + b'"},"logprobs":null,'
+            else:
+                part = b'"choices":[{"index":0,"text":"' + tok + b'","logprobs":null,'
+            await _body(send, head_b + part + b'"finish_reason":' + fin + b"}]}\n\n")
+        tail = b""
+        if req.client_wants_usage:
+            usage = json.dumps(_usage(req.prompt_tokens_est, n_gen), separators=(",", ":"))
+            tail = head_b + b'"choices":[],"usage":' + usage.encode() + b"}\n\n"
+        state["done"] = True
+        await send(
+            {"type": "http.response.body", "body": tail + b"data: [DONE]\n\n", "more_body": False}
+        )
+
+    def metrics_text(self) -> str:
+        """Prometheus text in vLLM's metric names."""
+        c = self.counters
+        lab = f'{{engine="{self.config.engine}",model_name="{self.config.model}"}}'
+        rows = [
+            ("vllm:num_requests_running", "gauge", c.running),
+            ("vllm:num_requests_waiting", "gauge", 0),
+            ("vllm:kv_cache_usage_perc", "gauge", min(1.0, c.running / 256.0)),
+            ("vllm:prompt_tokens_total", "counter", c.prompt_tokens_total),
+            ("vllm:generation_tokens_total", "counter", c.generation_tokens_total),
+            ("vllm:request_success_total", "counter", c.success_total),
+        ]
+        out = []
+        for name, kind, v in rows:
+            out.append(f"# HELP {name} simulated\n# TYPE {name} {kind}\n{name}{lab} {float(v)}")
+        return "\n".join(out) + "\n"
+
+
+def _usage(prompt: int, gen: int) -> dict[str, int]:
+    return {"prompt_tokens": prompt, "total_tokens": prompt + gen, "completion_tokens": gen}
+
+
+async def _body(send: Callable, data: bytes) -> None:
+    await send({"type": "http.response.body", "body": data, "more_body": True})
+
+
+async def _simple(send: Callable, status: int, body: bytes, headers: list) -> None:
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body, "more_body": False})
+
+
+async def serve_sim_pool(
+    config: SimPoolConfig, host: str = "127.0.0.1", port: int = 0
+) -> tuple[SimPoolApp, Any]:
+    """Start a simulated pool in the running loop; returns (app, ServerHandle)."""
+    from daemon.proxy.server import ServerHandle
+
+    app = SimPoolApp(config)
+    handle = await ServerHandle(app, host, port).start()
+    return app, handle
+
+
+__all__ = [
+    "FAIL_MODES",
+    "FixedTiming",
+    "ModelTiming",
+    "SimCounters",
+    "SimPoolApp",
+    "SimPoolConfig",
+    "SimTiming",
+    "serve_sim_pool",
+]

@@ -1,0 +1,132 @@
+"""Parse and check an OpenAI completion / chat request body (just what the proxy needs).
+
+The body is decoded once with :func:`json.loads`; only the fields the proxy routes on are
+checked (``model``, ``prompt`` / ``messages``, ``stream``, ``stream_options``, ``max_tokens``).
+Everything else is passed through untouched for vLLM to validate.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from daemon.proxy.errors import bad_request
+
+COMPLETIONS = "completions"
+CHAT = "chat"
+CHARS_PER_TOKEN = 4.0  # prompt-token estimate for text before a tokenizer sees it
+
+
+@dataclass(slots=True)
+class ParsedRequest:
+    endpoint: str  # COMPLETIONS | CHAT
+    body: dict[str, Any]
+    raw: bytes
+    model: str
+    stream: bool
+    client_wants_usage: bool  # stream_options.include_usage asked by the client
+    max_tokens: int | None
+    prompt_text: str  # for the classifier (joined message contents for chat)
+    prompt_tokens_est: int
+    client_id: str | None  # the OpenAI ``user`` field, if any
+
+
+def _text_of_content(content: Any) -> str:
+    if isinstance(content, str):
+        return content
+    if isinstance(content, list):
+        parts = []
+        for p in content:
+            if isinstance(p, dict) and isinstance(p.get("text"), str):
+                parts.append(p["text"])
+        return "\n".join(parts)
+    return ""
+
+
+def _prompt(body: dict[str, Any]) -> tuple[str, int]:
+    p = body.get("prompt")
+    if isinstance(p, str):
+        return p, max(1, round(len(p) / CHARS_PER_TOKEN))
+    if isinstance(p, list) and p:
+        if all(isinstance(x, str) for x in p):
+            text = "\n".join(p)
+            return text, max(1, round(len(text) / CHARS_PER_TOKEN))
+        if all(isinstance(x, int) and not isinstance(x, bool) for x in p):
+            return "", len(p)
+        if all(isinstance(x, list) and all(isinstance(t, int) for t in x) for x in p):
+            return "", sum(len(x) for x in p)
+    raise bad_request(
+        "'prompt' must be a string, a list of strings or a list of token ids", param="prompt"
+    )
+
+
+def _messages(body: dict[str, Any]) -> tuple[str, int]:
+    msgs = body.get("messages")
+    if not isinstance(msgs, list) or not msgs:
+        raise bad_request("'messages' must be a non-empty list", param="messages")
+    texts = []
+    for i, m in enumerate(msgs):
+        if not isinstance(m, dict) or not isinstance(m.get("role"), str):
+            raise bad_request(
+                f"messages[{i}] must be an object with a string 'role'", param="messages"
+            )
+        texts.append(_text_of_content(m.get("content")))
+    text = "\n".join(texts)
+    return text, max(1, round(len(text) / CHARS_PER_TOKEN) + 4 * len(msgs))
+
+
+def parse_request(raw: bytes, endpoint: str) -> ParsedRequest:
+    """Decode and check a request body; raises ``ProxyError`` (400) with a clear message."""
+    try:
+        body = json.loads(raw)
+    except (ValueError, RecursionError):
+        raise bad_request("request body is not valid JSON") from None
+    if not isinstance(body, dict):
+        raise bad_request("request body must be a JSON object")
+    model = body.get("model")
+    if not isinstance(model, str) or not model:
+        raise bad_request("field 'model' is required and must be a non-empty string", "model")
+    stream = body.get("stream", False)
+    if stream is None:
+        stream = False
+    if not isinstance(stream, bool):
+        raise bad_request("'stream' must be a boolean", param="stream")
+    opts = body.get("stream_options")
+    if opts is not None and not isinstance(opts, dict):
+        raise bad_request("'stream_options' must be an object", param="stream_options")
+    wants_usage = bool(opts.get("include_usage")) if opts else False
+    key = "max_tokens"
+    mt = body.get("max_tokens")
+    if mt is None and endpoint == CHAT:
+        key, mt = "max_completion_tokens", body.get("max_completion_tokens")
+    if mt is not None and (not isinstance(mt, int) or isinstance(mt, bool) or mt < 0):
+        raise bad_request(f"'{key}' must be a non-negative integer", param=key)
+    if endpoint == CHAT:
+        text, ntok = _messages(body)
+    else:
+        text, ntok = _prompt(body)
+    user = body.get("user")
+    return ParsedRequest(
+        endpoint=endpoint,
+        body=body,
+        raw=raw,
+        model=model,
+        stream=stream,
+        client_wants_usage=wants_usage,
+        max_tokens=mt,
+        prompt_text=text,
+        prompt_tokens_est=ntok,
+        client_id=user if isinstance(user, str) else None,
+    )
+
+
+def upstream_body(req: ParsedRequest) -> bytes:
+    """The body sent upstream: unchanged, except that streams always ask for the usage chunk."""
+    if not req.stream or req.client_wants_usage:
+        return req.raw
+    body = dict(req.body)
+    opts = dict(body.get("stream_options") or {})
+    opts["include_usage"] = True
+    body["stream_options"] = opts
+    return json.dumps(body, separators=(",", ":")).encode()

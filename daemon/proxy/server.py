@@ -1,0 +1,79 @@
+"""Run an ASGI app (the proxy or a simulated pool) on uvicorn with uvloop + httptools."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+from typing import Any
+
+import uvicorn
+
+
+def bind_socket(host: str = "127.0.0.1", port: int = 0, backlog: int = 2048) -> socket.socket:
+    """A listening TCP socket (port 0: any free port; read it back with ``getsockname``)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    sock.listen(backlog)
+    sock.set_inheritable(True)
+    return sock
+
+
+def _config(app: Any, log_level: str = "warning", **kw: Any) -> uvicorn.Config:
+    return uvicorn.Config(
+        app,
+        loop="uvloop",
+        http="httptools",
+        lifespan="on",
+        access_log=False,
+        log_level=log_level,
+        timeout_graceful_shutdown=kw.pop("timeout_graceful_shutdown", 5),
+        backlog=kw.pop("backlog", 2048),
+        **kw,
+    )
+
+
+def run(app: Any, host: str, port: int, log_level: str = "warning") -> None:
+    """Serve until SIGINT/SIGTERM (blocking; creates its own uvloop event loop)."""
+    uvicorn.Server(_config(app, log_level, host=host, port=port)).run()
+
+
+class ServerHandle:
+    """An app served inside the running event loop (tests, the daemon's composition root)."""
+
+    def __init__(self, app: Any, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.app = app
+        self._sock = bind_socket(host, port)
+        self.host, self.port = self._sock.getsockname()[:2]
+        self.url = f"http://{self.host}:{self.port}"
+        self._server = uvicorn.Server(_config(app, timeout_graceful_shutdown=2))
+        self._server.capture_signals = contextlib.nullcontext  # type: ignore[method-assign]
+        self._task: asyncio.Task | None = None
+
+    async def start(self) -> ServerHandle:
+        self._task = asyncio.create_task(self._server.serve(sockets=[self._sock]))
+        while not self._server.started:
+            if self._task.done():
+                self._task.result()
+                raise RuntimeError("server exited during start-up")
+            await asyncio.sleep(0.005)
+        return self
+
+    async def stop(self, force: bool = False) -> None:
+        """Stop serving; ``force`` skips waiting for open connections and tasks."""
+        if self._task is None:
+            return
+        self._server.should_exit = True
+        self._server.force_exit = force
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+        self._task = None
+        with contextlib.suppress(OSError):
+            self._sock.close()
+
+    async def __aenter__(self) -> ServerHandle:
+        return await self.start()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
