@@ -1,0 +1,1 @@
+"""The daemon core: clocks, the decision log, the control service and the job path."""

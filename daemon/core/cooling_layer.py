@@ -1,0 +1,110 @@
+"""The cooling layer as the daemon runs it: MPC, the PID baseline, or fixed setpoints.
+
+Each wraps a pure controller from ``daemon/controllers`` with what the live loop needs: the
+first setpoint at start-up, and for the MPC a state estimate. The rack's slow states (server
+masses) are not measured, so the MPC keeps its own model instance running as an open-loop
+observer on the applied setpoints and measured GPU powers, corrected every sample by the
+measured GPU temperatures (see docs/cooling-control.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from daemon.config import CoolserveConfig
+from daemon.core.policy import Policy
+
+
+@dataclass(frozen=True)
+class Observation:
+    return_c: float
+    supply_c: float
+    airflow_m3s: float
+    gpu_c: np.ndarray  # (N, G)
+    gpu_power_w: np.ndarray  # (N, G)
+    server_on: np.ndarray  # (N,)
+
+
+@dataclass(frozen=True)
+class CoolingChoice:
+    supply_c: float
+    airflow_m3s: float
+    feasible: bool
+    reason: str
+
+
+class PidLayer:
+    name = "pid"
+
+    def __init__(self, cfg: CoolserveConfig) -> None:
+        from daemon.controllers.pid import PidController
+
+        self.cfg = cfg
+        self.sample_s = cfg.pid.sample_s
+        self.pid = PidController(cfg.pid, cfg.limits)
+
+    def initial_setpoint(self) -> tuple[float, float]:
+        return self.cfg.limits.supply_min_c, self.cfg.pid.fixed_airflow_m3s
+
+    def decide(self, obs: Observation, dt_s: float) -> CoolingChoice:
+        d = self.pid.update(obs.return_c, dt_s)
+        return CoolingChoice(d.supply_c, d.airflow_m3s, True, d.reason)
+
+
+class MpcLayer:
+    name = "mpc"
+
+    def __init__(self, cfg: CoolserveConfig) -> None:
+        from daemon.controllers.mpc import CoolingMpc
+        from simplant.thermal import ZonalRack
+
+        self.cfg = cfg
+        self.sample_s = cfg.mpc.sample_s
+        self.model = ZonalRack(cfg.plant)  # the controller's own model instance
+        self.mpc = CoolingMpc(self.model, cfg.limits, cfg.mpc)
+        self.state = self.model.initial_state()
+        self.prev: tuple[float, float] | None = None
+
+    def initial_setpoint(self) -> tuple[float, float]:
+        lim = self.cfg.limits
+        return lim.supply_min_c, lim.airflow_max_m3s
+
+    def decide(self, obs: Observation, dt_s: float) -> CoolingChoice:
+        st = self.model.step(
+            self.state, obs.supply_c, obs.airflow_m3s, obs.gpu_power_w, obs.server_on, dt_s
+        )
+        st.gpu_c = np.array(obs.gpu_c, dtype=float, copy=True)
+        self.state = st
+        prev = self.prev or (obs.supply_c, obs.airflow_m3s)
+        d = self.mpc.decide(st, obs.gpu_power_w, obs.server_on, prev)
+        self.prev = (d.supply_c, d.airflow_m3s)
+        return CoolingChoice(d.supply_c, d.airflow_m3s, d.feasible, d.reason)
+
+
+class StaticLayer:
+    name = "static"
+
+    def __init__(self, cfg: CoolserveConfig, supply_c: float, airflow_m3s: float) -> None:
+        self.sample_s = cfg.mpc.sample_s
+        self.u = (supply_c, airflow_m3s)
+
+    def initial_setpoint(self) -> tuple[float, float]:
+        return self.u
+
+    def decide(self, obs: Observation, dt_s: float) -> CoolingChoice:
+        return CoolingChoice(*self.u, True, "static setpoints")
+
+
+def make_cooling_controller(cfg: CoolserveConfig, policy: Policy):
+    if policy.cooling == "mpc":
+        return MpcLayer(cfg)
+    if policy.cooling == "pid":
+        return PidLayer(cfg)
+    lim = cfg.limits
+    return StaticLayer(
+        cfg,
+        lim.supply_min_c if policy.static_supply_c is None else policy.static_supply_c,
+        lim.airflow_max_m3s if policy.static_airflow_m3s is None else policy.static_airflow_m3s,
+    )

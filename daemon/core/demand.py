@@ -1,0 +1,73 @@
+"""Observed token demand and the forecast the sizing and TP layers read.
+
+The front end (proxy live, driver in the dry run) reports every finished job's context and
+generated tokens; they are summed per ``step_s`` bucket (by finish time: causal, and most jobs
+finish within seconds of arriving). :class:`DemandForecast` turns that history into the
+``forecast(now_s, horizon_s)`` callable the daemon uses, through the configured forecaster and
+its fallbacks; :class:`OracleDemand` is the dry run's bound that knows the true future.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+
+class DemandHistory:
+    """Token totals per ``step_s`` bucket, from finished jobs."""
+
+    def __init__(self, step_s: float = 600.0) -> None:
+        self.step_s = step_s
+        self._ctx: dict[int, float] = {}
+        self._gen: dict[int, float] = {}
+
+    def observe(self, t_s: float, context_tokens: float, generated_tokens: float) -> None:
+        b = int(t_s // self.step_s)
+        self._ctx[b] = self._ctx.get(b, 0.0) + context_tokens
+        self._gen[b] = self._gen.get(b, 0.0) + generated_tokens
+
+    def observe_many(self, t_s: float, ctx: np.ndarray, gen: np.ndarray) -> None:
+        if len(ctx):
+            self.observe(t_s, float(np.sum(ctx)), float(np.sum(gen)))
+
+    def complete_steps(self, now_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t_start_s, ctx, gen) of every bucket that ended before ``now_s``."""
+        last = int(now_s // self.step_s)  # the current bucket is still open
+        if not self._ctx and not self._gen:
+            return np.zeros(0), np.zeros(0), np.zeros(0)
+        first = min(self._ctx)
+        idx = np.arange(first, last)
+        ctx = np.array([self._ctx.get(int(i), 0.0) for i in idx])
+        gen = np.array([self._gen.get(int(i), 0.0) for i in idx])
+        return idx * self.step_s, ctx, gen
+
+
+class OracleDemand:
+    """The true future token demand of a known trace (the dry run's oracle bound only)."""
+
+    def __init__(self, arrival_s: np.ndarray, total_tokens: np.ndarray) -> None:
+        self._t = np.asarray(arrival_s, dtype=float)
+        self._cum = np.concatenate([[0.0], np.cumsum(np.asarray(total_tokens, dtype=float))])
+
+    def __call__(self, now_s: float, horizon_s: float) -> tuple[float, str]:
+        i0 = int(np.searchsorted(self._t, now_s, side="left"))
+        i1 = int(np.searchsorted(self._t, now_s + horizon_s, side="left"))
+        return float(self._cum[i1] - self._cum[i0]), "oracle"
+
+
+def peak_rate_forecast(
+    history: DemandHistory,
+    forecaster: Callable[[np.ndarray, np.ndarray, np.ndarray, float, float], tuple[float, str]],
+) -> Callable[[float, float], tuple[float, str]]:
+    """Adapt a forecaster over history buckets to the daemon's ``forecast(now, horizon)``."""
+
+    def forecast(now_s: float, horizon_s: float) -> tuple[float, str]:
+        t, c, g = history.complete_steps(now_s)
+        val, src = forecaster(t, c, g, now_s, horizon_s)
+        if not math.isfinite(val) or val < 0:
+            return 0.0, f"{src} (invalid, clamped)"
+        return val, src
+
+    return forecast

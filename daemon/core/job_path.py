@@ -1,0 +1,172 @@
+"""The per-job path: class -> pool (Algorithm 1) -> clock (DVFS) -> pool clock (arbitration).
+
+Both front ends use this one object: the live proxy calls :meth:`JobPath.admit` for each HTTP
+request, the dry run calls it for each simulated arrival. It holds no clock; time is an argument.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from daemon.controllers.dispatch import OnlineDispatcher
+from daemon.controllers.pool_clock import PoolClockArbiter
+from daemon.job_classes import JobClass
+
+
+class NoPoolAvailable(Exception):
+    """No pool is ready to take a job (the proxy answers 503 with Retry-After)."""
+
+
+@dataclass(slots=True)
+class PoolEntry:
+    pool_id: str
+    tp: int
+    gpu_indices: tuple[int, ...]
+    capacity_tokens_per_s: float
+    arbiter: PoolClockArbiter
+    ready: bool = False
+    draining: bool = False
+    in_flight: int = 0
+    clock_mhz: int = 0
+    temp_offset_k: float = 0.0
+
+
+@dataclass(slots=True)
+class Admission:
+    job_id: int
+    pool_id: str
+    job_class: JobClass
+    clock_mhz: int
+
+
+@dataclass(slots=True)
+class _Job:
+    pool_id: str
+    job_class: JobClass
+    clock_mhz: int
+
+
+ClockDecider = Callable[[int, JobClass, float], int]
+"""(tp, job class, temperature offset K) -> the clock (MHz) the job needs."""
+
+ClockSetter = Callable[[PoolEntry, int], None]
+"""Apply a pool clock (MHz) to the pool's GPUs."""
+
+
+@dataclass
+class JobPath:
+    decide_clock: ClockDecider
+    set_pool_clock: ClockSetter
+    min_hold_s: float
+    hysteresis_mhz: float
+    idle_clock_mhz: int
+    pools: dict[str, PoolEntry] = field(default_factory=dict)
+    _jobs: dict[int, _Job] = field(default_factory=dict)
+    _order: list[str] = field(default_factory=list)
+    _dispatcher: OnlineDispatcher | None = None
+    admitted: int = 0
+    finished: int = 0
+
+    # --- pools -----------------------------------------------------------------------------
+    def add_pool(
+        self, pool_id: str, tp: int, gpu_indices: tuple[int, ...], capacity: float
+    ) -> None:
+        arb = PoolClockArbiter(
+            min_hold_s=self.min_hold_s,
+            hysteresis_mhz=self.hysteresis_mhz,
+            idle_clock_mhz=self.idle_clock_mhz,
+        )
+        self.pools[pool_id] = PoolEntry(pool_id, tp, gpu_indices, capacity, arb)
+
+    def set_ready(self, pool_id: str, now_s: float) -> None:
+        p = self.pools[pool_id]
+        p.ready = True
+        p.draining = False
+        self._apply(p, p.arbiter.current_clock_mhz)
+        self._rebuild()
+
+    def set_draining(self, pool_id: str) -> None:
+        p = self.pools.get(pool_id)
+        if p is not None:
+            p.draining = True
+            self._rebuild()
+
+    def remove_pool(self, pool_id: str) -> None:
+        if self.pools.pop(pool_id, None) is not None:
+            self._rebuild()
+
+    def routable(self) -> list[PoolEntry]:
+        return [self.pools[i] for i in self._order]
+
+    def _rebuild(self) -> None:
+        self._order = sorted(p.pool_id for p in self.pools.values() if p.ready and not p.draining)
+        if self._order:
+            caps = [self.pools[i].capacity_tokens_per_s for i in self._order]
+            if self._dispatcher is None:
+                self._dispatcher = OnlineDispatcher(caps)
+            else:
+                self._dispatcher.set_capacities(caps)
+        else:
+            self._dispatcher = None
+
+    def _apply(self, p: PoolEntry, clock_mhz: int | None) -> None:
+        if clock_mhz is not None and clock_mhz != p.clock_mhz:
+            p.clock_mhz = clock_mhz
+            self.set_pool_clock(p, clock_mhz)
+
+    # --- jobs ------------------------------------------------------------------------------
+    def admit(
+        self, job_id: int, job_class: JobClass, now_s: float, exclude: str | None = None
+    ) -> Admission:
+        """Choose the pool and the clock for a job; raises NoPoolAvailable."""
+        if self._dispatcher is None:
+            raise NoPoolAvailable("no serving pool is ready")
+        idx = self._dispatcher.assign()
+        pool = self.pools[self._order[idx]]
+        if exclude is not None and pool.pool_id == exclude:
+            others = [i for i in self._order if i != exclude]
+            if not others:
+                raise NoPoolAvailable(f"no pool other than {exclude} is ready")
+            pool = self.pools[others[job_id % len(others)]]
+        clock = self.decide_clock(pool.tp, job_class, pool.temp_offset_k)
+        pool.in_flight += 1
+        self._jobs[job_id] = _Job(pool.pool_id, job_class, clock)
+        self._apply(pool, pool.arbiter.job_started(job_id, clock, now_s))
+        self.admitted += 1
+        return Admission(job_id, pool.pool_id, job_class, max(clock, pool.clock_mhz))
+
+    def reclassify(self, job_id: int, job_class: JobClass, now_s: float) -> int | None:
+        """A streaming job outgrew its class: raise its clock at once. Returns the new clock."""
+        job = self._jobs.get(job_id)
+        if job is None or job_class <= job.job_class:
+            return None
+        pool = self.pools.get(job.pool_id)
+        if pool is None:
+            return None
+        clock = self.decide_clock(pool.tp, job_class, pool.temp_offset_k)
+        job.job_class = job_class
+        if clock > job.clock_mhz:
+            job.clock_mhz = clock
+            self._apply(pool, pool.arbiter.raise_job(job_id, clock, now_s))
+        return clock
+
+    def finish(self, job_id: int, now_s: float) -> None:
+        job = self._jobs.pop(job_id, None)
+        if job is None:
+            return
+        self.finished += 1
+        pool = self.pools.get(job.pool_id)
+        if pool is None:
+            return
+        pool.in_flight -= 1
+        self._apply(pool, pool.arbiter.job_finished(job_id, now_s))
+
+    def tick(self, now_s: float) -> None:
+        """Let each pool's arbiter lower its clock once the hold time has passed."""
+        for p in self.pools.values():
+            self._apply(p, p.arbiter.tick(now_s))
+
+    def job_pool(self, job_id: int) -> str | None:
+        j = self._jobs.get(job_id)
+        return None if j is None else j.pool_id

@@ -1,0 +1,593 @@
+"""The coolserve daemon: the four layers on their timescales, against three adapters.
+
+* sizing every ``sizing.period_s`` (30 min): servers to keep on, hence the GPU budget;
+* TP window every ``tp.window_s`` (5 min): pool mix (MILP), placement plan, executed on idle GPUs;
+* cooling every ``mpc.sample_s`` / ``pid.sample_s`` (30 s): RCU setpoints;
+* per job (:class:`daemon.core.job_path.JobPath`): pool and clock;
+* telemetry every ``telemetry_s``: GPU temperatures for the DVFS thermal bound, safety checks.
+
+It only sees adapters through their interfaces and time through :class:`daemon.core.clock.Clock`,
+so the dry run is this same object on simulated adapters and a virtual-time loop. Every decision
+goes to the decision log. On any exit, clocks and cooling go back to safe defaults.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from adapters.cooling.base import CoolingUnit, CoolingUnitError
+from adapters.gpu.base import GpuBackend, GpuError
+from adapters.serving.base import PoolSpec, PoolState, ServingBackend, ServingError
+from daemon.config import CoolserveConfig
+from daemon.controllers.clock_map import build_clock_map, snap_down_mhz
+from daemon.core.clock import Clock
+from daemon.core.decision_log import Decision, DecisionLog
+from daemon.core.demand import DemandHistory
+from daemon.core.dvfs_runtime import DvfsRuntime
+from daemon.core.job_path import JobPath, PoolEntry
+from daemon.core.policy import Policy
+from daemon.profile import Profile
+
+log = logging.getLogger("coolserve.daemon")
+
+ForecastFn = Callable[[float, float], tuple[float, str]]
+"""(now_s, horizon_s) -> (forecast total tokens over the horizon, source name)."""
+
+
+@dataclass
+class Adapters:
+    gpu: GpuBackend
+    cooling: CoolingUnit
+    serving: ServingBackend
+
+
+@dataclass
+class Overrides:
+    """Operator overrides from the REST API; thermal limits still outrank them."""
+
+    supply_c: float | None = None
+    airflow_m3s: float | None = None
+    clock_mhz: int | None = None
+    servers: int | None = None
+
+
+@dataclass
+class DaemonStatus:
+    started: bool = False
+    active_servers: int = 0
+    pools: list[dict[str, Any]] = field(default_factory=list)
+    supply_c: float | None = None
+    airflow_m3s: float | None = None
+    forecast_source: str = "none"
+    safe_mode: bool = False
+    switching: bool = False
+
+
+class Daemon:
+    def __init__(
+        self,
+        cfg: CoolserveConfig,
+        policy: Policy,
+        adapters: Adapters,
+        profile: Profile,
+        forecast: ForecastFn,
+        decisions: DecisionLog,
+        clock: Clock | None = None,
+        telemetry_s: float = 5.0,
+        server_wake_s: float = 30.0,
+        history: DemandHistory | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.policy = policy
+        self.a = adapters
+        self.profile = profile
+        self.forecast = forecast
+        self.decisions = decisions
+        self.clock = clock or Clock()
+        self.telemetry_s = telemetry_s
+        self.server_wake_s = server_wake_s
+        self.overrides = Overrides()
+        self.status = DaemonStatus()
+        self.history = history
+        self._recent: deque[tuple[float, float]] = deque()
+        r = cfg.plant.rack
+        self.n_servers = r.n_servers
+        self.gpus_per_server = r.gpus_per_server
+        self._gpus = adapters.gpu.gpus()
+        supported = self._gpus[0].supported_graphics_clocks_mhz()
+        self.default_clock_mhz = self._gpus[0].default_clock_mhz()
+        self.clock_map = build_clock_map(profile.clocks_mhz, supported)
+        self._supported_asc = sorted(supported)
+        self._log_clock_map()
+        self.min_clock_mhz = min(supported)
+        idle = self.min_clock_mhz if cfg.dvfs.idle_clock == "min" else self.default_clock_mhz
+        self.idle_clock_mhz = idle
+        fixed = policy.fixed_clock_mhz or self.default_clock_mhz
+        self.fixed_clock_mhz = self.snap(fixed)
+        self.dvfs = DvfsRuntime(profile, self.clock_map, cfg.limits.gpu_max_c, cfg.dvfs.solver)
+        self.jobs = JobPath(
+            decide_clock=self._decide_clock,
+            set_pool_clock=self._set_pool_clock,
+            min_hold_s=cfg.dvfs.min_hold_s,
+            hysteresis_mhz=cfg.dvfs.hysteresis_mhz,
+            idle_clock_mhz=(
+                self.fixed_clock_mhz if policy.dvfs == "fixed" else self.clock_map.applied_mhz[0]
+            ),
+        )
+        self.active_servers: list[bool] = [True] * self.n_servers
+        self._switch_lock = asyncio.Lock()
+        self._tasks: list[asyncio.Task] = []
+        self._safe_until_s = -math.inf
+        self._supply_c = cfg.limits.supply_min_c
+        self._airflow_m3s = cfg.limits.airflow_max_m3s
+        self._cooling_ctl: Any = None
+        self._last_tp: dict[int, int] = {}
+        self._stopping = asyncio.Event()
+
+    # --- demand the front end reports -------------------------------------------------------
+    def observe_finished(self, t_s: float, context_tokens: float, generated_tokens: float) -> None:
+        """A finished job's (or a batch's) tokens, for the forecaster and the window guard."""
+        self._recent.append((t_s, context_tokens + generated_tokens))
+        if self.history is not None:
+            self.history.observe(t_s, context_tokens, generated_tokens)
+
+    def recent_tokens(self, now_s: float, span_s: float) -> float:
+        """Tokens of jobs finished in the last ``span_s`` seconds."""
+        q = self._recent
+        while q and q[0][0] < now_s - 3 * span_s:
+            q.popleft()
+        return float(sum(tok for t, tok in q if t >= now_s - span_s))
+
+    # --- decisions that need the profile ---------------------------------------------------
+    def _decide_clock(self, tp: int, job_class, temp_offset_k: float) -> int:
+        if self.overrides.clock_mhz is not None:
+            return self.snap(self.overrides.clock_mhz)
+        if self.policy.dvfs == "fixed":
+            return self.fixed_clock_mhz
+        return self.dvfs.clock_for(tp, job_class, temp_offset_k)
+
+    def snap(self, clock_mhz: float) -> int:
+        """A requested clock -> the highest supported clock not above it."""
+        return snap_down_mhz(clock_mhz, self._supported_asc)
+
+    def _set_pool_clock(self, pool: PoolEntry, clock_mhz: int) -> None:
+        for g in pool.gpu_indices:
+            try:
+                self._gpus[g].set_locked_clocks_mhz(clock_mhz, clock_mhz)
+            except GpuError as e:
+                self._record(
+                    "dvfs",
+                    {"pool": pool.pool_id},
+                    {"clock_mhz": clock_mhz},
+                    feasible=False,
+                    reason=f"GPU {g}: {e}",
+                )
+
+    def _log_clock_map(self) -> None:
+        self._record(
+            "clock_map",
+            {"requested_mhz": list(self.clock_map.requested_mhz)},
+            {"applied_mhz": list(self.clock_map.applied_mhz)},
+            reason="; ".join(self.clock_map.describe()),
+        )
+
+    def _record(
+        self,
+        layer: str,
+        inputs: dict,
+        output: dict,
+        *,
+        solve_ms: float | None = None,
+        feasible: bool = True,
+        reason: str = "",
+    ) -> None:
+        now = self.clock.now_s() if self._has_loop() else 0.0
+        self.decisions.record(
+            Decision(
+                t_s=now,
+                layer=layer,
+                inputs=inputs,
+                output=output,
+                solve_ms=solve_ms,
+                feasible=feasible,
+                reason=reason,
+                wall_time=self.clock.wall_time() if self._has_loop() else time.time(),
+            )
+        )
+
+    @staticmethod
+    def _has_loop() -> bool:
+        try:
+            asyncio.get_running_loop()
+            return True
+        except RuntimeError:
+            return False
+
+    # --- lifecycle -----------------------------------------------------------------------
+    async def start(self) -> None:
+        """Bring up the initial pools and cooling, then start the layer loops."""
+        from daemon.core.cooling_layer import make_cooling_controller
+
+        self._cooling_ctl = make_cooling_controller(self.cfg, self.policy)
+        self._apply_cooling(*self._cooling_ctl.initial_setpoint(), reason="start-up")
+        if self.policy.sizing == "static" and self.policy.static_servers is not None:
+            n = self.policy.static_servers
+        elif self.policy.sizing == "forecast":
+            n = self._size(initial=True)
+        else:
+            n = self.n_servers
+        self._set_active_servers(n, initial=True)
+        await self._window(initial=True)
+        self.status.started = True
+        self._tasks = [
+            asyncio.create_task(self._cooling_loop(), name="cooling"),
+            asyncio.create_task(self._telemetry_loop(), name="telemetry"),
+        ]
+        if self.policy.sizing == "forecast":
+            self._tasks.append(asyncio.create_task(self._sizing_loop(), name="sizing"))
+        if self.policy.tp == "milp":
+            self._tasks.append(asyncio.create_task(self._window_loop(), name="tp_window"))
+
+    async def stop(self) -> None:
+        """Stop the loops and put clocks and cooling back to safe defaults."""
+        self._stopping.set()
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        self._tasks = []
+        self.fail_safe("daemon stopped")
+
+    def fail_safe(self, reason: str) -> None:
+        """Reset every GPU clock and drive cooling to its safe setpoint; never raises."""
+        errors: list[str] = []
+        for g in self._gpus:
+            try:
+                g.reset_locked_clocks()
+            except Exception as e:  # keep restoring the others
+                errors.append(f"GPU {g.index}: {e}")
+        try:
+            self.a.cooling.write_setpoints(
+                self.cfg.limits.supply_min_c, self.cfg.limits.airflow_max_m3s
+            )
+        except Exception as e:
+            errors.append(f"cooling unit: {e}")
+        self._record(
+            "safety",
+            {"reason": reason},
+            {"restored": True, "errors": errors},
+            feasible=not errors,
+            reason=reason,
+        )
+
+    # --- sizing (30 min) -------------------------------------------------------------------
+    def _size(self, initial: bool = False) -> int:
+        from daemon.controllers.sizing import size_cluster
+
+        now = self.clock.now_s() if self._has_loop() else 0.0
+        period = self.cfg.sizing.period_s
+        t0 = time.perf_counter()
+        tokens, source = self.forecast(now, period)
+        self.status.forecast_source = source
+        if not math.isfinite(tokens):
+            self._record(
+                "sizing",
+                {"forecast_tokens": None, "source": source},
+                {"n_servers": self.n_servers},
+                reason="no forecast yet: all servers on",
+            )
+            return self.n_servers
+        c8 = (
+            self.profile.pool(8).capacity_tokens_per_s * period
+            if 8 in self.profile.tps
+            else (
+                max(
+                    self.profile.pool(m).capacity_tokens_per_s * (self.gpus_per_server // m)
+                    for m in self.profile.tps
+                )
+                * period
+            )
+        )
+        d = size_cluster(
+            forecast_tokens_30min=tokens,
+            c8_tokens_per_30min=c8,
+            n_available=self.n_servers,
+            headroom_frac=self.cfg.sizing.headroom_frac,
+            min_servers=max(1, self.cfg.sizing.min_servers),
+        )
+        n = d.n_servers
+        if self.overrides.servers is not None:
+            n = max(1, min(self.n_servers, self.overrides.servers))
+        self._record(
+            "sizing",
+            {"forecast_tokens": tokens, "source": source, "c8_tokens": c8},
+            {"n_servers": n, "gpu_budget": n * self.gpus_per_server},
+            solve_ms=(time.perf_counter() - t0) * 1e3,
+            reason=d.reason,
+        )
+        return n
+
+    def _set_active_servers(self, n: int, initial: bool = False) -> None:
+        """Keep the n servers nearest the RCU on (they get the coldest air)."""
+        target = [i < n for i in range(self.n_servers)]
+        for i, on in enumerate(target):
+            if on and not self.active_servers[i]:
+                self._server_standby(i, False)
+        self.active_servers = [a or t for a, t in zip(self.active_servers, target, strict=True)]
+        self._target_servers = target
+        if initial:
+            for i, on in enumerate(target):
+                if not on:
+                    self._server_standby(i, True)
+            self.active_servers = target
+        self.status.active_servers = sum(self.active_servers)
+
+    def _server_standby(self, server: int, standby: bool) -> None:
+        fn = getattr(self.a.gpu, "set_server_standby", None)
+        if fn is not None:
+            fn(server, standby)
+        if standby:
+            for g in range(server * self.gpus_per_server, (server + 1) * self.gpus_per_server):
+                with contextlib.suppress(GpuError):
+                    self._gpus[g].set_locked_clocks_mhz(self.min_clock_mhz, self.min_clock_mhz)
+
+    async def _sizing_loop(self) -> None:
+        period = self.cfg.sizing.period_s
+        while True:
+            await self.clock.sleep_until((math.floor(self.clock.now_s() / period) + 1) * period)
+            n = self._size()
+            grow = n > sum(self.active_servers)
+            self._set_active_servers(n)
+            if grow:
+                await self.clock.sleep(self.server_wake_s)
+            await self._window()
+
+    # --- TP window (5 min) -----------------------------------------------------------------
+    async def _window_loop(self) -> None:
+        period = self.cfg.tp.window_s
+        while True:
+            await self.clock.sleep_until((math.floor(self.clock.now_s() / period) + 1) * period)
+            await self._window()
+
+    async def _window(self, initial: bool = False) -> None:
+        from daemon.core.tp_layer import decide_window
+
+        if self._switch_lock.locked():
+            self._record("tp_window", {}, {}, reason="skipped: previous switch still running")
+            return
+        async with self._switch_lock:
+            now = self.clock.now_s()
+            servers = [i for i in range(self.n_servers) if self._target_servers[i]]
+            current = [
+                PoolSpec(p.pool_id, p.tp, p.gpu_indices, p.gpu_indices[0] // self.gpus_per_server)
+                for p in self.jobs.pools.values()
+                if not p.draining
+            ]
+            t0 = time.perf_counter()
+            plan, info = decide_window(self, now, servers, current, initial)
+            self._record(
+                "tp_window",
+                info["inputs"],
+                info["output"],
+                solve_ms=(time.perf_counter() - t0) * 1e3,
+                feasible=info.get("feasible", True),
+                reason=info.get("reason", ""),
+            )
+            if plan is not None:
+                self.status.switching = True
+                try:
+                    await self._execute(plan, initial)
+                finally:
+                    self.status.switching = False
+            # servers that lost all pools go to standby
+            for i in range(self.n_servers):
+                if self.active_servers[i] and not self._target_servers[i]:
+                    if not any(
+                        p.gpu_indices[0] // self.gpus_per_server == i
+                        for p in self.jobs.pools.values()
+                    ):
+                        self._server_standby(i, True)
+                        self.active_servers[i] = False
+            self.status.active_servers = sum(self.active_servers)
+            self.status.pools = [
+                {
+                    "pool_id": p.pool_id,
+                    "tp": p.tp,
+                    "gpus": list(p.gpu_indices),
+                    "clock_mhz": p.clock_mhz,
+                    "in_flight": p.in_flight,
+                }
+                for p in self.jobs.pools.values()
+            ]
+
+    async def _execute(self, plan, initial: bool) -> None:
+        """Run a switch plan: groups of consecutive same-kind steps run concurrently."""
+        groups: list[list] = []
+        for step in plan.steps:
+            if groups and groups[-1][0].kind == step.kind:
+                groups[-1].append(step)
+            else:
+                groups.append([step])
+        for group in groups:
+            if group[0].kind == "start":
+                await asyncio.gather(*(self._start_pool(s.pool) for s in group))
+            else:
+                await asyncio.gather(*(self._drain_stop(s.pool.pool_id) for s in group))
+
+    async def _start_pool(self, spec: PoolSpec) -> None:
+        cap = self.profile.pool(spec.tp).capacity_tokens_per_s
+        self.jobs.add_pool(spec.pool_id, spec.tp, spec.gpu_indices, cap)
+        for g in spec.gpu_indices:
+            with contextlib.suppress(GpuError):
+                self._gpus[g].set_locked_clocks_mhz(self.default_clock_mhz, self.default_clock_mhz)
+        try:
+            await self.a.serving.start_pool(spec)
+            await self.a.serving.wait_ready(spec.pool_id, self.cfg.serving.health_timeout_s)
+        except ServingError as e:
+            self.jobs.remove_pool(spec.pool_id)
+            self._record(
+                "switch", {"pool": spec.pool_id}, {"started": False}, feasible=False, reason=str(e)
+            )
+            return
+        self.jobs.set_ready(spec.pool_id, self.clock.now_s())
+        self._record(
+            "switch",
+            {"pool": spec.pool_id, "tp": spec.tp, "gpus": list(spec.gpu_indices)},
+            {"started": True},
+        )
+
+    async def _drain_stop(self, pool_id: str) -> None:
+        self.jobs.set_draining(pool_id)
+        try:
+            await self.a.serving.drain_and_stop(pool_id, self.cfg.serving.drain_timeout_s)
+        except ServingError as e:
+            self._record(
+                "switch", {"pool": pool_id}, {"stopped": False}, feasible=False, reason=str(e)
+            )
+            return
+        pool = self.jobs.pools.get(pool_id)
+        gpus = pool.gpu_indices if pool else ()
+        self.jobs.remove_pool(pool_id)
+        for g in gpus:
+            with contextlib.suppress(GpuError):
+                self._gpus[g].set_locked_clocks_mhz(self.min_clock_mhz, self.min_clock_mhz)
+        self._record("switch", {"pool": pool_id}, {"stopped": True})
+
+    # --- cooling (30 s) --------------------------------------------------------------------
+    def _apply_cooling(self, supply_c: float, airflow_m3s: float, reason: str) -> None:
+        lim = self.cfg.limits
+        now = self.clock.now_s() if self._has_loop() else 0.0
+        if now < self._safe_until_s:
+            supply_c, airflow_m3s, reason = lim.supply_min_c, lim.airflow_max_m3s, "safe mode"
+        else:
+            if self.overrides.supply_c is not None:
+                supply_c = self.overrides.supply_c
+            if self.overrides.airflow_m3s is not None:
+                airflow_m3s = self.overrides.airflow_m3s
+        supply_c = float(np.clip(supply_c, lim.supply_min_c, lim.supply_max_c))
+        airflow_m3s = float(np.clip(airflow_m3s, lim.airflow_min_m3s, lim.airflow_max_m3s))
+        try:
+            self.a.cooling.write_setpoints(supply_c, airflow_m3s)
+            self.a.cooling.heartbeat()
+        except CoolingUnitError as e:
+            self._record(
+                "cooling",
+                {},
+                {"supply_c": supply_c, "airflow_m3s": airflow_m3s},
+                feasible=False,
+                reason=f"cooling unit: {e}",
+            )
+            return
+        self._supply_c, self._airflow_m3s = supply_c, airflow_m3s
+        self.status.supply_c, self.status.airflow_m3s = supply_c, airflow_m3s
+
+    async def _cooling_loop(self) -> None:
+        ctl = self._cooling_ctl
+        period = ctl.sample_s
+        while True:
+            await self.clock.sleep(period)
+            t0 = time.perf_counter()
+            try:
+                obs = self._observe()
+                d = ctl.decide(obs, period)
+            except (CoolingUnitError, GpuError) as e:
+                self._record("cooling", {}, {}, feasible=False, reason=f"telemetry failed: {e}")
+                self._apply_cooling(
+                    self.cfg.limits.supply_min_c,
+                    self.cfg.limits.airflow_max_m3s,
+                    "telemetry failed",
+                )
+                continue
+            ms = (time.perf_counter() - t0) * 1e3
+            self._apply_cooling(d.supply_c, d.airflow_m3s, d.reason)
+            self._record(
+                "cooling",
+                {"return_c": round(obs.return_c, 3), "max_gpu_c": round(float(obs.gpu_c.max()), 3)},
+                {
+                    "supply_c": self._supply_c,
+                    "airflow_m3s": self._airflow_m3s,
+                    "controller": ctl.name,
+                },
+                solve_ms=ms,
+                feasible=d.feasible,
+                reason=d.reason,
+            )
+
+    def _observe(self):
+        from daemon.core.cooling_layer import Observation
+
+        temps_fn = getattr(self.a.gpu, "temperatures_c", None)
+        powers_fn = getattr(self.a.gpu, "powers_w", None)
+        if temps_fn is not None and powers_fn is not None:  # fast path (simulated rack)
+            gpu_c = np.asarray(temps_fn(), dtype=float)
+            power = np.asarray(powers_fn(), dtype=float)
+        else:
+            readings = [g.read() for g in self._gpus]
+            gpu_c = np.array([r.temperature_c for r in readings])
+            power = np.array([r.power_w for r in readings])
+        reading = self.a.cooling.read()
+        n, g = self.n_servers, self.gpus_per_server
+        return Observation(
+            return_c=reading.return_c,
+            supply_c=reading.supply_c,
+            airflow_m3s=reading.airflow_m3s,
+            gpu_c=gpu_c.reshape(n, g),
+            gpu_power_w=power.reshape(n, g),
+            server_on=np.array(self.active_servers, dtype=bool),
+        )
+
+    # --- telemetry and safety --------------------------------------------------------------
+    async def _telemetry_loop(self) -> None:
+        lim = self.cfg.limits
+        while True:
+            await self.clock.sleep(self.telemetry_s)
+            now = self.clock.now_s()
+            self.jobs.tick(now)
+            temps_fn = getattr(self.a.gpu, "temperatures_c", None)
+            try:
+                temps = (
+                    np.asarray(temps_fn())
+                    if temps_fn is not None
+                    else np.array([g.read().temperature_c for g in self._gpus])
+                )
+            except GpuError as e:
+                self._record(
+                    "safety",
+                    {},
+                    {"safe_mode": True},
+                    feasible=False,
+                    reason=f"GPU telemetry failed: {e}",
+                )
+                self._enter_safe_mode(now, "GPU telemetry failed")
+                continue
+            for p in self.jobs.pools.values():
+                t_max = float(temps[list(p.gpu_indices)].max())
+                p.temp_offset_k = self.dvfs.temp_offset_k(p.tp, p.clock_mhz, t_max)
+            on = np.repeat(np.array(self.active_servers, dtype=bool), self.gpus_per_server)
+            hot = float(temps[on].max()) if on.any() else -math.inf
+            if hot > lim.gpu_hard_max_c:
+                self._enter_safe_mode(now, f"GPU at {hot:.1f} C > hard limit {lim.gpu_hard_max_c}")
+
+    def _enter_safe_mode(self, now: float, reason: str) -> None:
+        first = now >= self._safe_until_s
+        self._safe_until_s = now + 120.0
+        self.status.safe_mode = True
+        self._apply_cooling(self.cfg.limits.supply_min_c, self.cfg.limits.airflow_max_m3s, reason)
+        if first:
+            self._record(
+                "safety", {}, {"safe_mode": True, "until_s": self._safe_until_s}, reason=reason
+            )
+
+    def pool_states(self) -> dict[str, PoolState]:
+        return {s.spec.pool_id: s.state for s in self.a.serving.pools()}

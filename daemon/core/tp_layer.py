@@ -1,0 +1,115 @@
+"""The TP window layer as the daemon runs it: demand, thermal limits, MILP, placement plan.
+
+Demand for the window is the forecast, but never less than what the last window actually served
+(a forecast that lags a ramp must not shrink the pools under a load already there). The thermal
+constraint's utilisation limits come from the simplant steady-state model at the cooling unit's
+strongest setpoint (coldest supply, most airflow): the window layer asks whether the cooling
+layer *can* keep a mix under the GPU limit; the MPC then enforces it (docs/tp-and-sizing.md).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from adapters.serving.base import PoolSpec
+from daemon.controllers.smart_switch import plan_switch
+from daemon.controllers.tp_select import decide_tp_window_from_config, modes_from_profile
+from daemon.controllers.tp_thermal import clocked_gpu_power, thermal_modes
+from simplant.gpu_power import gpu_power_w
+from simplant.thermal import ZonalRack
+
+if TYPE_CHECKING:
+    from daemon.core.service import Daemon
+
+_rack_cache: dict[int, ZonalRack] = {}
+_limits_cache: dict[tuple, Any] = {}
+
+
+def _thermal_modes(d: Daemon, servers: list[int]):
+    key = (id(d), tuple(servers))
+    hit = _limits_cache.get(key)
+    if hit is not None:
+        return hit
+    rack = _rack_cache.setdefault(id(d), ZonalRack(d.cfg.plant))
+    on = np.zeros(d.n_servers, dtype=bool)
+    on[servers] = True
+    base = modes_from_profile(d.profile, tps=d.cfg.tp.modes)
+    gp = d.cfg.plant.gpu_power
+    ref = d.default_clock_mhz
+    power = {m.tp: clocked_gpu_power(lambda f, u: float(gpu_power_w(f, u, gp)), ref) for m in base}
+    lim = d.cfg.limits
+    modes = thermal_modes(
+        base, rack, lim.supply_min_c, lim.airflow_max_m3s, on, lim.gpu_max_c, power
+    )
+    _limits_cache[key] = modes
+    return modes
+
+
+def static_counts(d: Daemon, servers: list[int]) -> dict[int, int]:
+    if d.policy.static_counts is not None:
+        return {m: d.policy.static_counts.get(m, 0) for m in d.cfg.tp.modes}
+    per = d.policy.static_pools_per_server
+    return {m: per.get(m, 0) * len(servers) for m in d.cfg.tp.modes}
+
+
+def decide_window(
+    d: Daemon, now_s: float, servers: list[int], current: list[PoolSpec], initial: bool
+) -> tuple[Any, dict[str, Any]]:
+    """Decide the window's pool mix and the plan that gets there (None: nothing to do)."""
+    cur_counts = {m: sum(1 for p in current if p.tp == m) for m in d.cfg.tp.modes}
+    inputs: dict[str, Any] = {"servers": len(servers), "current": cur_counts}
+    if d.policy.tp == "static":
+        target = static_counts(d, servers)
+        info: dict[str, Any] = {"reason": "static pool mix"}
+        feasible = True
+    else:
+        window = d.cfg.tp.window_s
+        tokens, source = d.forecast(now_s, window)
+        observed = d.recent_tokens(now_s, window)
+        demand = max(tokens, observed)
+        if not math.isfinite(demand):
+            demand = float("inf")
+        inputs.update(forecast_tokens=tokens, observed_tokens=observed, source=source)
+        modes = _thermal_modes(d, servers)
+        inputs["u_max"] = {m.tp: round(m.u_max, 4) for m in modes}
+        budget = len(servers) * d.gpus_per_server
+        idle_w = d.cfg.plant.gpu_power.min_power_w
+        dec = decide_tp_window_from_config(
+            demand if math.isfinite(demand) else 1e30,
+            modes,
+            budget,
+            {} if initial else cur_counts,
+            d.cfg.tp,
+            idle_w,
+        )
+        target = dict(dec.counts)
+        feasible = dec.target.feasible
+        info = {
+            "reason": dec.reason,
+            "switch": dec.switch,
+            "target": dict(dec.target.counts),
+            "saving_j": dec.saving_j,
+            "cost_j": dec.cost_j,
+        }
+    plan = plan_switch(
+        current=current,
+        target_counts=target,
+        active_servers=servers,
+        gpus_per_server=d.gpus_per_server,
+        n_servers=d.n_servers,
+    )
+    out = {"counts": target, **{k: v for k, v in info.items() if k != "reason"}}
+    if not plan.feasible:
+        feasible = False
+        info["reason"] = f"{info['reason']}; placement: {plan.reason}"
+    changed = bool(plan.steps)
+    out["steps"] = len(plan.steps)
+    return (plan if changed else None), {
+        "inputs": inputs,
+        "output": out,
+        "feasible": feasible,
+        "reason": info["reason"],
+    }

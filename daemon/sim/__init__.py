@@ -1,0 +1,1 @@
+"""The dry run: the daemon on simulated adapters and a virtual clock, and its report."""

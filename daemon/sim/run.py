@@ -1,0 +1,271 @@
+"""Run one policy through a simulated day: the daemon on simulated adapters, virtual time.
+
+The driver here plays the parts of the world and of the clients: every ``dt_s`` it admits the
+trace's arrivals through the daemon's job path (what the proxy does live), steps the simulated
+rack, and reports finished jobs back. Everything that decides is the daemon's own code.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from adapters.cooling.sim import SimCoolingUnit
+from adapters.gpu.sim import V100_DEFAULT_MHZ, SimGpuBackend
+from adapters.serving.sim_inprocess import SimServingBackend
+from daemon.config import CoolserveConfig
+from daemon.core.clock import Clock, run_virtual
+from daemon.core.decision_log import DecisionLog
+from daemon.core.demand import DemandHistory, OracleDemand
+from daemon.core.job_path import NoPoolAvailable
+from daemon.core.policy import Policy
+from daemon.core.service import Adapters, Daemon
+from daemon.job_classes import JobClass
+from daemon.profile import Profile, load_default_profile
+from simplant.traces import Trace
+from simplant.world import SimWorld, WorldSample
+
+
+@dataclass
+class SimOptions:
+    dt_s: float = 1.0
+    sample_s: float = 30.0
+    drain_grace_s: float = 900.0
+    seed: int = 0
+    confusion: np.ndarray | None = None  # true gen class -> predicted (row-stochastic)
+    decision_log_path: str | None = None
+    history: Trace | None = None  # the previous day, so forecasters start with history
+    progress: Callable[[float], None] | None = None  # fraction done
+
+
+@dataclass
+class PolicyResult:
+    policy: str
+    metrics: dict[str, Any]
+    samples: list[WorldSample]
+    tp_schedule: list[dict[str, Any]]
+    decisions_by_layer: dict[str, int]
+    exhaust_mean_c: list[float]
+    wall_s: float
+    latencies_s: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+
+
+def _predicted_gen_class(
+    true_gen_cls: np.ndarray, confusion: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    cum = np.cumsum(confusion, axis=1)
+    u = rng.random(true_gen_cls.size)
+    return (u[:, None] > cum[true_gen_cls][:, :-1]).sum(axis=1).astype(np.int8)
+
+
+def _job_classes(ctx: np.ndarray, pred_gen: np.ndarray, cfg: CoolserveConfig) -> np.ndarray:
+    """Vectorised :func:`daemon.job_classes.combine_class` (known context + predicted gen)."""
+    t = cfg.classes
+    cls = pred_gen.astype(np.int8).copy()
+    cls[(ctx >= t.s_context_tokens) & (cls < int(JobClass.M))] = int(JobClass.M)
+    cls[ctx >= t.m_context_tokens] = int(JobClass.L)
+    return cls
+
+
+def _gen_classes(gen: np.ndarray, cfg: CoolserveConfig) -> np.ndarray:
+    t = cfg.classes
+    out = np.full(gen.shape, int(JobClass.L), dtype=np.int8)
+    out[gen < t.m_generated_tokens] = int(JobClass.M)
+    out[gen < t.s_generated_tokens] = int(JobClass.S)
+    return out
+
+
+def make_forecast(cfg: CoolserveConfig, history: DemandHistory, oracle: OracleDemand | None):
+    """The daemon's forecast callable: the oracle, or the configured forecaster + fallbacks."""
+    if oracle is not None:
+        return oracle
+    from daemon.core.forecast_source import HistoryForecaster
+
+    return HistoryForecaster(cfg, history)
+
+
+def run_policy(
+    cfg: CoolserveConfig,
+    policy: Policy,
+    trace: Trace,
+    opts: SimOptions | None = None,
+    profile: Profile | None = None,
+) -> PolicyResult:
+    """Simulate ``trace`` under ``policy``; deterministic for a given seed."""
+    opts = opts or SimOptions()
+    profile = profile or load_default_profile()
+    t0 = time.perf_counter()
+    res = run_virtual(_run(cfg, policy, trace, opts, profile))
+    res.wall_s = time.perf_counter() - t0
+    return res
+
+
+async def _run(
+    cfg: CoolserveConfig, policy: Policy, trace: Trace, opts: SimOptions, profile: Profile
+) -> PolicyResult:
+    lim = cfg.limits
+    r = cfg.plant.rack
+    max_pools = r.n_servers * (r.gpus_per_server // min(cfg.tp.modes))
+    world = SimWorld(
+        cfg.plant,
+        max_pools=max_pools,
+        default_clock_mhz=V100_DEFAULT_MHZ,
+        initial_supply_c=lim.supply_min_c,
+        initial_airflow_m3s=lim.airflow_max_m3s,
+        limits_gpu_c=lim.gpu_max_c,
+        limits_cold_c=lim.cold_max_c,
+        limits_return_c=lim.return_max_c,
+    )
+    serving = SimServingBackend(world, startup_s=0.0)
+    cooling = SimCoolingUnit(
+        world, (lim.supply_min_c, lim.supply_max_c), (lim.airflow_min_m3s, lim.airflow_max_m3s)
+    )
+    gpu = SimGpuBackend(world, default_mhz=V100_DEFAULT_MHZ)
+    history = DemandHistory(step_s=600.0)
+    if opts.history is not None and len(opts.history):
+        h = opts.history
+        shift = h.arrival_s[-1] + 1.0
+        b = np.floor((h.arrival_s - shift) / history.step_s).astype(np.int64)
+        tot_c = np.bincount(b - b.min(), weights=h.context_tokens)
+        tot_g = np.bincount(b - b.min(), weights=h.generated_tokens)
+        for k in range(tot_c.size):
+            history.observe((b.min() + k) * history.step_s, tot_c[k], tot_g[k])
+    oracle = OracleDemand(trace.arrival_s, trace.total_tokens) if policy.oracle else None
+    log = DecisionLog(opts.decision_log_path)
+    clock = Clock()
+    daemon = Daemon(
+        cfg, policy, Adapters(gpu, cooling, serving), profile,
+        make_forecast(cfg, history, oracle), log, clock, history=history,
+    )  # fmt: skip
+    await daemon.start()
+    serving.startup_s = cfg.tp.reconfig_cost_s
+
+    rng = np.random.default_rng(opts.seed)
+    n = len(trace)
+    arr = trace.arrival_s
+    ctx_all = trace.context_tokens.astype(np.int64)
+    gen_all = trace.generated_tokens.astype(np.int64)
+    true_gen = _gen_classes(gen_all, cfg)
+    confusion = np.eye(3) if policy.oracle or opts.confusion is None else opts.confusion
+    pred_gen = _predicted_gen_class(true_gen, confusion, rng) if not policy.oracle else true_gen
+    job_cls = _job_classes(ctx_all, pred_gen, cfg)
+    true_cls = _job_classes(ctx_all, true_gen, cfg)
+    bounds = np.array([profile.latency_bound_s[JobClass(c)] for c in range(3)])
+    finish_s = np.full(n, np.nan)
+    admit_s = np.full(n, np.nan)
+    job_pool: dict[int, str] = {}
+
+    samples: list[WorldSample] = []
+    span = float(arr[-1]) + opts.dt_s if n else 0.0
+    horizon = math.ceil(span / opts.dt_s) * opts.dt_s
+    dt = opts.dt_s
+    next_sample = 0.0
+    next_progress = 0.0
+    i_next = 0
+    pending: deque[int] = deque()
+    jobs = daemon.jobs
+    classes = (JobClass.S, JobClass.M, JobClass.L)
+    t = 0.0
+    end_t = horizon + opts.drain_grace_s
+    energy_wh: tuple[float, float, float] | None = None  # billed over the day only
+    while t < end_t:
+        # arrivals in [t, t + dt): through the daemon's job path, as the proxy would
+        i_end = int(np.searchsorted(arr, t + dt, side="left")) if t < horizon else i_next
+        todo = list(pending)
+        pending.clear()
+        todo.extend(range(i_next, i_end))
+        i_next = i_end
+        for j in todo:
+            try:
+                adm = jobs.admit(j, classes[job_cls[j]], t)
+            except NoPoolAvailable:
+                pending.append(j)
+                continue
+            serving.submit(adm.pool_id, j, t, int(ctx_all[j]), int(gen_all[j]))
+            job_pool[j] = adm.pool_id
+            admit_s[j] = t
+        res = world.step(dt)
+        t_after = t + dt
+        fin = np.asarray(res.finished_job_ids, dtype=np.int64)
+        if fin.size:
+            lat = np.asarray(res.latency_s, dtype=float)
+            finish_s[fin] = admit_s[fin] + lat
+            for j in fin.tolist():
+                serving.job_done(job_pool.pop(j))
+                jobs.finish(j, t_after)
+            daemon.observe_finished(t_after, float(ctx_all[fin].sum()), float(gen_all[fin].sum()))
+        if t_after >= next_sample and t_after <= horizon + 1e-9:
+            samples.append(world.sample())
+            next_sample += opts.sample_s
+        if opts.progress is not None and t_after >= next_progress:
+            opts.progress(min(1.0, t_after / end_t))
+            next_progress += 600.0
+        t = t_after
+        if energy_wh is None and t >= horizon - 1e-9:
+            energy_wh = (
+                world.compute_energy_j / 3600.0,
+                world.cooling_energy_j / 3600.0,
+                world.fan_energy_j / 3600.0,
+            )
+        await asyncio.sleep(dt)
+        if t >= horizon and not job_pool and not pending:
+            break
+    await daemon.stop()
+    log.close()
+    if energy_wh is None:
+        energy_wh = (
+            world.compute_energy_j / 3600,
+            world.cooling_energy_j / 3600,
+            world.fan_energy_j / 3600,
+        )
+
+    done = ~np.isnan(finish_s)
+    latency = finish_s - arr
+    lat_done = latency[done]
+    within = done & (latency <= bounds[true_cls])
+    tp_schedule = [
+        {
+            "t_s": d.t_s,
+            **{f"tp{m}": int(d.output.get("counts", {}).get(m, 0)) for m in cfg.tp.modes},
+        }
+        for d in log.tail("tp_window", n=10_000)
+        if "counts" in d.output
+    ]
+    ex = np.array([s.exhaust_c for s in samples]) if samples else np.zeros((0, r.n_servers))
+    metrics = {
+        "compute_energy_wh": energy_wh[0],
+        "cooling_energy_wh": energy_wh[1],
+        "fan_energy_wh": energy_wh[2],
+        "mean_gpu_temp_c": world.mean_gpu_temp_c,
+        "max_gpu_temp_c": world.max_gpu_temp_c,
+        "latency_p50_s": float(np.median(lat_done)) if lat_done.size else float("nan"),
+        "latency_p99_s": float(np.percentile(lat_done, 99)) if lat_done.size else float("nan"),
+        "latency_mean_s": float(lat_done.mean()) if lat_done.size else float("nan"),
+        "slo_attainment": float(within.sum() / n) if n else 1.0,
+        "thermal_violations": world.violations.total,
+        "thermal_violations_by_kind": {
+            "gpu": world.violations.gpu,
+            "cold": world.violations.cold,
+            "return": world.violations.return_,
+        },
+        "requests": int(n),
+        "dropped_requests": int(n - done.sum()),
+        "classifier_accuracy": float((pred_gen == true_gen).mean()) if n else 1.0,
+    }
+    return PolicyResult(
+        policy=policy.name,
+        metrics=metrics,
+        samples=samples,
+        tp_schedule=tp_schedule,
+        decisions_by_layer=dict(log.counts),
+        exhaust_mean_c=[float(x) for x in ex.mean(axis=0)] if ex.size else [],
+        wall_s=0.0,
+        latencies_s=lat_done,
+    )
