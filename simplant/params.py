@@ -26,20 +26,27 @@ class AirParams(_Strict):
 
 
 class RackGeometry(_Strict):
+    """Geometry and air paths of the zonal rack (server 0 nearest the RCU); see docs/plant.md."""
+
     n_servers: int = Field(10, ge=1, le=64)
     gpus_per_server: int = Field(8, ge=1, le=16)
     # Server fan flow per powered-on server (m^3/s); rule of thumb 0.07 m^3/s per kW at dT 12 K.
     server_fan_flow_m3s: float = Field(0.18, gt=0.0, le=2.0)
-    # Fan flow of a powered-off (standby) server, as a fraction of the on flow.
-    standby_fan_flow_frac: float = Field(0.1, ge=0.0, le=1.0)
-    # Recirculated hot->cold flow as a fraction of the total server flow.
+    # Fan flow of a powered-off (standby) server, as a fraction of the on flow (> 0: the standby
+    # power must leave the server by some air path).
+    standby_fan_flow_frac: float = Field(0.1, ge=0.01, le=1.0)
+    # Recirculated hot->cold flow at each server, as a fraction of that server's fan flow
+    # (rack total: recirculation_frac * sum of server flows).
     recirculation_frac: float = Field(0.05, ge=0.0, le=0.5)
-    # Cold-to-cold coupling (Phi^OC) and hot-to-hot coupling (Phi^OH) between neighbouring
-    # zones, as a fraction of the RCU flow.
-    cold_coupling_frac: float = Field(0.5, ge=0.0, le=2.0)
-    hot_coupling_frac: float = Field(0.5, ge=0.0, le=2.0)
-    # Share of RCU supply air reaching server i decays with distance: b_i ~ exp(-decay * i).
-    supply_distance_decay: float = Field(0.08, ge=0.0, le=1.0)
+    # Turbulent exchange (equal flow both ways, mass-neutral) between neighbouring cold zones
+    # (Phi^OC mixing part) and neighbouring hot zones (Phi^OH mixing part), as a fraction of the
+    # per-server RCU flow Phi_RCU / N. The net aisle through-flows follow from mass balance.
+    cold_coupling_frac: float = Field(0.2, ge=0.0, le=5.0)
+    hot_coupling_frac: float = Field(0.2, ge=0.0, le=5.0)
+    # Share of RCU supply air entering the cold zone of server i: b_i ~ exp(-decay * i).
+    supply_distance_decay: float = Field(0.15, ge=0.0, le=2.0)
+    # Zone volumes only set the air residence time V / Phi (0.1-1 s); the zone air is treated
+    # as quasi-steady, so they do not change the trajectories at the 1 s step.
     cold_zone_volume_m3: float = Field(0.24, gt=0.0, le=10.0)
     hot_zone_volume_m3: float = Field(0.42, gt=0.0, le=10.0)
     server_heat_capacity_j_k: float = Field(20_000.0, gt=0.0, le=1e7)

@@ -1,0 +1,414 @@
+"""Per-server zonal rack model (paper eqs. 1-3), quasi-steady zone air, exact slow states.
+
+N servers along the rack, server 0 nearest the RCU. Each server i has a cold zone (inlet), a
+server mass whose temperature is its exhaust temperature, and a hot zone (outlet). The flow
+network (docs/plant.md) is mass-consistent per zone:
+
+* supply b_i*Phi_RCU into cold zone i, b_i ~ exp(-decay*i), sum b_i = 1;
+* server fan flow s_i from cold zone i through the server into hot zone i;
+* recirculation r_i = recirculation_frac*s_i from hot zone i back to cold zone i;
+* leakage Phi_L = Phi_RCU + sum r - sum s between the aisles: cold->hot bypass (distributed
+  like the supply) when positive, hot->cold back-flow (distributed like the server flows) when
+  the RCU supplies less air than the servers draw;
+* RCU return: Phi_RCU/N drawn from every hot zone, so the mixed return temperature is exactly the
+  paper's mean of the hot zones and Q_load = rho*c_p*Phi_RCU*(theta_ret - theta_RCU) is the heat
+  the air carries out;
+* net aisle through-flows (the paper's Phi^OC, Phi^OH) from the per-zone balance, upwinded, plus
+  a mass-neutral mixing exchange between neighbouring zones.
+
+The zone air (residence 0.1-1 s) is solved as a quasi-steady linear balance each step; the
+operator depends only on (Phi_RCU, server_on) and is cached. Server and GPU states advance with
+an exact exponential update holding the step's cold zone and power constant, which is
+unconditionally stable and has exactly the steady state of :meth:`ZonalRack.steady_state`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.linalg.lapack import dgesv as _dgesv
+
+from simplant.cooling_power import cooling_power_w
+from simplant.gpu_thermal import gpu_target_c
+from simplant.params import PlantParams
+
+_CACHE_SIZE = 256
+
+
+@dataclass(slots=True)
+class RackState:
+    """Slow thermal state: server (exhaust) temperatures (N,) and GPU temperatures (N, G), deg C."""
+
+    server_c: np.ndarray
+    gpu_c: np.ndarray
+
+    def copy(self) -> RackState:
+        return RackState(self.server_c.copy(), self.gpu_c.copy())
+
+
+@dataclass(frozen=True, slots=True)
+class Zones:
+    """Zone air temperatures (deg C): cold, hot and exhaust per server (N,), mixed return."""
+
+    cold_c: np.ndarray
+    hot_c: np.ndarray
+    exhaust_c: np.ndarray
+    return_c: float
+
+
+@dataclass(frozen=True, slots=True)
+class Flows:
+    """Every air flow of the network (m^3/s); see docs/plant.md for the per-zone balance."""
+
+    supply_m3s: np.ndarray  # RCU -> cold_i
+    server_m3s: np.ndarray  # cold_i -> server_i -> hot_i
+    recirculation_m3s: np.ndarray  # hot_i -> cold_i
+    bypass_m3s: np.ndarray  # cold_i -> hot_i (leakage when Phi_L > 0)
+    backflow_m3s: np.ndarray  # hot_i -> cold_i (leakage when Phi_L < 0)
+    return_m3s: np.ndarray  # hot_i -> RCU
+    cold_through_m3s: np.ndarray  # (N-1,) cold_i -> cold_{i+1}, signed (negative: towards RCU)
+    hot_through_m3s: np.ndarray  # (N-1,) hot_i -> hot_{i+1}, signed
+    cold_mixing_m3s: float  # each way between neighbouring cold zones
+    hot_mixing_m3s: float  # each way between neighbouring hot zones
+    leakage_m3s: float  # Phi_L = Phi_RCU + sum r - sum s (signed)
+
+
+@dataclass(frozen=True, slots=True)
+class SteadyState:
+    """Steady state of the rack at fixed inputs: temperatures (deg C) and powers (W)."""
+
+    cold_c: np.ndarray
+    exhaust_c: np.ndarray
+    hot_c: np.ndarray
+    return_c: float
+    gpu_c: np.ndarray
+    heat_generated_w: float
+    q_load_w: float
+    cooling_power_w: float
+    fan_power_w: float
+    source_power_w: float
+
+
+@dataclass(frozen=True, slots=True)
+class _MaskTerms:
+    """Flow terms that depend only on which servers are on."""
+
+    s: np.ndarray  # server fan flows (m^3/s)
+    rec: np.ndarray  # recirculation flows (m^3/s)
+    rec_minus_server_m3s: float  # sum r - sum s, so that Phi_L = Phi_RCU + this
+    back_share: np.ndarray  # s_i / sum s: where back-flow enters the cold aisle
+    conductance_w_k: np.ndarray  # rho*c_p*s_i (W/K)
+    exits_m3s: np.ndarray  # (2N,) flow leaving each zone out of the zone network (to servers)
+    rhs_template: np.ndarray  # (2N, N+1) right-hand side with the server-exhaust columns set
+
+
+@dataclass(frozen=True, slots=True)
+class _Operator:
+    """Zone temperatures = k_supply*theta_RCU + k_server @ theta_server (cold rows, then hot)."""
+
+    k_supply: np.ndarray  # (2N,)
+    k_server: np.ndarray  # (2N, N)
+    k_cold_supply: np.ndarray  # (N,) cold rows of k_supply
+    k_cold_server: np.ndarray  # (N, N) cold rows of k_server
+    conductance_w_k: np.ndarray  # (N,) rho*c_p*s_i
+
+
+@dataclass(frozen=True, slots=True)
+class _StepTerms:
+    """Coefficients of one exact exponential step for a (server_on, dt) pair."""
+
+    a_s: np.ndarray  # (N,) exp(-dt*G/C) of the servers
+    w_s: np.ndarray  # (N,) 1 - a_s
+    w_s_psum: np.ndarray  # (N,) (1 - a_s)*on/G, multiplies the sum of GPU powers
+    w_s_base: np.ndarray  # (N,) (1 - a_s)*(base or standby power)/G
+    a_g: float  # exp(-dt/tau) of the GPUs
+    w_g: float  # 1 - a_g
+    w_g_power: np.ndarray  # (N, 1) (1 - a_g)*R*on
+    w_g_offset: np.ndarray  # (N,) (1 - a_g)*offset*on
+
+
+class ZonalRack:
+    """The simulated rack; one instance per plant or per controller model (no shared state)."""
+
+    def __init__(self, params: PlantParams) -> None:
+        self.params = params
+        r = params.rack
+        self.n_servers = r.n_servers
+        self.gpus_per_server = r.gpus_per_server
+        self._rho_cp = params.air.rho_cp_j_m3k
+        w = np.exp(-r.supply_distance_decay * np.arange(r.n_servers, dtype=float))
+        self._supply_share = w / w.sum()
+        self._all_on = np.ones(r.n_servers, dtype=bool)
+        self._ops: OrderedDict[tuple[float, bytes], _Operator] = OrderedDict()
+        self._steps: dict[tuple[bytes, float], _StepTerms] = {}
+        n = r.n_servers
+        idx = np.arange(n)
+        self._zeros_n = np.zeros(n)
+        # Directed edges between zones (cold i = i, hot i = n + i): cold forward, cold backward,
+        # hot forward, hot backward, hot->cold (recirculation + back-flow), cold->hot (bypass).
+        ef = np.concatenate((idx[:-1], idx[1:], n + idx[:-1], n + idx[1:], n + idx, idx))
+        et = np.concatenate((idx[1:], idx[:-1], n + idx[1:], n + idx[:-1], idx, n + idx))
+        self._edge_from = ef
+        self._edge_flat = et + ef * (2 * n)  # Fortran-order flat index of (row to, col from)
+        self._diag_flat = np.arange(2 * n) * (2 * n + 1)
+        self._hot_ind = np.concatenate((np.zeros(n), np.ones(n)))
+        self._masks: dict[bytes, _MaskTerms] = {}
+
+    # ------------------------------------------------------------------ flows and operator
+    def _server_on(self, server_on: ArrayLike | None) -> np.ndarray:
+        if server_on is None:
+            return self._all_on
+        on = np.asarray(server_on, dtype=bool)
+        if on.shape != (self.n_servers,):
+            raise ValueError(f"server_on must have shape ({self.n_servers},), got {on.shape}")
+        return on
+
+    def server_flows_m3s(self, server_on: ArrayLike | None = None) -> np.ndarray:
+        """Server fan flow per server (m^3/s): full when on, the standby fraction when off."""
+        r = self.params.rack
+        on = self._server_on(server_on)
+        return np.where(on, r.server_fan_flow_m3s, r.server_fan_flow_m3s * r.standby_fan_flow_frac)
+
+    def _mask_terms(self, on: np.ndarray) -> _MaskTerms:
+        key = on.tobytes()
+        m = self._masks.get(key)
+        if m is None:
+            r = self.params.rack
+            s = self.server_flows_m3s(on)
+            rec = r.recirculation_frac * s
+            n = self.n_servers
+            rhs = np.zeros((2 * n, n + 1), order="F")
+            rhs[n + np.arange(n), 1 + np.arange(n)] = s
+            m = _MaskTerms(
+                s=s,
+                rec=rec,
+                rec_minus_server_m3s=float(rec.sum() - s.sum()),
+                back_share=s / s.sum(),
+                conductance_w_k=self._rho_cp * s,
+                exits_m3s=np.concatenate((s, np.zeros(n))),
+                rhs_template=rhs,
+            )
+            if len(self._masks) > _CACHE_SIZE:
+                self._masks.clear()
+            self._masks[key] = m
+        return m
+
+    def _flow_arrays(self, phi: float, m: _MaskTerms) -> tuple:
+        n = self.n_servers
+        share = self._supply_share
+        b = share * phi
+        leak = phi + m.rec_minus_server_m3s
+        if leak >= 0.0:
+            bypass = share * leak
+            back = self._zeros_n
+        else:
+            bypass = self._zeros_n
+            back = m.back_share * -leak
+        ret = phi / n
+        cold_net = b + m.rec + back - m.s - bypass
+        hot_net = m.s + bypass - m.rec - back - ret
+        return b, bypass, back, ret, np.cumsum(cold_net)[:-1], np.cumsum(hot_net)[:-1], leak
+
+    def flows(self, airflow_m3s: float, server_on: ArrayLike | None = None) -> Flows:
+        """The mass-consistent flow network at RCU airflow ``airflow_m3s``."""
+        if not airflow_m3s > 0.0:
+            raise ValueError(f"airflow_m3s must be > 0, got {airflow_m3s}")
+        r = self.params.rack
+        n = self.n_servers
+        phi = float(airflow_m3s)
+        m = self._mask_terms(self._server_on(server_on))
+        b, bypass, back, ret, tc, th, leak = self._flow_arrays(phi, m)
+        return Flows(
+            supply_m3s=b,
+            server_m3s=m.s.copy(),
+            recirculation_m3s=m.rec.copy(),
+            bypass_m3s=np.array(bypass),
+            backflow_m3s=np.array(back),
+            return_m3s=np.full(n, ret),
+            cold_through_m3s=tc,
+            hot_through_m3s=th,
+            cold_mixing_m3s=r.cold_coupling_frac * phi / n,
+            hot_mixing_m3s=r.hot_coupling_frac * phi / n,
+            leakage_m3s=leak,
+        )
+
+    def _build_operator(self, airflow_m3s: float, on: np.ndarray) -> _Operator:
+        phi = float(airflow_m3s)
+        if not phi > 0.0:
+            raise ValueError(f"airflow_m3s must be > 0, got {airflow_m3s}")
+        m = self._mask_terms(on)
+        b, bypass, back, ret, tc, th, _ = self._flow_arrays(phi, m)
+        n = self.n_servers
+        r = self.params.rack
+        xc = r.cold_coupling_frac * phi / n
+        xh = r.hot_coupling_frac * phi / n
+        c_fwd = np.maximum(tc, 0.0) + xc  # cold_i -> cold_{i+1} (upwinded net flow + mixing)
+        h_fwd = np.maximum(th, 0.0) + xh  # hot_i -> hot_{i+1}
+        # Edge flows in the order of self._edge_from / self._edge_to (see __init__).
+        q = np.concatenate((c_fwd, c_fwd - tc, h_fwd, h_fwd - th, m.rec + back, bypass))
+        # Row z of the balance: (total outflow of z) * theta_z - sum(inflows * theta_src) = ext.
+        a = np.zeros(4 * n * n)
+        a[self._edge_flat] = -q
+        a[self._diag_flat] = (
+            np.bincount(self._edge_from, q, 2 * n) + m.exits_m3s + self._hot_ind * ret
+        )
+        a = a.reshape((2 * n, 2 * n), order="F")
+        rhs = m.rhs_template.copy(order="F")
+        rhs[:n, 0] = b
+        _, _, k, info = _dgesv(a, rhs, overwrite_a=True, overwrite_b=True)
+        if info != 0:  # pragma: no cover - the matrix is a nonsingular M-matrix by construction
+            raise RuntimeError(f"zone balance is singular at airflow {phi} m^3/s (info {info})")
+        return _Operator(
+            k_supply=k[:, 0].copy(),
+            k_server=np.ascontiguousarray(k[:, 1:]),
+            k_cold_supply=k[:n, 0].copy(),
+            k_cold_server=np.ascontiguousarray(k[:n, 1:]),
+            conductance_w_k=m.conductance_w_k,
+        )
+
+    def _operator(
+        self, airflow_m3s: float, on: np.ndarray, on_key: bytes | None = None
+    ) -> _Operator:
+        key = (float(airflow_m3s), on.tobytes() if on_key is None else on_key)
+        op = self._ops.get(key)
+        if op is None:
+            op = self._build_operator(airflow_m3s, on)
+            self._ops[key] = op
+            if len(self._ops) > _CACHE_SIZE:
+                self._ops.popitem(last=False)
+        return op
+
+    def _step_terms(self, op: _Operator, on: np.ndarray, key: bytes, dt_s: float) -> _StepTerms:
+        """Per (server_on, dt) coefficients of the exact exponential update (cached)."""
+        t = self._steps.get((key, dt_s))
+        if t is None:
+            if len(self._steps) > _CACHE_SIZE:
+                self._steps.clear()
+            r, g = self.params.rack, self.params.gpu_thermal
+            a_s = np.exp(-dt_s * op.conductance_w_k / r.server_heat_capacity_j_k)
+            w_s = 1.0 - a_s
+            on_f = on.astype(float)
+            base_w = np.where(on, r.server_base_power_w, r.server_standby_power_w)
+            a_g = math.exp(-dt_s / g.tau_s)
+            t = _StepTerms(
+                a_s=a_s,
+                w_s=w_s,
+                w_s_psum=w_s * on_f / op.conductance_w_k,
+                w_s_base=w_s * base_w / op.conductance_w_k,
+                a_g=a_g,
+                w_g=1.0 - a_g,
+                w_g_power=((1.0 - a_g) * g.resistance_k_per_w * on_f)[:, None],
+                w_g_offset=(1.0 - a_g) * g.offset_k * on_f,
+            )
+            self._steps[(key, dt_s)] = t
+        return t
+
+    def _server_power_w(self, gpu_power_w: np.ndarray, on: np.ndarray) -> np.ndarray:
+        r = self.params.rack
+        return np.where(
+            on, gpu_power_w.sum(axis=1) + r.server_base_power_w, r.server_standby_power_w
+        )
+
+    def _gpu_power(self, gpu_power_w: ArrayLike) -> np.ndarray:
+        p = np.asarray(gpu_power_w, dtype=float)
+        shape = (self.n_servers, self.gpus_per_server)
+        if p.shape != shape:
+            if p.ndim != 0:
+                raise ValueError(f"gpu_power_w must be a scalar or shape {shape}, got {p.shape}")
+            p = np.full(shape, float(p))
+        return p
+
+    # ------------------------------------------------------------------ public API
+    def initial_state(self) -> RackState:
+        t = self.params.initial_temp_c
+        return RackState(
+            server_c=np.full(self.n_servers, t),
+            gpu_c=np.full((self.n_servers, self.gpus_per_server), t),
+        )
+
+    def zones(
+        self,
+        state: RackState,
+        supply_c: float,
+        airflow_m3s: float,
+        server_on: ArrayLike | None = None,
+    ) -> Zones:
+        """Quasi-steady zone air temperatures for the current server temperatures."""
+        on = self._server_on(server_on)
+        op = self._operator(airflow_m3s, on)
+        z = op.k_supply * supply_c + op.k_server @ state.server_c
+        n = self.n_servers
+        return Zones(z[:n], z[n:], state.server_c.copy(), float(z[n:].sum()) / n)
+
+    def step(
+        self,
+        state: RackState,
+        supply_c: float,
+        airflow_m3s: float,
+        gpu_power_w: ArrayLike,
+        server_on: ArrayLike | None,
+        dt_s: float,
+    ) -> RackState:
+        """Advance the slow states by ``dt_s`` seconds; inputs held constant over the step.
+
+        The cold zones come from the quasi-steady balance at the start of the step; server and
+        GPU temperatures then move exactly along their first-order responses toward the
+        resulting targets. A powered-off server dissipates ``server_standby_power_w`` and its
+        GPUs nothing, whatever ``gpu_power_w`` says.
+        """
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        on = self._server_on(server_on)
+        p = self._gpu_power(gpu_power_w)
+        key = on.tobytes()
+        op = self._operator(airflow_m3s, on, key)
+        t = self._step_terms(op, on, key, dt_s)
+        cold = op.k_cold_supply * supply_c + op.k_cold_server @ state.server_c
+        # theta' = a*theta + (1 - a)*target, target = cold + P/G (server), cold + R*P + c (GPU).
+        server_c = t.a_s * state.server_c + t.w_s * cold + t.w_s_psum * p.sum(axis=1) + t.w_s_base
+        gpu_c = t.a_g * state.gpu_c + t.w_g_power * p + (t.w_g * cold + t.w_g_offset)[:, None]
+        return RackState(server_c, gpu_c)
+
+    def steady_state(
+        self,
+        supply_c: float,
+        airflow_m3s: float,
+        gpu_power_w: ArrayLike,
+        server_on: ArrayLike | None = None,
+    ) -> SteadyState:
+        """Exact steady state at constant inputs (gpu_power_w scalar or (N, G), W)."""
+        on = self._server_on(server_on)
+        p = self._gpu_power(gpu_power_w)
+        op = self._operator(airflow_m3s, on)
+        n = self.n_servers
+        q_srv = self._server_power_w(p, on)
+        # theta_s = k_c,sup*theta_RCU + K_c,s @ theta_s + P/G  ->  (I - K_c,s) theta_s = ...
+        lhs = np.eye(n) - op.k_cold_server
+        server_c = np.linalg.solve(lhs, op.k_cold_supply * supply_c + q_srv / op.conductance_w_k)
+        z = op.k_supply * supply_c + op.k_server @ server_c
+        cold, hot = z[:n], z[n:]
+        ret = float(hot.mean())
+        q_load = self._rho_cp * airflow_m3s * (ret - supply_c)
+        total, source, fan = cooling_power_w(
+            q_load, supply_c, airflow_m3s, self.params.cooling_power
+        )
+        return SteadyState(
+            cold_c=cold,
+            exhaust_c=server_c,
+            hot_c=hot,
+            return_c=ret,
+            gpu_c=gpu_target_c(cold, p, on, self.params.gpu_thermal),
+            heat_generated_w=float(q_srv.sum()),
+            q_load_w=float(q_load),
+            cooling_power_w=float(total),
+            fan_power_w=float(fan),
+            source_power_w=float(source),
+        )
+
+    def q_load_w(self, zones: Zones, supply_c: float, airflow_m3s: float) -> float:
+        """Heat the RCU removes (W): rho*c_p*Phi_RCU*(theta_ret - theta_RCU)."""
+        return self._rho_cp * airflow_m3s * (zones.return_c - supply_c)
