@@ -73,12 +73,20 @@ class TpConfig(_Section):
     reconfig_cost_s: float = Field(60.0, ge=0.0, le=3600.0)
     # Target utilisation of a pool's profiled capacity when covering forecast demand.
     capacity_headroom_frac: float = Field(0.15, ge=0.0, le=0.9)
+    # Objective counts GPUs of active servers that hold no pool at their idle power.
+    count_idle_gpus: bool = True
+    # Fewest pools to run whenever the GPU budget allows (somewhere to send requests).
+    min_pools: int = Field(1, ge=0, le=64)
+    # Power charged for a starting pool during reconfig_cost_s: its profiled busy or idle power.
+    reconfig_power: Literal["busy", "idle"] = "busy"
 
 
 class SizingConfig(_Section):
     period_s: float = Field(1800.0, ge=60.0, le=86400.0)
     headroom_frac: float = Field(0.15, ge=0.0, le=2.0)
     min_servers: int = Field(1, ge=0, le=64)
+    # Scale down only if the forecast still fits with this extra fraction (0 disables).
+    scale_down_hysteresis_frac: float = Field(0.05, ge=0.0, le=1.0)
 
 
 class MpcConfig(_Section):
