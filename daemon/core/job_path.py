@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from daemon.controllers.dispatch import OnlineDispatcher
+from daemon.controllers.dispatch import NoEligiblePoolError, OnlineDispatcher
 from daemon.controllers.pool_clock import PoolClockArbiter
 from daemon.job_classes import JobClass
 
@@ -101,14 +101,13 @@ class JobPath:
 
     def _rebuild(self) -> None:
         self._order = sorted(p.pool_id for p in self.pools.values() if p.ready and not p.draining)
-        if self._order:
-            caps = [self.pools[i].capacity_tokens_per_s for i in self._order]
-            if self._dispatcher is None:
-                self._dispatcher = OnlineDispatcher(caps)
-            else:
-                self._dispatcher.set_capacities(caps)
+        ready = sorted(p.pool_id for p in self.pools.values() if p.ready)
+        caps = {i: self.pools[i].capacity_tokens_per_s for i in ready}
+        draining = [i for i in ready if self.pools[i].draining]
+        if self._dispatcher is None:
+            self._dispatcher = OnlineDispatcher(caps, draining=draining)
         else:
-            self._dispatcher = None
+            self._dispatcher.set_capacities(caps, draining=draining)
 
     def _apply(self, p: PoolEntry, clock_mhz: int | None) -> None:
         if clock_mhz is not None and clock_mhz != p.clock_mhz:
@@ -120,10 +119,10 @@ class JobPath:
         self, job_id: int, job_class: JobClass, now_s: float, exclude: str | None = None
     ) -> Admission:
         """Choose the pool and the clock for a job; raises NoPoolAvailable."""
-        if self._dispatcher is None:
-            raise NoPoolAvailable("no serving pool is ready")
-        idx = self._dispatcher.assign()
-        pool = self.pools[self._order[idx]]
+        try:
+            pool = self.pools[self._dispatcher.assign()]  # type: ignore[union-attr]
+        except (NoEligiblePoolError, AttributeError):
+            raise NoPoolAvailable("no serving pool is ready") from None
         if exclude is not None and pool.pool_id == exclude:
             others = [i for i in self._order if i != exclude]
             if not others:
