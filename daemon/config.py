@@ -147,12 +147,75 @@ class GpuAdapterConfig(_Section):
 
 
 class CoolingAdapterConfig(_Section):
+    """The cooling unit and, for ``adapter: modbus``, its register map (docs/cooling-unit.md).
+
+    Defaults model a Vertiv Liebert iCOM v4 unit: 40020 supply-air setpoint (whole deg C),
+    40019 maximum fan speed (%), 40448 BMS timeout (min). Measurement points have no default:
+    take them from the unit's Modbus map (unset ones read as NaN).
+    """
+
+    class Point(_Section):
+        """One Modbus value: engineering value = raw / scale, in ``unit``."""
+
+        # Register number as printed in the vendor map (e.g. 40020); the protocol address is
+        # register_number - address_offset.
+        register_number: int = Field(ge=0, le=500_000)
+        table: Literal["holding", "input"] = "holding"
+        data_type: Literal["int16", "uint16", "int32", "uint32"] = "int16"
+        # Raw counts per unit: 1 for whole degrees, 10 for tenths.
+        scale: float = Field(1.0, gt=0.0, le=1e6)
+        unit: Literal["C", "F", "%", "min", "s", "W", "kW"] = "C"
+
     adapter: Literal["sim", "modbus"] = "sim"
     host: str = "127.0.0.1"
     port: int = Field(502, ge=1, le=65535)
     unit_id: int = Field(1, ge=0, le=247)
     heartbeat_s: float = Field(10.0, gt=0.0, le=3600.0)
     timeout_s: float = Field(3.0, gt=0.0, le=60.0)
+    # Retries of a request after a timeout (pymodbus); 0 fails fastest.
+    retries: int = Field(1, ge=0, le=5)
+    # 40001: vendor maps number holding registers from 40001 (Modicon); 40000 for maps that
+    # count from 40000; 0 when register_number is already the protocol address.
+    address_offset: int = Field(40001, ge=0, le=400_001)
+    word_order: Literal["big", "little"] = "big"  # of 32-bit values
+    # Airflow at 100 % fan speed, for airflow_m3s <-> fan %.
+    max_airflow_m3s: float = Field(3.0, gt=0.0, le=50.0)
+    min_fan_pct: float = Field(0.0, ge=0.0, le=100.0)
+    supply_setpoint: Point = Point(register_number=40020, unit="C")
+    fan_max_pct: Point = Point(register_number=40019, unit="%")
+    bms_timeout: Point = Point(register_number=40448, unit="min")
+    # Value the heartbeat writes to bms_timeout: the unit takes back control this long after
+    # the last write from the supervisor.
+    bms_timeout_min: float = Field(5.0, gt=0.0, le=1440.0)
+    # Also rewrite the last setpoints on each heartbeat (units whose watchdog watches them).
+    heartbeat_rewrites_setpoints: bool = False
+    # Optional fan-mode point written once before the first setpoint (e.g. 40274 = 1 manual).
+    fan_mode: Point | None = None
+    fan_mode_value: int = Field(1, ge=0, le=65535)
+    supply_temp: Point | None = None
+    return_temp: Point | None = None
+    fan_speed_pct: Point | None = None
+    power: Point | None = None
+    restore_on_close: bool = True
+
+    @model_validator(mode="after")
+    def _units(self) -> CoolingAdapterConfig:
+        allowed = {
+            "supply_setpoint": ("C", "F"),
+            "supply_temp": ("C", "F"),
+            "return_temp": ("C", "F"),
+            "fan_max_pct": ("%",),
+            "fan_speed_pct": ("%",),
+            "bms_timeout": ("min", "s"),
+            "power": ("W", "kW"),
+        }
+        for name, units in allowed.items():
+            point = getattr(self, name)
+            if point is not None and point.unit not in units:
+                raise ValueError(f"{name}.unit must be one of {', '.join(units)}")
+        if self.heartbeat_s >= self.bms_timeout_min * 60.0:
+            raise ValueError("heartbeat_s must be shorter than bms_timeout_min * 60")
+        return self
 
 
 class ApiConfig(_Section):
