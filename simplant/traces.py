@@ -41,8 +41,14 @@ class TraceError(ValueError):
     """A trace file (or array) that cannot be used; the message names the file and line."""
 
 
-def _frozen_array(values: Any, dtype: type) -> np.ndarray:
-    a = np.array(values, dtype=dtype, copy=True)
+def _frozen_array(values: Any, dtype: type, source: str) -> np.ndarray:
+    src = np.asarray(values)
+    if dtype is np.int32 and src.size:
+        if src.dtype.kind not in "iub" and not np.all(np.mod(src, 1) == 0):
+            raise TraceError(f"{source}: token counts must be whole numbers")
+        if src.min() < 0 or src.max() > _INT32_MAX:
+            raise TraceError(f"{source}: token counts must be in 0..{_INT32_MAX}")
+    a = np.array(src, dtype=dtype, copy=True)
     a.setflags(write=False)
     return a
 
@@ -64,9 +70,9 @@ class Trace:
     start_timestamp: datetime | None = field(default=None)
 
     def __post_init__(self) -> None:
-        arr = _frozen_array(self.arrival_s, np.float64)
-        ctx = _frozen_array(self.context_tokens, np.int32)
-        gen = _frozen_array(self.generated_tokens, np.int32)
+        arr = _frozen_array(self.arrival_s, np.float64, self.source)
+        ctx = _frozen_array(self.context_tokens, np.int32, self.source)
+        gen = _frozen_array(self.generated_tokens, np.int32, self.source)
         if arr.ndim != 1 or ctx.shape != arr.shape or gen.shape != arr.shape:
             raise TraceError(
                 f"{self.source}: arrival_s, context_tokens and generated_tokens must be 1-D "
@@ -76,8 +82,6 @@ class Trace:
             raise TraceError(f"{self.source}: arrival_s holds NaN or infinite values")
         if arr.size > 1 and np.any(np.diff(arr) < 0):
             raise TraceError(f"{self.source}: arrival_s is not sorted")
-        if (ctx < 0).any() or (gen < 0).any():
-            raise TraceError(f"{self.source}: token counts must be >= 0")
         object.__setattr__(self, "arrival_s", arr)
         object.__setattr__(self, "context_tokens", ctx)
         object.__setattr__(self, "generated_tokens", gen)

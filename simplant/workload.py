@@ -11,9 +11,10 @@ Three fitted parts (numbers in :mod:`simplant.workload_params`, the fit in
   only; L by generated only; L on both). Each rectangle has its share, a quantile table of each
   token count and a Gaussian-copula correlation, so class shares match by construction and the
   token percentiles follow the quantile tables.
-* **Burstiness**: per source, a gamma-modulated Poisson process; the rate multiplier is drawn
-  once per 60 s block with shape ``k = 1 / (CV^2 - 1/mean)`` from the source's per-minute
-  request counts, so the per-minute count CV of the real hour is reproduced.
+* **Burstiness**: per source, a doubly stochastic Poisson process whose rate is multiplied by
+  two mean-1 gamma factors, one per 60 s block and one per 10 s block, fitted
+  (:func:`fit_burst`) so the count CV of the real hour is reproduced per minute (always) and
+  per 10 s.
 
 Scale: the peak expected 30-minute total-token demand (context + generated tokens per second)
 equals ``peak_total_tokens_per_s``. Deterministic for a seed.
@@ -61,6 +62,7 @@ QUANTILE_LEVELS: tuple[float, ...] = (
     1.0,
 )
 BURST_BLOCK_S = 60.0
+BURST_FAST_BLOCK_S = 10.0
 ARRIVAL_BIN_S = 1.0
 MIXES: tuple[str, ...] = ("azure-2023", "azure-2023-conv", "azure-2023-code")
 
@@ -109,20 +111,51 @@ def _fit_rect(ctx: np.ndarray, gen: np.ndarray, n_total: int) -> dict[str, Any]:
     }
 
 
+def _excess_cv2(trace: Trace, window_s: float) -> tuple[float, float, float]:
+    """Mean, CV and variance beyond Poisson (CV^2 - 1/mean) of counts per whole window."""
+    counts = aggregate(trace, window_s).requests[: int(trace.span_s // window_s)]
+    mean = float(counts.mean())
+    cv2 = float(counts.var() / mean**2)
+    return mean, math.sqrt(cv2), cv2 - 1.0 / mean
+
+
+def fit_burst(excess_fast: float, excess_slow: float, ratio: float) -> tuple[float, float]:
+    """1/k of the slow and fast gamma factors from the excess CV^2 at both block lengths.
+
+    The rate is ``s * f`` with ``s`` per slow block and ``f`` per fast block (``ratio`` fast
+    blocks in a slow one), both mean 1: over a fast window the excess is
+    ``(1 + a)(1 + b) - 1``, over a slow window ``(1 + a)(1 + b / ratio) - 1``. The slow
+    (per-minute) excess is always matched; negative solutions are clipped to 0.
+    """
+    e_f, e_s = max(excess_fast, 0.0), max(excess_slow, 0.0)
+    q = (1.0 + e_f) / (1.0 + e_s)
+    if q <= 1.0:  # no extra variance at the fast scale: slow factor only
+        return e_s, 0.0
+    if q < ratio:
+        b = (q - 1.0) / (1.0 - q / ratio)
+        a = (1.0 + e_f) / (1.0 + b) - 1.0
+        if a >= 0.0:
+            return a, b
+    return 0.0, ratio * e_s  # all variance at the fast scale, slow excess still matched
+
+
 def fit_source(trace: Trace) -> dict[str, Any]:
     """Rate, burstiness and request mix of one Azure trace (numbers only)."""
     ctx = trace.context_tokens.astype(np.int64)
     gen = trace.generated_tokens.astype(np.int64)
-    per_min = aggregate(trace, BURST_BLOCK_S).requests[: int(trace.span_s // BURST_BLOCK_S)]
-    mean = float(per_min.mean())
-    cv2 = float(per_min.var() / mean**2)
+    mean_min, cv_min, ex_min = _excess_cv2(trace, BURST_BLOCK_S)
+    _, cv_fast, ex_fast = _excess_cv2(trace, BURST_FAST_BLOCK_S)
+    a, b = fit_burst(ex_fast, ex_min, BURST_BLOCK_S / BURST_FAST_BLOCK_S)
     masks = _rect_masks(ctx, gen)
     return {
         "rate_req_per_s": round(len(trace) / trace.span_s, 6),
-        "per_minute_mean_requests": round(mean, 4),
-        "per_minute_cv": round(math.sqrt(cv2), 6),
-        # Variance beyond Poisson: 1/k of the gamma modulation (0: plain Poisson).
-        "burst_excess_cv2": round(max(cv2 - 1.0 / mean, 0.0), 6),
+        "per_minute_mean_requests": round(mean_min, 4),
+        "per_minute_cv": round(cv_min, 6),
+        "per_10s_cv": round(cv_fast, 6),
+        # Variance beyond Poisson per minute (the fitted target) and its two gamma factors.
+        "burst_excess_cv2": round(max(ex_min, 0.0), 6),
+        "burst_slow_inv_shape": round(a, 6),
+        "burst_fast_inv_shape": round(b, 6),
         "rects": {name: _fit_rect(ctx[m], gen[m], len(trace)) for name, m in masks.items()},
     }
 
@@ -145,6 +178,7 @@ def fit_workload_params(shared_data_dir: str | Path) -> dict[str, Any]:
         "envelope": [round(float(v), 4) for v in env],
         "quantile_levels": list(QUANTILE_LEVELS),
         "burst_block_s": BURST_BLOCK_S,
+        "burst_fast_block_s": BURST_FAST_BLOCK_S,
         "sources": sources,
     }
 
@@ -303,24 +337,39 @@ def _sample_tokens(
 # Arrivals and the day
 
 
+def _gamma_blocks(
+    inv_shape: float, block_s: float, starts_s: np.ndarray, span_s: float, rng: np.random.Generator
+) -> np.ndarray:
+    """A mean-1 gamma factor per ``block_s`` block, looked up for each bin start."""
+    n_blocks = math.ceil(span_s / block_s)
+    g = rng.gamma(1.0 / inv_shape, inv_shape, size=n_blocks)
+    return g[np.minimum((starts_s // block_s).astype(np.int64), n_blocks - 1)]
+
+
 def _arrivals(
     env: DiurnalEnvelope,
     rate_req_per_s: float,
-    excess_cv2: float,
-    block_s: float,
+    src: Mapping[str, Any],
+    params: Mapping[str, Any],
     t0_s: float,
     span_s: float,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """Gamma-modulated Poisson arrivals on ``[0, span_s)``; envelope phase starts at ``t0_s``."""
+    """Gamma-modulated Poisson arrivals on ``[0, span_s)``; envelope phase starts at ``t0_s``.
+
+    The modulation is a slow factor per ``burst_block_s`` times a fast one per
+    ``burst_fast_block_s``; a source fitted with one factor only (older params) keeps it.
+    """
     edges = np.arange(0.0, span_s, ARRIVAL_BIN_S)
     edges = np.append(edges, span_s)
     expected = rate_req_per_s * np.diff(env.cumulative(t0_s + edges))
-    if excess_cv2 > 0:
-        n_blocks = math.ceil(span_s / block_s)
-        shape = 1.0 / excess_cv2
-        g = rng.gamma(shape, 1.0 / shape, size=n_blocks)
-        expected = expected * g[np.minimum((edges[:-1] // block_s).astype(np.int64), n_blocks - 1)]
+    slow = float(src.get("burst_slow_inv_shape", src["burst_excess_cv2"]))
+    fast = float(src.get("burst_fast_inv_shape", 0.0))
+    if slow > 0:
+        expected *= _gamma_blocks(slow, float(params["burst_block_s"]), edges[:-1], span_s, rng)
+    if fast > 0:
+        block = float(params.get("burst_fast_block_s", BURST_FAST_BLOCK_S))
+        expected *= _gamma_blocks(fast, block, edges[:-1], span_s, rng)
     counts = rng.poisson(np.maximum(expected, 0.0))
     starts = np.repeat(edges[:-1], counts)
     widths = np.repeat(np.diff(edges), counts)
@@ -369,15 +418,7 @@ def synthetic_day(
     parts_t, parts_c, parts_g = [], [], []
     for i, (name, src) in enumerate(srcs.items()):
         rate = total_rate * summary["source_shares"][name]
-        t = _arrivals(
-            env,
-            rate,
-            float(src["burst_excess_cv2"]),
-            float(p["burst_block_s"]),
-            t0_s,
-            span_s,
-            np.random.default_rng(seqs[2 * i]),
-        )
+        t = _arrivals(env, rate, src, p, t0_s, span_s, np.random.default_rng(seqs[2 * i]))
         c, g = _sample_tokens(src, t.size, levels, np.random.default_rng(seqs[2 * i + 1]))
         parts_t.append(t)
         parts_c.append(c)

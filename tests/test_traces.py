@@ -138,6 +138,12 @@ def test_trace_rejects_inconsistent_arrays() -> None:
         Trace(np.array([1.0, 0.0]), np.array([1, 2]), np.array([1, 2]), "x")
     with pytest.raises(TraceError, match="one length"):
         Trace(np.array([0.0]), np.array([1, 2]), np.array([1]), "x")
+    with pytest.raises(TraceError, match="0..2147483647"):
+        Trace(np.array([0.0]), np.array([2**33]), np.array([1]), "x")  # no silent wrap
+    with pytest.raises(TraceError, match="0..2147483647"):
+        Trace(np.array([0.0]), np.array([-1]), np.array([1]), "x")
+    with pytest.raises(TraceError, match="whole numbers"):
+        Trace(np.array([0.0]), np.array([1.5]), np.array([1]), "x")
 
 
 def test_aggregate_sums_per_step() -> None:

@@ -12,6 +12,7 @@ from daemon.cli import main
 from simplant.traces import aggregate, read_azure_csv, summarize
 from simplant.workload import (
     DiurnalEnvelope,
+    fit_burst,
     fit_workload_params,
     mix_summary,
     render_params_module,
@@ -90,7 +91,7 @@ def test_day_is_scaled_to_the_peak_slot(day) -> None:
     expected_mean = 10_000.0 / max(PARAMS["envelope"])
     assert tok_per_s.mean() == pytest.approx(expected_mean, rel=0.03)
     # The realised peak slot sits above the expected one (bursts, max over 48 slots): seeds
-    # 0-5 give 1.00-1.21x.
+    # 0-5 give 1.03-1.21x.
     assert 0.95 * 10_000.0 <= tok_per_s.max() <= 1.3 * 10_000.0
     req = agg.requests.astype(float)
     assert 6 <= req.argmin() <= 10  # 03:00-05:00
@@ -118,9 +119,25 @@ def test_burstiness_matches_the_fitted_excess_variance() -> None:
     tr = synthetic_day(
         hours=24.0, peak_total_tokens_per_s=4000.0, seed=1, mix="azure-2023-code", envelope="flat"
     )
-    per_min = aggregate(tr, 60.0, span_s=86_400.0).requests.astype(float)
-    excess = (per_min.var() - per_min.mean()) / per_min.mean() ** 2
-    assert excess == pytest.approx(PARAMS["sources"]["code"]["burst_excess_cv2"], rel=0.15)
+    src = PARAMS["sources"]["code"]
+
+    def excess(window_s: float) -> float:
+        n = aggregate(tr, window_s, span_s=86_400.0).requests.astype(float)
+        return float((n.var() - n.mean()) / n.mean() ** 2)
+
+    # Per minute: the fitted target; per 10 s: what the two gamma factors imply.
+    assert excess(60.0) == pytest.approx(src["burst_excess_cv2"], rel=0.15)
+    a, b = src["burst_slow_inv_shape"], src["burst_fast_inv_shape"]
+    assert excess(10.0) == pytest.approx((1 + a) * (1 + b) - 1, rel=0.15)
+
+
+def test_fit_burst_splits_variance_between_scales() -> None:
+    a, b = fit_burst(excess_fast=2.763, excess_slow=1.077, ratio=6.0)
+    assert (1 + a) * (1 + b) - 1 == pytest.approx(2.763)
+    assert (1 + a) * (1 + b / 6) - 1 == pytest.approx(1.077)
+    assert fit_burst(0.01, 0.05, 6.0) == (0.05, 0.0)  # no fast excess: slow factor only
+    a, b = fit_burst(10.0, 0.1, 6.0)  # cannot match both: slow excess kept
+    assert a == 0.0 and (1 + b / 6) - 1 == pytest.approx(0.1)
 
 
 def test_start_hour_shifts_the_envelope() -> None:
