@@ -198,6 +198,20 @@ class CoolingAdapterConfig(_Section):
     power: Point | None = None
     restore_on_close: bool = True
 
+    @model_validator(mode="before")
+    @classmethod
+    def _partial_points(cls, data: Any) -> Any:
+        """A partial override of a defaulted point (e.g. only ``scale``) keeps its other fields."""
+        if not isinstance(data, dict):
+            return data
+        out = dict(data)
+        for name in ("supply_setpoint", "fan_max_pct", "bms_timeout"):
+            given = out.get(name)
+            if isinstance(given, dict):
+                default = cls.model_fields[name].default.model_dump()
+                out[name] = {**default, **given}
+        return out
+
     @model_validator(mode="after")
     def _units(self) -> CoolingAdapterConfig:
         allowed = {

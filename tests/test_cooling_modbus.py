@@ -300,3 +300,15 @@ def test_server_stopping_mid_session_is_a_fault() -> None:
         cu.write_setpoints(23.0, 1.5)
     with pytest.raises(CoolingUnitError, match="restore"):
         cu.close()
+
+
+def test_partial_point_override_keeps_the_default_register() -> None:
+    from daemon.config import load_config
+
+    env = {"COOLSERVE__COOLING_UNIT__SUPPLY_SETPOINT__SCALE": "10"}
+    sp = load_config(environ=env).cooling_unit.supply_setpoint
+    assert (sp.register_number, sp.scale, sp.unit) == (40020, 10.0, "C")
+    with pytest.raises(ValueError, match=r"supply_setpoint\.unit must be one of C, F"):
+        CoolingAdapterConfig.model_validate({"supply_setpoint": {"unit": "%"}})
+    with pytest.raises(ValueError, match="heartbeat_s must be shorter"):
+        CoolingAdapterConfig.model_validate({"heartbeat_s": 600.0, "bms_timeout_min": 5.0})
