@@ -303,3 +303,27 @@ def test_bad_inputs_raise_clear_errors():
         select_tp(1.0, [V100[0], V100[0]], 8)
     with pytest.raises(ValueError, match="no profile"):
         evaluate_mix({16: 1}, V100, 1.0, 16, 300.0, 0.15)
+
+
+def test_solver_error_falls_back_to_the_next_solver(monkeypatch):
+    import pulp
+
+    from daemon.controllers import tp_select
+
+    class Broken(pulp.LpSolver):
+        def available(self) -> bool:
+            return True
+
+        def actualSolve(self, lp, **kwargs):
+            lp.assignStatus(pulp.LpStatusNotSolved)
+            return pulp.LpStatusNotSolved
+
+    real = tp_select._pulp_solvers
+    monkeypatch.setattr(tp_select, "_pulp_solvers", lambda name: [Broken(), *real("cbc")])
+    d = _select(0.6e6, solver="highs")
+    assert d.counts == {2: 0, 4: 1, 8: 0} and d.solver == "cbc"
+    monkeypatch.setattr(tp_select, "_pulp_solvers", lambda name: [Broken()])
+    d = _select(0.6e6, solver="highs")
+    assert not d.feasible and not d.solved and "solver error" in d.reason
+    w = decide_tp_window(0.6e6, V100, 8, {8: 1}, idle_gpu_power_w=IDLE_GPU_W, solver="highs")
+    assert not w.switch and w.counts == {2: 0, 4: 0, 8: 1} and "keeping" in w.reason

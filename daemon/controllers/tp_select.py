@@ -29,9 +29,9 @@ from daemon.config import TpConfig
 from daemon.profile import Profile
 
 SolverName = Literal["cbc", "highs", "auto"]
-# Measured in docs/tp-and-sizing.md: CBC (one process spawn per solve) beats HiGHS through PuLP
-# on this 3-variable MILP, because HiGHS's MIP start-up (thread pool, heuristics) dominates.
-AUTO_SOLVER: Literal["cbc", "highs"] = "cbc"
+# Measured in docs/tp-and-sizing.md: HiGHS in-process with one thread (~1 ms per solve) beats
+# CBC, whose process spawn costs 4-15 ms per solve on this 3-variable MILP.
+AUTO_SOLVER: Literal["cbc", "highs"] = "highs"
 # Tie-break: per pool, prefer fewer pools (fewer processes) between equal-power mixes (W).
 _POOL_TIE_BREAK_W = 1e-3
 # Coverage is met to within half a token: far above solver tolerances, far below any demand.
@@ -74,6 +74,7 @@ class TpDecision:
     gpus_used: int = 0
     # Tokens the mix may serve within the headroom and the thermal limits (min of both sums).
     usable_tokens: float = 0.0
+    solved: bool = True  # False: no solver answered; counts are meaningless
 
 
 @dataclass(frozen=True, slots=True)
@@ -138,12 +139,23 @@ def resolve_solver(name: SolverName) -> Literal["cbc", "highs"]:
     return name
 
 
-def _pulp_solver(name: Literal["cbc", "highs"]) -> pulp.LpSolver:
-    if name == "highs":
-        # Feasibility jump costs ~5 ms per solve and is useless on a 3-variable MILP.
-        return pulp.HiGHS(msg=False, gapRel=0.0, mip_heuristic_run_feasibility_jump=False)
-    # The CBC binary bundled with PuLP, through COIN_CMD (PULP_CBC_CMD is deprecated in 3.x).
-    return pulp.COIN_CMD(path=_BUNDLED_CBC, msg=False, gapRel=0.0)
+def _pulp_solvers(name: Literal["cbc", "highs"]) -> list[pulp.LpSolver]:
+    """Solvers to try in order; later ones only if an earlier one errors (not if infeasible)."""
+    cbc = pulp.COIN_CMD(path=_BUNDLED_CBC, msg=False, gapRel=0.0)  # the binary bundled with PuLP
+    if name == "cbc":
+        return [cbc]
+    # Presolve, primal heuristics and feasibility jump cost 5-12 ms per solve and buy nothing on a
+    # 3-variable MILP; so does HiGHS's thread pool on a loaded host. One thread, plain B&B: ~1 ms.
+    # HiGHS fixes its thread count for the whole process at the first solve, so if another
+    # component started it with more threads, threads=1 errors and the default setting is used.
+    opts = dict(
+        msg=False,
+        gapRel=0.0,
+        presolve="off",
+        mip_heuristic_effort=0.0,
+        mip_heuristic_run_feasibility_jump=False,
+    )
+    return [pulp.HiGHS(threads=1, **opts), pulp.HiGHS(**opts), cbc]
 
 
 def _mode_map(modes: Sequence[ModeProfile]) -> dict[int, ModeProfile]:
@@ -204,20 +216,35 @@ def evaluate_mix(
     )
 
 
+class _SolverError(RuntimeError):
+    """No solver returned a usable status (not even 'infeasible')."""
+
+
 def _solve(
-    prob: pulp.LpProblem, y: dict[int, pulp.LpVariable], solver: Literal["cbc", "highs"]
+    prob: pulp.LpProblem,
+    y: dict[int, pulp.LpVariable],
+    solver: Literal["cbc", "highs"],
+    used: list[str],
 ) -> dict[int, int] | None:
-    status = prob.solve(_pulp_solver(solver))
-    if pulp.LpStatus[status] != "Optimal":
-        return None
-    out: dict[int, int] = {}
-    for m, v in y.items():
-        val = v.value()
-        out[m] = 0 if val is None else round(val)
-    return out
+    """Optimal counts, or None if the problem is infeasible; _SolverError if every solver errs."""
+    statuses = []
+    for s in _pulp_solvers(solver):
+        status = pulp.LpStatus[prob.solve(s)]
+        statuses.append(f"{s.name}: {status}")
+        if status in ("Optimal", "Infeasible", "Unbounded"):
+            used.append("cbc" if isinstance(s, pulp.COIN_CMD) else "highs")
+        if status == "Optimal":
+            out: dict[int, int] = {}
+            for m, v in y.items():
+                val = v.value()
+                out[m] = 0 if val is None else round(val)
+            return out
+        if status in ("Infeasible", "Unbounded"):
+            return None
+    raise _SolverError("; ".join(statuses))
 
 
-def select_tp(
+def _select_tp(
     forecast_tokens: float,
     modes: Sequence[ModeProfile],
     gpu_budget: int,
@@ -228,17 +255,13 @@ def select_tp(
     min_pools: int = 1,
     solver: SolverName = "auto",
 ) -> TpDecision:
-    """Solve eq. 8 for one window. Never raises on infeasible demand: returns the max-capacity mix.
-
-    ``forecast_tokens``: L_w, tokens expected in the window. ``gpu_budget``: G_max (GPUs of the
-    active servers). Capacities are ``capacity_tokens_per_s * window_s``.
-    """
     pm = _mode_map(modes)
     if gpu_budget < 0:
         raise ValueError(f"gpu_budget must be >= 0, got {gpu_budget}")
     if not 0.0 <= headroom_frac < 1.0:
         raise ValueError(f"headroom_frac must be in [0, 1), got {headroom_frac}")
     name = resolve_solver(solver)
+    used: list[str] = []  # solver that answered each solve (a HiGHS error falls back to CBC)
     tps = sorted(pm)
     cap = {m: pm[m].capacity_tokens_per_s * window_s for m in tps}
     cost = {m: _pool_cost_w(pm[m], idle_gpu_power_w, count_idle_gpus) for m in tps}
@@ -261,7 +284,7 @@ def select_tp(
             capacity_tokens=ev.capacity_tokens,
             feasible=feasible,
             reason=reason,
-            solver=name,
+            solver=used[-1] if used else name,
             gpus_used=ev.gpus_used,
             usable_tokens=ev.usable_tokens,
         )
@@ -281,17 +304,17 @@ def select_tp(
         prob += pulp.lpSum((cost[m] + _POOL_TIE_BREAK_W) * y[m] for m in tps)
         prob += pulp.lpSum((1.0 - headroom_frac) * cap[m] * y[m] for m in tps) >= need, "coverage"
         prob += pulp.lpSum(pm[m].u_max * cap[m] * y[m] for m in tps) >= need, "thermal"
-        sol = _solve(prob, y, name)
+        sol = _solve(prob, y, name, used)
         if sol is not None:
-            used = {m: n for m, n in sol.items() if n}
-            return decision(sol, True, f"min-power mix {used or 'no pools'} covers the forecast")
+            mix = {m: n for m, n in sol.items() if n}
+            return decision(sol, True, f"min-power mix {mix or 'no pools'} covers the forecast")
 
     # Infeasible (or no usable forecast): the mix with the most thermally safe capacity.
     prob = pulp.LpProblem("tp_max_capacity", pulp.LpMaximize)
     y = variables(prob)
     eff = {m: pm[m].u_max * cap[m] for m in tps}
     prob += pulp.lpSum(eff[m] * y[m] for m in tps)
-    best = _solve(prob, y, name)
+    best = _solve(prob, y, name, used)
     if best is None:
         counts = dict.fromkeys(tps, 0)
         return decision(counts, False, f"no mix fits the GPU budget of {gpu_budget}")
@@ -301,7 +324,7 @@ def select_tp(
     y2 = variables(prob2)
     prob2 += pulp.lpSum((cost[m] + _POOL_TIE_BREAK_W) * y2[m] for m in tps)
     prob2 += pulp.lpSum(eff[m] * y2[m] for m in tps) >= best_cap - _TOKEN_TOL, "capacity"
-    counts = _solve(prob2, y2, name) or best
+    counts = _solve(prob2, y2, name, used) or best
     if not demand_ok:
         why = f"forecast {forecast_tokens!r} is not a finite token count >= 0"
     else:
@@ -314,6 +337,49 @@ def select_tp(
             f"{gpu_budget} GPUs can serve within the {limit}"
         )
     return decision(counts, False, f"{why}; running the max-capacity mix")
+
+
+def select_tp(
+    forecast_tokens: float,
+    modes: Sequence[ModeProfile],
+    gpu_budget: int,
+    window_s: float = 300.0,
+    headroom_frac: float = 0.15,
+    idle_gpu_power_w: float = 0.0,
+    count_idle_gpus: bool = True,
+    min_pools: int = 1,
+    solver: SolverName = "auto",
+) -> TpDecision:
+    """Solve eq. 8 for one window. Never raises on infeasible demand: returns the max-capacity mix.
+
+    ``forecast_tokens``: L_w, tokens expected in the window. ``gpu_budget``: G_max (GPUs of the
+    active servers). Capacities are ``capacity_tokens_per_s * window_s``. If no solver answers,
+    the decision has ``solved=False`` and no pools; :func:`decide_tp_window` then keeps the
+    current mix.
+    """
+    try:
+        return _select_tp(
+            forecast_tokens,
+            modes,
+            gpu_budget,
+            window_s,
+            headroom_frac,
+            idle_gpu_power_w,
+            count_idle_gpus,
+            min_pools,
+            solver,
+        )
+    except _SolverError as e:
+        tps = sorted(_mode_map(modes))
+        return TpDecision(
+            counts=dict.fromkeys(tps, 0),
+            power_w=0.0,
+            capacity_tokens=0.0,
+            feasible=False,
+            reason=f"solver error ({e})",
+            solver=resolve_solver(solver),
+            solved=False,
+        )
 
 
 def should_switch(
@@ -393,6 +459,8 @@ def _switch_rule(
     def out(switch: bool, reason: str) -> tuple[bool, str, float, float, MixEval]:
         return switch, reason, saving_j, cost_j, cur
 
+    if not target.solved:
+        return out(False, f"keeping the current mix: {target.reason}")
     if cur.counts == target.counts:
         return out(False, "already running the target mix")
     better = target.usable_tokens > cur.usable_tokens
