@@ -22,8 +22,18 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from adapters.serving.base import (
+    PoolSpec,
+    PoolState,
+    PoolStats,
+    PoolStatus,
+    ServingBackend,
+    ServingError,
+)
+from adapters.serving.metrics_scrape import parse_vllm_metrics
 from daemon.proxy.errors import ProxyError, not_found
 from daemon.proxy.parse import CHAT, COMPLETIONS, parse_request
+from daemon.proxy.server import ServerHandle
 
 
 class SimTiming(Protocol):
@@ -137,7 +147,10 @@ class SimPoolApp:
     async def __call__(self, scope: dict[str, Any], receive: Callable, send: Callable) -> None:
         if scope["type"] == "lifespan":
             while True:
-                msg = await receive()
+                try:
+                    msg = await receive()
+                except asyncio.CancelledError:  # forced server exit
+                    return
                 if msg["type"] == "lifespan.startup":
                     await send({"type": "lifespan.startup.complete"})
                 elif msg["type"] == "lifespan.shutdown":
@@ -335,10 +348,8 @@ async def _simple(send: Callable, status: int, body: bytes, headers: list) -> No
 
 async def serve_sim_pool(
     config: SimPoolConfig, host: str = "127.0.0.1", port: int = 0
-) -> tuple[SimPoolApp, Any]:
+) -> tuple[SimPoolApp, ServerHandle]:
     """Start a simulated pool in the running loop; returns (app, ServerHandle)."""
-    from daemon.proxy.server import ServerHandle
-
     app = SimPoolApp(config)
     handle = await ServerHandle(app, host, port).start()
     return app, handle
@@ -351,6 +362,102 @@ __all__ = [
     "SimCounters",
     "SimPoolApp",
     "SimPoolConfig",
+    "SimServerBackend",
     "SimTiming",
     "serve_sim_pool",
 ]
+
+
+class SimServerBackend(ServingBackend):
+    """:class:`~adapters.serving.base.ServingBackend` of simulated pools served over HTTP.
+
+    Each pool is a :class:`SimPoolApp` on its own port in this event loop, ready after
+    ``startup_s`` (a vLLM server loading its weights); ``timing_for(spec)`` gives its timing.
+    """
+
+    def __init__(
+        self,
+        model: str,
+        *,
+        startup_s: float = 0.0,
+        time_scale: float = 1.0,
+        timing_for: Callable[[PoolSpec], SimTiming] | None = None,
+        host: str = "127.0.0.1",
+    ) -> None:
+        self.model = model
+        self.startup_s = startup_s
+        self.time_scale = time_scale
+        self.timing_for = timing_for or (lambda spec: ModelTiming(tp=spec.tp))
+        self.host = host
+        self.listeners: list[Callable[[PoolStatus], None]] = []
+        self.apps: dict[str, SimPoolApp] = {}
+        self._handles: dict[str, ServerHandle] = {}
+        self._status: dict[str, PoolStatus] = {}
+        self._tasks: dict[str, asyncio.Task] = {}
+        self._ready: dict[str, asyncio.Event] = {}
+
+    def _set(self, pool_id: str, state: PoolState) -> None:
+        st = self._status[pool_id]
+        st.state = state
+        for cb in list(self.listeners):
+            cb(st)
+
+    async def start_pool(self, spec: PoolSpec) -> PoolStatus:
+        if spec.pool_id in self._status:
+            raise ServingError(f"pool {spec.pool_id!r} already exists")
+        app = SimPoolApp(
+            SimPoolConfig(
+                model=self.model, timing=self.timing_for(spec), time_scale=self.time_scale
+            )
+        )
+        handle = ServerHandle(app, self.host, 0)  # bound now: the URL is known at once
+        self.apps[spec.pool_id] = app
+        self._handles[spec.pool_id] = handle
+        self._status[spec.pool_id] = PoolStatus(spec, PoolState.STARTING, handle.url)
+        self._ready[spec.pool_id] = asyncio.Event()
+
+        async def boot() -> None:
+            await asyncio.sleep(self.startup_s)
+            await handle.start()
+            self._set(spec.pool_id, PoolState.READY)
+            self._ready[spec.pool_id].set()
+
+        self._tasks[spec.pool_id] = asyncio.create_task(boot())
+        return self._status[spec.pool_id]
+
+    async def wait_ready(self, pool_id: str, timeout_s: float) -> PoolStatus:
+        if pool_id not in self._ready:
+            raise ServingError(f"unknown pool {pool_id!r}")
+        try:
+            await asyncio.wait_for(self._ready[pool_id].wait(), timeout_s)
+        except TimeoutError:
+            raise ServingError(f"pool {pool_id} not ready within {timeout_s} s") from None
+        return self._status[pool_id]
+
+    async def drain_and_stop(self, pool_id: str, timeout_s: float) -> None:
+        if pool_id not in self._status:
+            raise ServingError(f"unknown pool {pool_id!r}")
+        app = self.apps[pool_id]
+        if self._status[pool_id].state is PoolState.READY:
+            self._set(pool_id, PoolState.DRAINING)
+        t_end = time.monotonic() + timeout_s
+        while app.counters.running > 0 and time.monotonic() < t_end:
+            await asyncio.sleep(0.02)
+        task = self._tasks.pop(pool_id)
+        if not task.done():
+            task.cancel()
+        await self._handles.pop(pool_id).stop(force=True)
+        self._set(pool_id, PoolState.STOPPED)
+        del self._status[pool_id], self._ready[pool_id], self.apps[pool_id]
+
+    def pools(self) -> list[PoolStatus]:
+        return list(self._status.values())
+
+    async def scrape(self, pool_id: str) -> PoolStats:
+        stats = parse_vllm_metrics(self.apps[pool_id].metrics_text())
+        self._status[pool_id].stats = stats
+        return stats
+
+    async def close(self) -> None:
+        for pid in list(self._status):
+            await self.drain_and_stop(pid, 5.0)

@@ -51,6 +51,7 @@ _SSE_HEADERS = [
     (b"cache-control", b"no-cache"),
 ]
 _TAIL_FLUSH_BYTES = 64 * 1024  # forward a partial event anyway past this size
+_DECODER = json.JSONDecoder()
 _ROUTES = {"/v1/completions": COMPLETIONS, "/v1/chat/completions": CHAT}
 # Connection-level failures: the pool could not be reached (it is excluded for a while).
 _CONN_ERRORS = (aiohttp.ClientConnectionError, ConnectionError)
@@ -96,7 +97,7 @@ def _usage_from(data: bytes, start: int) -> dict[str, Any] | None:
     if i >= n or data[i] != 0x7B:  # not "{": null or garbage
         return None
     try:
-        val, _ = json.JSONDecoder().raw_decode(data.decode("utf-8", "replace"), i)
+        val, _ = _DECODER.raw_decode(data.decode("utf-8", "replace"), i)
     except ValueError:
         return None
     return val if isinstance(val, dict) else None
@@ -169,6 +170,7 @@ class ProxyApp:
                 ),
                 auto_decompress=False,
                 skip_auto_headers=("User-Agent",),
+                headers={"Content-Type": "application/json"},
             )
 
     async def shutdown(self) -> None:
@@ -183,7 +185,10 @@ class ProxyApp:
             await self._http(scope, receive, send)
         elif kind == "lifespan":
             while True:
-                msg = await receive()
+                try:
+                    msg = await receive()
+                except asyncio.CancelledError:  # forced server exit
+                    return
                 if msg["type"] == "lifespan.startup":
                     await self.startup()
                     await send({"type": "lifespan.startup.complete"})
@@ -321,15 +326,15 @@ class ProxyApp:
                 return
 
     @staticmethod
-    def _upstream_headers(scope: dict[str, Any]) -> dict[str, str]:
-        h = {"Content-Type": "application/json"}
+    def _upstream_headers(scope: dict[str, Any]) -> dict[str, str] | None:
+        """Extra upstream headers (the session sends Content-Type): the client's credentials."""
         for name, value in scope["headers"]:
             if name == b"authorization":
-                h["Authorization"] = value.decode("latin-1")
-        return h
+                return {"Authorization": value.decode("latin-1")}
+        return None
 
     # --- upstream ---
-    async def _relay(self, st: _State, send: Callable, headers: dict[str, str]) -> None:
+    async def _relay(self, st: _State, send: Callable, headers: dict[str, str] | None) -> None:
         if self._session is None:
             await self.startup()
         session = self._session

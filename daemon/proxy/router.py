@@ -25,6 +25,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Protocol, runtime_checkable
 
+from daemon.controllers.dispatch import NoEligiblePoolError, OnlineDispatcher
 from daemon.job_classes import (
     DEFAULT_THRESHOLDS,
     ClassThresholds,
@@ -100,34 +101,6 @@ class PoolRoute:
     capacity_tps: float  # profiled capacity (tokens/s): the dispatch share weight
 
 
-class _ShareDispatcher:
-    """Online Algorithm 1: each new job goes to the pool furthest below its capacity share.
-
-    After n jobs pool i holds within one job of n * c_i / sum(c); ties go to the lower index.
-    """
-
-    def __init__(self, capacities: Sequence[float]) -> None:
-        total = float(sum(capacities))
-        self._shares = [c / total for c in capacities] if total > 0 else []
-        self._assigned = [0] * len(capacities)
-        self._n = 0
-
-    def assign(self, allowed: Callable[[int], bool] | None = None) -> int:
-        n1 = self._n + 1
-        best, best_gap = -1, float("-inf")
-        for i, s in enumerate(self._shares):
-            if allowed is not None and not allowed(i):
-                continue
-            gap = s * n1 - self._assigned[i]
-            if gap > best_gap + 1e-12:
-                best, best_gap = i, gap
-        if best < 0:
-            raise NoPoolAvailable("no pool accepts jobs")
-        self._assigned[best] += 1
-        self._n = n1
-        return best
-
-
 @dataclass(slots=True)
 class _Job:
     pool_id: str
@@ -147,6 +120,9 @@ class _Pool:
 
 class DispatchRouter:
     """:class:`JobRouter` over a changing set of pools (the pool manager edits it).
+
+    New jobs follow ``daemon.controllers.dispatch.OnlineDispatcher`` (online Algorithm 1, shares
+    proportional to ``PoolRoute.capacity_tps``); a retry goes to the least-loaded other pool.
 
     ``exclude(pool_id)`` takes a pool out of dispatch for ``exclude_for_s`` seconds (it could not
     be reached); ``set_accepting(pool_id, False)`` takes it out until set back (draining, not
@@ -169,8 +145,8 @@ class DispatchRouter:
         self._now_s = now_s
         self._pools: dict[str, _Pool] = {}
         self._jobs: dict[str, _Job] = {}
-        self._order: list[str] = []
-        self._dispatcher = _ShareDispatcher([])
+        self._dispatcher = OnlineDispatcher({})
+        self._excluded: set[str] = set()
         self._dirty = True
         self._next_expiry_s = float("inf")
 
@@ -224,30 +200,52 @@ class DispatchRouter:
 
     # --- JobRouter ---
     def _rebuild(self, now_s: float) -> None:
-        self._order = [pid for pid, p in self._pools.items() if self._open(p, now_s)]
-        caps = [self._pools[pid].route.capacity_tps for pid in self._order]
-        self._dispatcher = _ShareDispatcher(caps)
+        """Sync the Algorithm 1 dispatcher with the pool set (a new epoch only on change)."""
+        d = self._dispatcher
+        d.set_capacities(
+            {pid: p.route.capacity_tps for pid, p in self._pools.items()},
+            draining=[pid for pid, p in self._pools.items() if not p.accepting],
+        )
+        for pid, p in self._pools.items():
+            out = now_s < p.excluded_until_s
+            if out and pid not in self._excluded:
+                d.exclude(pid)
+                self._excluded.add(pid)
+            elif not out and pid in self._excluded:
+                d.include(pid)
+                self._excluded.discard(pid)
+        self._excluded &= set(self._pools)
         self._next_expiry_s = min(
             (p.excluded_until_s for p in self._pools.values() if p.excluded_until_s > now_s),
             default=float("inf"),
         )
         self._dirty = False
 
+    def _least_loaded(self, now_s: float, exclude: frozenset[str]) -> str:
+        """Retry choice: the open pool not in ``exclude`` with the fewest jobs per capacity."""
+        best, best_load = None, float("inf")
+        for pid, p in self._pools.items():
+            if pid in exclude or not self._open(p, now_s) or p.route.capacity_tps <= 0:
+                continue
+            load = len(p.in_flight) / p.route.capacity_tps
+            if load < best_load:
+                best, best_load = pid, load
+        if best is None:
+            raise NoPoolAvailable("no other serving pool is up")
+        return best
+
     def admit(self, job: JobInfo) -> Admission:
         now = self._now_s()
         if self._dirty or now >= self._next_expiry_s:
             self._rebuild(now)
-        if not self._order:
-            raise NoPoolAvailable("no serving pool is up")
-        order = self._order
         if job.exclude_pools:
-            allowed = [pid not in job.exclude_pools for pid in order]
-            if not any(allowed):
-                raise NoPoolAvailable("no other serving pool is up")
-            idx = self._dispatcher.assign(allowed.__getitem__)
+            pid = self._least_loaded(now, job.exclude_pools)
         else:
-            idx = self._dispatcher.assign()
-        pool = self._pools[order[idx]]
+            try:
+                pid = self._dispatcher.assign()
+            except NoEligiblePoolError:
+                raise NoPoolAvailable("no serving pool is up") from None
+        pool = self._pools[str(pid)]
         jc = combine_class(job.prompt_tokens, job.job_class, self._thr)
         clock = self._clock_for(pool.route.tp, jc) if self._clock_for else None
         pool.in_flight.add(job.job_id)
