@@ -22,6 +22,7 @@ import csv
 import io
 import itertools
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -271,13 +272,24 @@ def _parse_tokens(table: _Table, col: str) -> np.ndarray:
     return np.fromiter((int(v) for v in values), dtype=np.int64, count=len(values)).astype(np.int32)
 
 
+def _try_datetimes(values: list[str], strict: bool) -> np.ndarray | None:
+    """Parse ISO date-times; ``strict`` also fails on numpy's time-zone warning (which padding
+    spaces trigger too); non-strict accepts offsets, converted to UTC by numpy."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error" if strict else "ignore", UserWarning)
+        try:
+            ts = np.array(values, dtype="datetime64[ns]")
+        except (ValueError, UserWarning):
+            return None
+    return None if np.isnat(ts).any() else ts
+
+
 def _parse_iso(table: _Table, col: str) -> tuple[np.ndarray, datetime]:
     values = table.columns[col]
-    try:
-        ts = np.array(values, dtype="datetime64[ns]")
-    except ValueError:
-        ts = None
-    if ts is None or np.isnat(ts).any():
+    ts = _try_datetimes(values, strict=True)
+    if ts is None:  # retry without surrounding spaces before scanning for the bad row
+        ts = _try_datetimes([v.strip() for v in values], strict=False)
+    if ts is None:
 
         def check(v: str) -> str | None:
             try:

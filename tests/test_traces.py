@@ -50,6 +50,13 @@ def test_reads_azure_rows(tmp_path: Path) -> None:
         tr.arrival_s[0] = 1.0  # read-only
 
 
+def test_spaces_around_fields_are_accepted(tmp_path: Path) -> None:
+    text = HEADER + " 2023-11-16 18:15:46.6805900 , 374 ,44\n2023-11-16 18:15:47.0, 5,6 \n"
+    tr = read_azure_csv(_write(tmp_path, text))
+    assert tr.context_tokens.tolist() == [374, 5] and tr.generated_tokens.tolist() == [44, 6]
+    assert tr.arrival_s[1] == pytest.approx(0.31941)
+
+
 def test_blank_lines_and_crlf_are_accepted(tmp_path: Path) -> None:
     text = HEADER + "\r\n".join(GOOD_ROWS[:2]) + "\r\n\r\n" + GOOD_ROWS[2] + "\n\n"
     tr = read_azure_csv(_write(tmp_path, text))
