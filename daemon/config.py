@@ -63,6 +63,14 @@ class DvfsConfig(_Section):
     hysteresis_mhz: float = Field(50.0, ge=0.0, le=1000.0)
     # Clock of a GPU that belongs to an active server but to no pool.
     idle_clock: Literal["min", "default"] = "min"
+    # Profile levels -> device clocks (docs/dvfs-and-dispatch.md): snap down to the nearest
+    # supported clock, or scale by ratio first (None: device max / highest profiled level).
+    clock_map_mode: Literal["snap_down", "ratio"] = "snap_down"
+    clock_ratio: float | None = Field(None, gt=0.0, le=4.0)
+    # MILP backend when solver is "milp" (auto: HiGHS if available, else the bundled CBC).
+    milp_solver: Literal["auto", "highs", "cbc"] = "auto"
+    # Shift the profile's temperatures by (measured - profiled at the current clock).
+    live_temperature_offset: bool = True
 
 
 class TpConfig(_Section):
@@ -144,6 +152,10 @@ class ClassifierConfig(_Section):
 class GpuAdapterConfig(_Section):
     adapter: Literal["sim", "nvml"] = "sim"
     device_indices: tuple[int, ...] | None = None
+    # Memory clock whose graphics-clock list is used (None: the highest, as inference runs).
+    memory_clock_mhz: int | None = Field(None, ge=100, le=20_000)
+    # Restore every GPU control the daemon changed when it stops (GpuControlSession).
+    restore_on_exit: bool = True
 
 
 class CoolingAdapterConfig(_Section):
