@@ -55,14 +55,19 @@ class RackGeometry(_Strict):
 
 
 class GpuPowerParams(_Strict):
-    """P_GPU(f, U) = a3*f*U + a2*f + a1*U + a0 (W, f in MHz, U in [0, 1])."""
+    """P_GPU(f, U) = a3*f*U + a2*f + a1*U + a0 (W per GPU, f applied clock in MHz, U in [0, 1]).
 
-    a3_w_per_mhz: float = 0.09
-    a2_w_per_mhz: float = 0.01
-    a1_w: float = 30.0
+    Defaults: least-squares fit to the paper's Tables I-II (``simplant.gpu_power.fit_gpu_power``;
+    method and errors in docs/gpu-and-serving-model.md). U is the busy fraction.
+    """
+
+    a3_w_per_mhz: float = 0.2155
+    a2_w_per_mhz: float = 0.0
+    a1_w: float = -172.45
     a0_w: float = 40.0
-    # Power of a GPU whose server is on but that holds no pool (idle at its lowest clock).
-    min_power_w: float = Field(20.0, ge=0.0, le=200.0)
+    # Floor and ceiling of the model: an idle V100-SXM2 draws ~40 W (the fit's U = 0 anchor);
+    # 300 W is its power limit.
+    min_power_w: float = Field(40.0, ge=0.0, le=200.0)
     max_power_w: float = Field(300.0, gt=0.0, le=1000.0)
 
 
@@ -87,12 +92,60 @@ class CoolingPowerParams(_Strict):
     fan_quad_d2_w_per_m3s2: float = 520.0
 
 
+class ServingParams(_Strict):
+    """Serving-performance model of vLLM pools (``simplant/serving_model.py``).
+
+    Model and GPU constants are specs (Llama-2-7B fp16 on V100-SXM2-16GB); the efficiencies and
+    per-step times are fitted to the paper's Tables I-II, except ``per_seq_step_s`` (batch cost,
+    not in the tables); derivations in docs/gpu-and-serving-model.md.
+    """
+
+    # Llama-2-7B, fp16.
+    model_params: float = Field(6.74e9, gt=0.0)
+    weight_bytes: float = Field(13.48e9, gt=0.0)
+    n_layers: int = Field(32, ge=1)
+    d_model: int = Field(4096, ge=1)
+    kv_bytes_per_token: float = Field(524_288.0, gt=0.0)  # 2 (K,V) * 32 layers * 4096 * 2 B
+    # V100-SXM2-16GB.
+    gpu_memory_gib: float = Field(16.0, gt=0.0)
+    gpu_memory_utilization: float = Field(0.9, gt=0.0, le=1.0)  # vLLM default
+    # Per GPU: CUDA context, activations of the profiling run, NCCL buffers.
+    activation_reserve_gib: float = Field(1.5, ge=0.0)
+    hbm_bandwidth_gbs: float = Field(900.0, gt=0.0)
+    peak_fp16_tflops: float = Field(125.0, gt=0.0)  # tensor cores at hw_max_clock_mhz
+    hw_max_clock_mhz: float = Field(1530.0, gt=0.0)  # applied clocks are min(f, this)
+    # Achieved share of HBM bandwidth in decode GEMV/attention (STREAM on V100 reaches ~0.9).
+    mem_bw_efficiency: float = Field(0.8, gt=0.0, le=1.0)
+    # Fitted to Tables I-II (simplant.serving_model.fit_serving_params).
+    prefill_flops_efficiency: float = Field(0.7197, gt=0.0, le=1.0)
+    step_overhead_s: float = Field(0.013787, ge=0.0)  # per engine step, clock-independent (CPU)
+    step_clock_s: float = Field(0.0010780, ge=0.0)  # per step at hw_max_clock_mhz, scales with 1/f
+    allreduce_s: float = Field(2.8464e-5, ge=0.0)  # per all-reduce per log2(TP) (2 per layer)
+    # Per running sequence per decode step (sampler, detokenizer, block tables; CPU side).
+    per_seq_step_s: float = Field(2e-5, ge=0.0)
+    max_num_seqs: int = Field(256, ge=1)  # vLLM default
+    # Prompt tokens one engine step may batch (vLLM max_num_batched_tokens for a 4k model).
+    max_num_batched_tokens: int = Field(4096, ge=1)
+    # KV reserved per admitted request: context + this share of its generated tokens
+    # (1.0 = worst case; vLLM allocates blocks as tokens are generated).
+    kv_reserve_gen_frac: float = Field(1.0, ge=0.0, le=1.0)
+    # Calibration jobs: Table II column n = (n - gen) context + gen generated tokens, batch 1.
+    calib_gen_tokens: int = Field(128, ge=1)
+    # Table I job (its split is not stated): fits the TP2/TP4/TP8 latency ratios only.
+    table_i_ctx_tokens: int = Field(512, ge=1)
+    table_i_gen_tokens: int = Field(16, ge=1)
+    # Reference token mix for profiled capacities: Azure 2023 conv+code request means.
+    ref_ctx_tokens: float = Field(1434.0, gt=0.0)
+    ref_gen_tokens: float = Field(154.0, gt=0.0)
+
+
 class PlantParams(_Strict):
     air: AirParams = AirParams()
     rack: RackGeometry = RackGeometry()
     gpu_power: GpuPowerParams = GpuPowerParams()
     gpu_thermal: GpuThermalParams = GpuThermalParams()
     cooling_power: CoolingPowerParams = CoolingPowerParams()
+    serving: ServingParams = ServingParams()
     # Initial temperature of every zone, server and GPU when a simulation starts (deg C).
     initial_temp_c: float = Field(24.0, ge=0.0, le=60.0)
 

@@ -1,0 +1,76 @@
+"""Time PoolBank.advance for 10-40 TP8/TP4/TP2 pools at ~85 % load (Azure-like token mix).
+
+Prints one JSON object as its last line: advance_p50_us, advance_p99_us (over all pool counts),
+plus per-pool-count medians and the mean number of jobs in flight per pool.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from simplant.serving_model import PoolBank, ServingModel
+
+
+def _run(n_pools: int, steps: int, load: float, seed: int) -> tuple[np.ndarray, float]:
+    model = ServingModel()
+    p = model.p
+    bank = PoolBank(model, max_pools=n_pools)
+    tps = np.array([(8, 4, 2)[i % 3] for i in range(n_pools)])
+    for i, tp in enumerate(tps):
+        bank.set_pool(i, int(tp), True)
+    cap = np.array(
+        [
+            model.capacity_requests_per_s(int(tp), 1312.0, p.ref_ctx_tokens, p.ref_gen_tokens)
+            for tp in tps
+        ]
+    )
+    rng = np.random.default_rng(seed)
+    clock = np.full(n_pools, 1312.0)
+    times = np.empty(steps)
+    jid = 0
+    in_flight = 0.0
+    for s in range(steps):
+        now = float(s)
+        counts = rng.poisson(load * cap)
+        for i in np.flatnonzero(counts):
+            for _ in range(int(counts[i])):
+                ctx = int(rng.lognormal(6.8, 1.0))
+                gen = int(rng.lognormal(4.3, 1.0)) + 1
+                bank.admit(int(i), jid, now + float(rng.random()), min(ctx, 8000), min(gen, 1500))
+                jid += 1
+        t = time.perf_counter_ns()
+        bank.advance(now, 1.0, clock)
+        times[s] = (time.perf_counter_ns() - t) / 1e3
+        in_flight += sum(bank.in_flight(i) for i in range(n_pools)) / n_pools
+    return times, in_flight / steps
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--json", action="store_true", help="print one JSON object last")
+    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--load", type=float, default=0.85)
+    args = ap.parse_args()
+    out: dict[str, float] = {}
+    all_t = []
+    for n in (10, 20, 40):
+        t, jobs = _run(n, args.steps, args.load, seed=n)
+        t = t[200:]  # skip the warm-up while queues fill
+        all_t.append(t)
+        out[f"p50_us_{n}_pools"] = round(float(np.percentile(t, 50)), 1)
+        out[f"jobs_per_pool_{n}_pools"] = round(jobs, 1)
+    t = np.concatenate(all_t)
+    out["advance_p50_us"] = round(float(np.percentile(t, 50)), 1)
+    out["advance_p99_us"] = round(float(np.percentile(t, 99)), 1)
+    if not args.json:
+        for k, v in out.items():
+            print(f"{k}: {v}")
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
