@@ -139,8 +139,29 @@ class ProxyConfig(_Section):
 
 
 class ForecasterConfig(_Section):
+    """Token-demand forecaster (see docs/predictors.md). Model settings must match the file."""
+
+    # None: the shipped default model (if use_default_model), else no model (fallback only).
     model_path: str | None = None
+    use_default_model: bool = True
     fallback: Literal["persistence", "ridge"] = "ridge"
+    step_s: float = Field(1800.0, ge=60.0, le=86400.0)
+    lookback_steps: int = Field(48, ge=2, le=2016)
+    features: tuple[Literal["log_ctx", "log_gen", "tod_sin", "tod_cos"], ...] = (
+        "log_ctx",
+        "log_gen",
+    )
+    # Default length of an observe() window when the caller gives none.
+    observation_s: float = Field(300.0, gt=0.0, le=86400.0)
+    lstm_min_history_steps: int = Field(4, ge=1, le=2016)
+    ridge_min_history_steps: int = Field(12, ge=3, le=2016)
+    ridge_lags: int = Field(4, ge=1, le=96)
+    ridge_alpha: float = Field(1.0, ge=0.0, le=1e6)
+    # Forecast rate before anything has been observed.
+    prior_tokens_per_s: float = Field(1000.0, ge=0.0, le=1e9)
+    max_history_steps: int = Field(672, ge=8, le=100_000)
+    # Local time of day = (t_s + tod_offset_s) mod 86400 (t_s = 0 is local midnight by default).
+    tod_offset_s: float = Field(0.0, ge=-86400.0, le=86400.0)
 
 
 class ClassifierConfig(_Section):

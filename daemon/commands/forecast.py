@@ -1,0 +1,168 @@
+"""``coolserve forecast train|eval``: train the LSTM token-demand forecaster, score it.
+
+``train`` fits on the chronological training range (all but the last 20 %, unless ``--all``)
+and writes the versioned model pair (``.json`` + ``.safetensors``) with the held-out metrics in
+its metadata. ``eval`` scores a model (``--model``, else the configured one; if none is
+available, one trained in the same run) on the held-out tail next to persistence, seasonal
+naive and ridge AR, and prints one JSON object with ``--json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from daemon.cli import CommandError
+
+DEFAULT_OUT = "runs/forecast/lstm_30min.json"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("forecast", help="train / evaluate the token-demand forecaster")
+    fsub = p.add_subparsers(dest="forecast_action", metavar="ACTION")
+    fsub.required = True
+
+    def common(q: argparse.ArgumentParser) -> None:
+        q.add_argument(
+            "--series",
+            required=True,
+            metavar="FILE",
+            help="ServeGen 10-min CSV, Azure per-request CSV, or t_start_s,context_tokens,"
+            "generated_tokens[,gap] CSV",
+        )
+        q.add_argument("--model-name", default="m-small", help="ServeGen model rows to use")
+        q.add_argument("--step-s", type=float, default=None, help="step (default: config)")
+        q.add_argument("--lookback", type=int, default=None, help="steps (default: config)")
+        q.add_argument(
+            "--features", nargs="+", default=None, help="input features (default: config)"
+        )
+        q.add_argument("--epochs", type=int, default=150)
+        q.add_argument("--patience", type=int, default=25)
+        q.add_argument("--seed", type=int, default=0, help="first seed of the ensemble")
+        q.add_argument("--n-seeds", type=int, default=3, help="ensemble size")
+        q.add_argument("--loss", choices=["mse", "l1", "huber"], default="huber")
+        q.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+        q.add_argument("--json", action="store_true", help="print one JSON object")
+
+    t = fsub.add_parser("train", help="train and save a model")
+    common(t)
+    t.add_argument("--model-out", default=DEFAULT_OUT, metavar="PATH")
+    t.add_argument(
+        "--all", action="store_true", help="train on the whole series (no held-out test tail)"
+    )
+    t.set_defaults(func=run_train)
+    e = fsub.add_parser("eval", help="score a model against the baselines on the held-out tail")
+    common(e)
+    e.add_argument("--model", default=None, metavar="PATH", help="model (default: configured)")
+    e.set_defaults(func=run_eval)
+
+
+def _settings(args: argparse.Namespace):
+    from daemon.config import load_config
+
+    fc = load_config(args.config).forecaster
+    step_s = args.step_s if args.step_s is not None else fc.step_s
+    lookback = args.lookback if args.lookback is not None else fc.lookback_steps
+    features = tuple(args.features) if args.features is not None else tuple(fc.features)
+    return fc, step_s, lookback, features
+
+
+def _load(args: argparse.Namespace, step_s: float):
+    from daemon.forecast.series import SeriesError, load_series
+
+    try:
+        return load_series(args.series, step_s, args.model_name)
+    except SeriesError as e:
+        raise CommandError(str(e)) from None
+
+
+def _train(args, series, step_s, lookback, features, train_end):
+    from daemon.forecast.lstm import LstmHyper, TrainConfig, train_lstm
+
+    try:
+        hyper = LstmHyper(step_s=step_s, lookback_steps=lookback, features=features)
+        cfg = TrainConfig(
+            epochs=args.epochs,
+            patience=args.patience,
+            seeds=tuple(range(args.seed, args.seed + args.n_seeds)),
+            loss=args.loss,
+            threads=args.threads,
+        )
+        return train_lstm(series, hyper, cfg, train_end=train_end)
+    except ValueError as e:
+        raise CommandError(f"cannot train: {e}") from None
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from daemon.cli import print_json
+    from daemon.forecast.evaluate import chronological_split, evaluate
+    from daemon.forecast.model_file import save_model
+
+    _, step_s, lookback, features = _settings(args)
+    series = _load(args, step_s)
+    split = chronological_split(len(series))
+    train_end = len(series) if args.all else split.train_end
+    model = _train(args, series, step_s, lookback, features, train_end)
+    training = {
+        "series": series.summary(),
+        "train_steps": train_end,
+        "train_end_s": series.t0_s + train_end * series.step_s,
+        "held_out_test": not args.all,
+        "loss": args.loss,
+    }
+    metrics = {} if args.all else evaluate(series, model, split)
+    out = save_model(args.model_out, model, training, metrics)
+    result = {
+        "model": str(out),
+        "train_wall_s": model.info["train_wall_s"],
+        "ensemble_val_mape_pct": model.info["ensemble_val_mape_pct"],
+        **({k: metrics[k] for k in ("lstm", "persistence", "ridge")} if metrics else {}),
+    }
+    if args.json:
+        print_json(result)
+    else:
+        print(f"wrote {out} in {result['train_wall_s']:.1f} s")
+        for k in ("lstm", "persistence", "ridge"):
+            if k in result:
+                m = result[k]
+                print(f"  {k:12s} test MAPE {m['mape_pct']:.2f} %  nRMSE {m['nrmse_pct']:.2f} %")
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from daemon.cli import print_json
+    from daemon.forecast.evaluate import chronological_split, evaluate
+    from daemon.forecast.forecaster import resolve_model_path
+    from daemon.forecast.model_file import ModelFileError, load_model, model_paths
+
+    fc, step_s, lookback, features = _settings(args)
+    series = _load(args, step_s)
+    split = chronological_split(len(series))
+    path = Path(args.model) if args.model else resolve_model_path(fc)
+    note: dict[str, object] = {}
+    if path is not None and model_paths(path)[0].exists():
+        try:
+            model, meta = load_model(path, step_s, lookback, features)
+        except ModelFileError as e:
+            raise CommandError(str(e)) from None
+        tr = meta.get("training", {})
+        seen = tr.get("train_end_s", float("inf")) > series.t0_s + split.train_end * step_s
+        same = tr.get("series", {}).get("source") == series.source
+        note = {
+            "model": str(model_paths(path)[0]),
+            "test_tail_seen_in_training": bool(seen and same),
+        }
+    elif args.model:
+        raise CommandError(f"forecast model {model_paths(path)[0]} not found")
+    else:
+        model = _train(args, series, step_s, lookback, features, split.train_end)
+        note = {"model": "trained in this run", "train_wall_s": model.info["train_wall_s"]}
+    result = {**evaluate(series, model, split), **note}
+    if args.json:
+        print_json(result)
+    else:
+        for k in ("lstm", "persistence", "seasonal_naive", "ridge"):
+            m = result[k]
+            print(f"{k:15s} MAPE {m['mape_pct']:6.2f} %  nRMSE {m['nrmse_pct']:6.2f} %")
+        print(f"step {step_s:g} s, {result['n_test']} test steps, model: {note['model']}")
+    return 0

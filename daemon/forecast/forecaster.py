@@ -1,0 +1,314 @@
+"""The daemon's token-demand forecaster: LSTM when it can, a documented fallback otherwise.
+
+Observations (tokens that arrived in a window) are summed into model steps of ``step_s``
+(default 30 min) aligned to multiples of ``step_s``. A step is *complete* once ``now_s`` (the
+end of the latest observation, or the time passed to :meth:`Forecaster.forecast_tokens`) has
+passed its end; a complete step with no observation, or with observations covering less than
+half of it, is a gap and is filled causally, never read as a lull.
+
+Fallback chain, re-evaluated at every forecast (:meth:`Forecaster.status` says which is active
+and why):
+
+1. ``lstm``: a model is loaded, matches the config, at least ``lstm_min_history_steps``
+   complete valid steps exist (shorter windows are padded with the first step, as in
+   training), and the output is finite and non-negative;
+2. ``ridge`` (if ``fallback: ridge``): ridge AR on the log-differences, fitted on the observed
+   history, once ``ridge_min_history_steps`` valid steps exist;
+3. ``persistence``: the last complete valid step, or the rate of the current partial step when
+   no step is complete yet;
+4. ``prior``: ``prior_tokens_per_s`` × horizon, before anything was observed.
+
+Sub-step horizons (the 5-minute forecast): the model forecasts whole steps; a window covering
+part of a step gets that step's forecast × the covered fraction (uniform within the step — the
+ServeGen data is 10-minute resolution, so no within-step profile below that is learnable).
+Horizons past the next step roll the forecaster forward on its own predictions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from daemon.config import ForecasterConfig
+from daemon.forecast.baselines import RidgeAR
+from daemon.forecast.lstm import TrainedLstm, raw_windows
+from daemon.forecast.model_file import ModelFileError, load_model, model_paths
+from daemon.forecast.series import DAY_S, interpolate_gaps
+
+Source = Literal["lstm", "ridge", "persistence", "prior"]
+
+DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "servegen_m_small_30min.json"
+MIN_COVERAGE_FRAC = 0.5
+
+
+@dataclass(frozen=True)
+class Forecast:
+    """Expected tokens (context + generated) arriving in ``[start_s, start_s + horizon_s)``."""
+
+    total_tokens: float
+    source: Source
+    reason: str
+    start_s: float
+    horizon_s: float
+
+    @property
+    def tokens_per_s(self) -> float:
+        return self.total_tokens / self.horizon_s
+
+
+def resolve_model_path(cfg: ForecasterConfig) -> Path | None:
+    if cfg.model_path:
+        return Path(cfg.model_path)
+    if cfg.use_default_model:
+        return DEFAULT_MODEL
+    return None
+
+
+class Forecaster:
+    """Runtime forecaster. Pure: every time is an argument; no clock, no I/O after load."""
+
+    def __init__(
+        self, cfg: ForecasterConfig, model: TrainedLstm | None = None, model_note: str = ""
+    ) -> None:
+        self.cfg = cfg
+        self.model = model
+        self.model_note = model_note or ("loaded" if model else "no model configured")
+        self._buckets: dict[int, list[float]] = {}  # step index -> [ctx, gen, covered_s]
+        self._now_s: float | None = None
+        self._ridge: RidgeAR | None = None
+        self._ridge_key: tuple[int, int] | None = None
+        self._last: tuple[Source, str] | None = None
+
+    # ----------------------------------------------------------------------- construction
+
+    @classmethod
+    def from_config(cls, cfg: ForecasterConfig, strict: bool = False) -> Forecaster:
+        """Load the configured (or shipped default) model; on any problem use the fallback.
+
+        With ``strict`` a model problem raises :class:`ModelFileError` instead.
+        """
+        path = resolve_model_path(cfg)
+        if path is None:
+            return cls(cfg, None, "no model configured (forecaster.model_path is null)")
+        try:
+            if not model_paths(path)[0].exists():
+                raise ModelFileError(f"forecast model {model_paths(path)[0]} not found")
+            model, _ = load_model(path, cfg.step_s, cfg.lookback_steps, tuple(cfg.features))
+        except ModelFileError as e:
+            if strict:
+                raise
+            return cls(cfg, None, f"model refused: {e}")
+        return cls(cfg, model, f"loaded {model_paths(path)[0]}")
+
+    # ----------------------------------------------------------------------- observing
+
+    def observe(
+        self,
+        t_start_s: float,
+        context_tokens: float,
+        generated_tokens: float,
+        duration_s: float | None = None,
+    ) -> None:
+        """Add the tokens that arrived in ``[t_start_s, t_start_s + duration_s)``.
+
+        ``duration_s`` defaults to ``forecaster.observation_s``. A window spanning several
+        steps is split among them in proportion to the overlap.
+        """
+        d = self.cfg.observation_s if duration_s is None else float(duration_s)
+        if d <= 0 or not all(
+            math.isfinite(v) for v in (t_start_s, context_tokens, generated_tokens)
+        ):
+            raise ValueError("observe: duration_s must be > 0 and all values finite")
+        if context_tokens < 0 or generated_tokens < 0:
+            raise ValueError("observe: token counts must be >= 0")
+        step = self.cfg.step_s
+        t, end = float(t_start_s), float(t_start_s) + d
+        while t < end - 1e-9:
+            k = math.floor(t / step)
+            seg_end = min(end, (k + 1) * step)
+            frac = (seg_end - t) / d
+            b = self._buckets.setdefault(k, [0.0, 0.0, 0.0])
+            b[0] += context_tokens * frac
+            b[1] += generated_tokens * frac
+            b[2] += seg_end - t
+            t = seg_end
+        self._now_s = end if self._now_s is None else max(self._now_s, end)
+        self._trim()
+
+    def _trim(self) -> None:
+        if len(self._buckets) > self.cfg.max_history_steps + 2:
+            keep = sorted(self._buckets)[-(self.cfg.max_history_steps + 2) :]
+            self._buckets = {k: self._buckets[k] for k in keep}
+
+    # ----------------------------------------------------------------------- history
+
+    def _history(self, now_s: float) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """(first step index, ctx, gen, gap) over the complete steps before ``now_s``."""
+        step = self.cfg.step_s
+        n_complete_end = math.floor(now_s / step + 1e-9)  # steps < this index are complete
+        ks = [k for k in self._buckets if k < n_complete_end]
+        if not ks:
+            return n_complete_end, np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool)
+        k0 = max(min(ks), n_complete_end - self.cfg.max_history_steps)
+        n = n_complete_end - k0
+        ctx, gen = np.zeros(n), np.zeros(n)
+        gap = np.ones(n, dtype=bool)
+        for k in ks:
+            if k < k0:
+                continue
+            c, g, cov = self._buckets[k]
+            ctx[k - k0], gen[k - k0] = c, g
+            gap[k - k0] = cov < MIN_COVERAGE_FRAC * step
+        return k0, ctx, gen, gap
+
+    def history_steps(self, now_s: float | None = None) -> int:
+        """Complete, valid (non-gap) steps available at ``now_s``."""
+        now = self._resolve_now(now_s)
+        return 0 if now is None else int((~self._history(now)[3]).sum())
+
+    def _resolve_now(self, now_s: float | None) -> float | None:
+        return self._now_s if now_s is None else float(now_s)
+
+    # ----------------------------------------------------------------------- forecasting
+
+    def forecast_tokens(self, horizon_s: float, now_s: float | None = None) -> Forecast:
+        """Expected tokens in ``[now_s, now_s + horizon_s)``; never raises for lack of data.
+
+        ``now_s`` defaults to the end of the latest observation (0 before any).
+        """
+        if not horizon_s > 0:
+            raise ValueError(f"horizon_s must be > 0, got {horizon_s}")
+        now = self._resolve_now(now_s)
+        now = 0.0 if now is None else now
+        step = self.cfg.step_s
+        k0, ctx, gen, gap = self._history(now)
+        first_open = k0 + len(ctx)  # first step not complete at now
+        last_k = math.floor((now + horizon_s) / step - 1e-9)
+        n_ahead = last_k - first_open + 1
+        per_step, src, why = self._step_forecasts(k0, ctx, gen, gap, n_ahead, now)
+        total = 0.0
+        for j in range(n_ahead):
+            k = first_open + j
+            a, b = max(now, k * step), min(now + horizon_s, (k + 1) * step)
+            if b > a:
+                total += per_step[j] * (b - a) / step
+        self._last = (src, why)
+        return Forecast(float(total), src, why, now, float(horizon_s))
+
+    def _step_forecasts(
+        self, k0: int, ctx: np.ndarray, gen: np.ndarray, gap: np.ndarray, n_ahead: int, now: float
+    ) -> tuple[list[float], Source, str]:
+        cfg = self.cfg
+        n_valid = int((~gap).sum())
+        reasons = []
+        if self.model is None:
+            reasons.append(f"lstm unavailable ({self.model_note})")
+        elif n_valid < cfg.lstm_min_history_steps:
+            reasons.append(
+                f"lstm needs {cfg.lstm_min_history_steps} complete steps of history, have {n_valid}"
+            )
+        else:
+            out = self._lstm_rollout(k0, ctx, gen, gap, n_ahead)
+            if out is not None:
+                return out, "lstm", f"lstm ({self.model_note}; {n_valid} steps of history)"
+            reasons.append("lstm output was not finite and non-negative")
+        if cfg.fallback == "ridge":
+            if n_valid >= cfg.ridge_min_history_steps:
+                out = self._ridge_rollout(k0, ctx + gen, gap, n_ahead)
+                if out is not None:
+                    return out, "ridge", "; ".join([*reasons, f"ridge on {n_valid} steps"])
+                reasons.append("ridge fit failed or was not finite")
+            else:
+                reasons.append(
+                    f"ridge needs {cfg.ridge_min_history_steps} complete steps, have {n_valid}"
+                )
+        if n_valid:
+            last = float((ctx + gen)[~gap][-1])
+            return [last] * n_ahead, "persistence", "; ".join([*reasons, "persistence"])
+        partial = self._partial_rate(now)
+        if partial is not None:
+            why = "; ".join([*reasons, "persistence of the current partial step's rate"])
+            return [partial * cfg.step_s] * n_ahead, "persistence", why
+        why = "; ".join([*reasons, f"no history: prior {cfg.prior_tokens_per_s:g} tokens/s"])
+        return [cfg.prior_tokens_per_s * cfg.step_s] * n_ahead, "prior", why
+
+    def _partial_rate(self, now: float) -> float | None:
+        b = self._buckets.get(math.floor(now / self.cfg.step_s - 1e-9))
+        if b is None or b[2] <= 0:
+            return None
+        return (b[0] + b[1]) / b[2]
+
+    def _lstm_rollout(
+        self, k0: int, ctx: np.ndarray, gen: np.ndarray, gap: np.ndarray, n_ahead: int
+    ) -> list[float] | None:
+        m = self.model
+        assert m is not None
+        logs = np.stack([np.log1p(ctx), np.log1p(gen)], axis=-1)
+        g = gap.copy()
+        t0_s = k0 * self.cfg.step_s + 0.0
+        out = []
+        try:
+            filled = np.stack([interpolate_gaps(logs[:, i], g) for i in (0, 1)], axis=-1)
+            for _ in range(max(n_ahead, 0)):
+                x, dt, last = raw_windows(
+                    m.hyper, filled, g, t0_s + self.cfg.tod_offset_s, [len(g)]
+                )
+                r = m.predict_log_ratio(x, dt, 1)[0, 0]
+                nxt = last[0] + r
+                if not np.all(np.isfinite(nxt)) or np.any(nxt > 60.0):
+                    return None
+                out.append(float(np.expm1(nxt).sum()))
+                filled = np.vstack([filled, nxt[None, :]])
+                g = np.append(g, False)
+        except (ValueError, RuntimeError):
+            return None
+        if any(v < 0 or not math.isfinite(v) for v in out):
+            return None
+        return out
+
+    def _ridge_rollout(
+        self, k0: int, total: np.ndarray, gap: np.ndarray, n_ahead: int
+    ) -> list[float] | None:
+        cfg = self.cfg
+        step = cfg.step_s
+        n = len(total)
+        t_start = (k0 + np.arange(n + n_ahead)) * step + cfg.tod_offset_s
+        key = (k0, n)
+        try:
+            if self._ridge is None or self._ridge_key != key:
+                lags = min(cfg.ridge_lags, max(1, n // 4))
+                # Time of day only once a full day is seen (else it just fits the trend).
+                use_tod = n * step >= DAY_S
+                self._ridge = RidgeAR(lags, cfg.ridge_alpha, use_tod).fit(
+                    total, gap, t_start[:n], step, np.arange(1, n)
+                )
+                self._ridge_key = key
+            tot, g, out = total.copy(), gap.copy(), []
+            for _ in range(max(n_ahead, 0)):
+                p = float(self._ridge.predict(tot, g, t_start[: len(tot) + 1], step, [len(tot)])[0])
+                if not math.isfinite(p) or p < 0:
+                    return None
+                out.append(p)
+                tot, g = np.append(tot, p), np.append(g, False)
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+        return out
+
+    # ----------------------------------------------------------------------- status
+
+    def status(self, now_s: float | None = None) -> dict[str, object]:
+        """Which forecaster is active (as a next-step forecast at ``now_s`` would use) and why."""
+        fc = self.forecast_tokens(self.cfg.step_s, now_s)
+        return {
+            "active": fc.source,
+            "reason": fc.reason,
+            "model_loaded": self.model is not None,
+            "model": self.model_note,
+            "history_steps": self.history_steps(now_s),
+            "step_s": self.cfg.step_s,
+            "fallback": self.cfg.fallback,
+        }

@@ -1,0 +1,333 @@
+"""The paper's sequence-to-sequence LSTM token-demand forecaster: features, model, training.
+
+Input per step ``k`` of the lookback window ``[t-H, t)`` (``H`` = ``lookback_steps``):
+
+* ``log_ctx``, ``log_gen``: ``log1p`` of the step's context and generated tokens (the paper's
+  ``L_k = [n_k, g_k]``). With ``normalization="relative"`` (default) each channel is taken
+  relative to its value at the last step ``t-1`` (so the model is free of the series' absolute
+  scale and transfers to a rack of another size); with ``"zscore"`` the absolute log values are
+  used. Either way, every feature is then z-scored with the training set's mean/std.
+* ``tod_sin``, ``tod_cos`` (optional): time of day of the step.
+
+Output: for each of the next ``horizon_steps`` steps, the log-ratio of each channel to its value
+at ``t-1`` (z-scored), i.e. a learned correction over persistence. An encoder LSTM reads the
+window; a decoder LSTM cell, started from the encoder state, emits one step at a time, fed its
+previous output and the time of day of the step it predicts.
+
+Gap steps are never fed as zeros: inputs are filled causally (linear between valid steps, a
+trailing gap held at the last valid value) and gap targets are left out of the loss.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from daemon.forecast.series import (
+    TokenSeries,
+    interpolate_gaps,
+    origin_window,
+    time_of_day_features,
+)
+
+LEVEL_FEATURES = ("log_ctx", "log_gen")
+TOD_FEATURES = ("tod_sin", "tod_cos")
+KNOWN_FEATURES = LEVEL_FEATURES + TOD_FEATURES
+
+
+@dataclass(frozen=True)
+class LstmHyper:
+    """Architecture and data settings that must match between training and use."""
+
+    step_s: float = 1800.0
+    lookback_steps: int = 48
+    features: tuple[str, ...] = KNOWN_FEATURES
+    normalization: str = "relative"  # "relative" | "zscore"
+    hidden: int = 64
+    layers: int = 1
+    horizon_steps: int = 1
+    target: str = "ratio"  # "ratio": log-ratio to the last step; "level": absolute log1p
+
+    def __post_init__(self) -> None:
+        if tuple(self.features[:2]) != LEVEL_FEATURES or any(
+            f not in KNOWN_FEATURES for f in self.features
+        ):
+            raise ValueError(
+                f"features must start with {list(LEVEL_FEATURES)} and use only "
+                f"{list(KNOWN_FEATURES)}, got {list(self.features)}"
+            )
+        if self.normalization not in ("relative", "zscore"):
+            raise ValueError(
+                f"normalization must be 'relative' or 'zscore', not {self.normalization!r}"
+            )
+        if self.lookback_steps < 2 or self.horizon_steps < 1:
+            raise ValueError("lookback_steps must be >= 2 and horizon_steps >= 1")
+
+    @property
+    def use_tod(self) -> bool:
+        return "tod_sin" in self.features
+
+
+@dataclass
+class Scaler:
+    """Per-feature mean/std of the inputs and per-channel mean/std of the targets."""
+
+    x_mean: list[float]
+    x_std: list[float]
+    y_mean: list[float]
+    y_std: list[float]
+
+    def to_json(self) -> dict[str, list[float]]:
+        return {
+            "x_mean": self.x_mean,
+            "x_std": self.x_std,
+            "y_mean": self.y_mean,
+            "y_std": self.y_std,
+        }
+
+
+class Seq2SeqLstm(nn.Module):
+    """Encoder LSTM over the lookback window, decoder LSTM cell unrolled ``horizon_steps``."""
+
+    def __init__(self, hyper: LstmHyper) -> None:
+        super().__init__()
+        n_in = len(hyper.features)
+        n_dec = 2 + (2 if hyper.use_tod else 0)
+        self.hyper = hyper
+        self.encoder = nn.LSTM(n_in, hyper.hidden, num_layers=hyper.layers, batch_first=True)
+        self.decoder = nn.LSTMCell(n_dec, hyper.hidden)
+        self.head = nn.Linear(hyper.hidden, 2)
+
+    def forward(self, x: torch.Tensor, dec_tod: torch.Tensor | None, steps: int) -> torch.Tensor:
+        """``x`` (batch, H, features), ``dec_tod`` (batch, steps, 2) -> (batch, steps, 2)."""
+        _, (h, c) = self.encoder(x)
+        h_t, c_t = h[-1], c[-1]
+        prev = torch.zeros(x.shape[0], 2, dtype=x.dtype)
+        outs = []
+        for k in range(steps):
+            inp = prev if dec_tod is None else torch.cat([prev, dec_tod[:, k]], dim=-1)
+            h_t, c_t = self.decoder(inp, (h_t, c_t))
+            prev = self.head(h_t)
+            outs.append(prev)
+        return torch.stack(outs, dim=1)
+
+
+# ------------------------------------------------------------------------------ features
+
+
+def level_logs(series: TokenSeries) -> np.ndarray:
+    """(n, 2) ``log1p`` of context and generated tokens, gaps linearly interpolated."""
+    lc = interpolate_gaps(np.log1p(np.maximum(series.context_tokens, 0.0)), series.gap)
+    lg = interpolate_gaps(np.log1p(np.maximum(series.generated_tokens, 0.0)), series.gap)
+    return np.stack([lc, lg], axis=-1)
+
+
+def raw_windows(
+    hyper: LstmHyper, logs: np.ndarray, gap: np.ndarray, t0_s: float, origins: Sequence[int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unscaled inputs (N, H, F), decoder time of day (N, horizon, 2), last log level (N, 2).
+
+    Step ``i`` of ``logs``/``gap`` starts at ``t0_s + i * step_s``; origin ``t`` forecasts
+    step ``t`` from steps ``< t`` (steps before 0 repeat step 0).
+    """
+    H, K = hyper.lookback_steps, hyper.horizon_steps
+    xs, dts, lasts = [], [], []
+    for t in origins:
+        w = origin_window(logs, gap, int(t), H)  # (H, 2)
+        last = w[-1].copy()
+        lev = w - last if hyper.normalization == "relative" else w
+        parts = [lev]
+        if hyper.use_tod:
+            k = np.arange(int(t) - H, int(t) + K)
+            tk = time_of_day_features(t0_s + hyper.step_s * k, hyper.step_s)
+            parts.append(tk[:H])
+            dts.append(tk[H:])
+        xs.append(np.concatenate(parts, axis=-1))
+        lasts.append(last if hyper.target == "ratio" else np.zeros(2))
+    x = np.array(xs).reshape(len(xs), H, len(hyper.features))
+    dt = np.array(dts).reshape(len(xs), K, 2) if hyper.use_tod else np.zeros((len(xs), K, 0))
+    return x, dt, np.array(lasts).reshape(len(xs), 2)
+
+
+def fit_scaler(hyper: LstmHyper, x: np.ndarray, y: np.ndarray, ymask: np.ndarray) -> Scaler:
+    flat = x.reshape(-1, x.shape[-1])
+    xm, xs = flat.mean(axis=0), flat.std(axis=0)
+    if hyper.use_tod:  # sin/cos are already bounded; keep them as they are
+        xm[2:], xs[2:] = 0.0, 1.0
+    yv = y[ymask]
+    return Scaler(
+        xm.tolist(),
+        np.maximum(xs, 1e-6).tolist(),
+        yv.mean(axis=0).tolist(),
+        np.maximum(yv.std(axis=0), 1e-6).tolist(),
+    )
+
+
+# ------------------------------------------------------------------------------ training
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 150
+    patience: int = 25
+    lr: float = 3e-3
+    batch: int = 32
+    weight_decay: float = 1e-5
+    seeds: tuple[int, ...] = (0, 1, 2)
+    val_frac: float = 0.15
+    threads: int = 1
+    loss: str = "mse"  # "mse" | "l1" | "huber" on the z-scored log-ratios
+    channel_weights: tuple[float, float] = (1.0, 1.0)
+
+
+@dataclass
+class TrainedLstm:
+    """An ensemble of LSTMs sharing one scaler; the forecast averages their log-ratios."""
+
+    hyper: LstmHyper
+    scaler: Scaler
+    models: list[Seq2SeqLstm]
+    info: dict[str, object] = field(default_factory=dict)
+
+    def predict_log_ratio(self, x: np.ndarray, dec_tod: np.ndarray, steps: int) -> np.ndarray:
+        """Unscaled inputs -> (N, steps, 2) predicted log-ratio to the last step."""
+        sc = self.scaler
+        xt = torch.tensor((x - np.array(sc.x_mean)) / np.array(sc.x_std), dtype=torch.float32)
+        dt = torch.tensor(dec_tod, dtype=torch.float32) if self.hyper.use_tod else None
+        if dt is not None and dt.shape[1] < steps:
+            raise ValueError("decoder time-of-day input shorter than the requested steps")
+        with torch.no_grad():
+            out = torch.stack([m(xt, dt, steps) for m in self.models]).mean(dim=0).numpy()
+        return out * np.array(sc.y_std) + np.array(sc.y_mean)
+
+    def predict_totals(
+        self, logs: np.ndarray, gap: np.ndarray, t0_s: float, origins: Sequence[int]
+    ) -> np.ndarray:
+        """Next-step total tokens (context + generated) at each origin."""
+        x, dt, last = raw_windows(self.hyper, logs, gap, t0_s, origins)
+        r = self.predict_log_ratio(x, dt, 1)[:, 0, :]
+        return np.expm1(last + r).sum(axis=-1)
+
+
+def _targets(
+    hyper: LstmHyper, logs: np.ndarray, gap: np.ndarray, origins: np.ndarray, last: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    K = hyper.horizon_steps
+    n = len(gap)
+    y = np.zeros((len(origins), K, 2))
+    m = np.zeros((len(origins), K), dtype=bool)
+    for i, t in enumerate(origins):
+        for k in range(K):
+            if t + k < n and not gap[t + k]:
+                y[i, k] = logs[t + k] - last[i]
+                m[i, k] = True
+    return y, m
+
+
+def train_lstm(
+    series: TokenSeries,
+    hyper: LstmHyper,
+    cfg: TrainConfig,
+    train_end: int | None = None,
+    log: bool = False,
+) -> TrainedLstm:
+    """Train on origins ``[1, train_end)`` (default all); early stopping on the last ``val_frac``.
+
+    The validation tail is the chronologically last part of the training range; the model of
+    the epoch with the lowest validation MAPE on total tokens is kept, per seed.
+    """
+    if series.step_s != hyper.step_s:
+        raise ValueError(f"series step {series.step_s:g} s != model step {hyper.step_s:g} s")
+    torch.set_num_threads(cfg.threads)
+    t_start = time.monotonic()
+    n = len(series) if train_end is None else train_end
+    logs = level_logs(series)
+    n_val = max(1, round((n - 1) * cfg.val_frac))
+    first = 1
+    all_o = np.arange(first, n)
+    all_o = all_o[[not series.gap[o] for o in all_o]]  # a gap target teaches nothing
+    if len(all_o) < 8:
+        raise ValueError(f"too little training data: {len(all_o)} valid targets (need >= 8)")
+    tr_o = all_o[all_o < n - n_val]
+    va_o = all_o[all_o >= n - n_val]
+    x_tr, dt_tr, last_tr = raw_windows(hyper, logs, series.gap, series.t0_s, tr_o)
+    y_tr, m_tr = _targets(hyper, logs, series.gap[:n], tr_o, last_tr)
+    x_va, dt_va, last_va = raw_windows(hyper, logs, series.gap, series.t0_s, va_o)
+    scaler = fit_scaler(hyper, x_tr, y_tr, m_tr)
+    xs = (x_tr - np.array(scaler.x_mean)) / np.array(scaler.x_std)
+    ys = (y_tr - np.array(scaler.y_mean)) / np.array(scaler.y_std)
+    X = torch.tensor(xs, dtype=torch.float32)
+    DT = torch.tensor(dt_tr, dtype=torch.float32) if hyper.use_tod else None
+    Y = torch.tensor(ys, dtype=torch.float32)
+    M = torch.tensor(m_tr, dtype=torch.float32)
+    y_va_tot = series.total_tokens[va_o]
+    CW = torch.tensor(cfg.channel_weights, dtype=torch.float32)
+    models, per_seed = [], []
+    for seed in cfg.seeds:
+        torch.manual_seed(seed)
+        rng = np.random.default_rng(seed)
+        model = Seq2SeqLstm(hyper)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        best = (float("inf"), -1, None)
+        for epoch in range(cfg.epochs):
+            model.train()
+            perm = rng.permutation(len(X))
+            for b in range(0, len(perm), cfg.batch):
+                idx = torch.as_tensor(perm[b : b + cfg.batch])
+                out = model(X[idx], None if DT is None else DT[idx], hyper.horizon_steps)
+                d = out - Y[idx]
+                if cfg.loss == "l1":
+                    e = d.abs()
+                elif cfg.loss == "huber":
+                    e = nn.functional.huber_loss(out, Y[idx], reduction="none", delta=1.0)
+                else:
+                    e = d**2
+                err = (e * CW).sum(dim=-1) * M[idx]
+                loss = err.sum() / M[idx].sum().clamp(min=1.0)
+                opt.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+                opt.step()
+            model.eval()
+            tmp = TrainedLstm(hyper, scaler, [model])
+            r = tmp.predict_log_ratio(x_va, dt_va, 1)[:, 0, :]
+            pred = np.expm1(last_va + r).sum(axis=-1)
+            v = float(100.0 * np.mean(np.abs(pred - y_va_tot) / y_va_tot))
+            if v < best[0]:
+                best = (v, epoch, {k: t.clone() for k, t in model.state_dict().items()})
+            elif epoch - best[1] >= cfg.patience:
+                break
+        assert best[2] is not None
+        model.load_state_dict(best[2])
+        model.eval()
+        models.append(model)
+        per_seed.append({"seed": seed, "best_epoch": best[1], "val_mape_pct": best[0]})
+        if log:
+            print(f"seed {seed}: best epoch {best[1]} val MAPE {best[0]:.2f} %")
+    out = TrainedLstm(hyper, scaler, models)
+    r = out.predict_log_ratio(x_va, dt_va, 1)[:, 0, :]
+    ens_val = float(
+        100.0 * np.mean(np.abs(np.expm1(last_va + r).sum(axis=-1) - y_va_tot) / y_va_tot)
+    )
+    out.info = {
+        "train_origins": len(tr_o),
+        "val_origins": len(va_o),
+        "seeds": per_seed,
+        "ensemble_val_mape_pct": ens_val,
+        "train_wall_s": time.monotonic() - t_start,
+        "config": {
+            "epochs": cfg.epochs,
+            "patience": cfg.patience,
+            "lr": cfg.lr,
+            "batch": cfg.batch,
+            "weight_decay": cfg.weight_decay,
+            "seeds": list(cfg.seeds),
+            "val_frac": cfg.val_frac,
+        },
+    }
+    return out

@@ -1,0 +1,115 @@
+"""LSTM training, the versioned model file (round trip, refusal) and the forecast CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daemon.forecast.lstm import LstmHyper, TrainConfig, level_logs, train_lstm
+from daemon.forecast.model_file import ModelFileError, load_model, model_paths, save_model
+from daemon.forecast.series import TokenSeries
+
+STEP_S = 1800.0
+
+
+def synthetic_series(n: int = 150, seed: int = 0, gap_at: tuple[int, ...] = ()) -> TokenSeries:
+    rng = np.random.default_rng(seed)
+    t = np.arange(n)
+    level = 1e6 * (1.5 + np.sin(2 * np.pi * t / 48)) * np.exp(0.1 * rng.standard_normal(n))
+    gap = np.zeros(n, dtype=bool)
+    gap[list(gap_at)] = True
+    ctx = np.where(gap, 0.0, level)
+    return TokenSeries(0.0, STEP_S, ctx, 0.1 * ctx, gap, "synthetic")
+
+
+def tiny_model(series: TokenSeries | None = None, features=("log_ctx", "log_gen")):
+    s = series or synthetic_series()
+    hyper = LstmHyper(step_s=STEP_S, lookback_steps=8, features=features, hidden=8)
+    return train_lstm(s, hyper, TrainConfig(epochs=3, patience=3, seeds=(0, 1)), train_end=120)
+
+
+def test_tiny_training_run_completes_and_predicts_positive_totals() -> None:
+    s = synthetic_series()
+    m = tiny_model(s, ("log_ctx", "log_gen", "tod_sin", "tod_cos"))
+    assert len(m.models) == 2 and m.info["train_origins"] > 0
+    p = m.predict_totals(level_logs(s), s.gap, s.t0_s, np.arange(120, 150))
+    assert p.shape == (30,) and np.all(np.isfinite(p)) and np.all(p > 0)
+
+
+def test_gap_targets_are_not_trained_on_and_gap_inputs_not_zero() -> None:
+    s = synthetic_series(gap_at=(60, 61, 62))
+    logs = level_logs(s)
+    # The filled log levels at the gap are between their neighbours, never log1p(0) = 0.
+    assert np.all(logs[60:63, 0] > 10)
+    m = tiny_model(s)
+    # Origins whose target is a gap are dropped from training.
+    assert m.info["train_origins"] + m.info["val_origins"] == 119 - 3
+
+
+def test_model_file_round_trip(tmp_path: Path) -> None:
+    s = synthetic_series()
+    m = tiny_model(s)
+    out = save_model(tmp_path / "fc", m, {"series": s.summary()}, {"lstm": {"mape_pct": 1.0}})
+    assert out.suffix == ".json" and model_paths(out)[1].exists()
+    meta = json.loads(out.read_text())
+    assert meta["format_version"] == 1 and meta["step_s"] == STEP_S
+    assert meta["lookback_steps"] == 8 and meta["features"] == ["log_ctx", "log_gen"]
+    assert set(meta["scaler"]) == {"x_mean", "x_std", "y_mean", "y_std"}
+    m2, _ = load_model(model_paths(out)[1], STEP_S, 8, ("log_ctx", "log_gen"))
+    o = np.arange(120, 150)
+    a = m.predict_totals(level_logs(s), s.gap, s.t0_s, o)
+    b = m2.predict_totals(level_logs(s), s.gap, s.t0_s, o)
+    assert np.allclose(a, b, rtol=1e-6)
+
+
+def test_model_file_mismatch_is_refused_with_a_clear_message(tmp_path: Path) -> None:
+    out = save_model(tmp_path / "fc.json", tiny_model())
+    with pytest.raises(ModelFileError, match=r"step_s is 1800.0 in the model, 600 in forecaster"):
+        load_model(out, 600.0, 8, ("log_ctx", "log_gen"))
+    with pytest.raises(ModelFileError, match="lookback_steps is 8 in the model, 48"):
+        load_model(out, STEP_S, 48, ("log_ctx", "log_gen"))
+    with pytest.raises(ModelFileError, match="features are"):
+        load_model(out, STEP_S, 8, ("log_ctx", "log_gen", "tod_sin", "tod_cos"))
+    meta = json.loads(out.read_text())
+    meta["format_version"] = 99
+    out.write_text(json.dumps(meta))
+    with pytest.raises(ModelFileError, match="format version 99 is not supported"):
+        load_model(out)
+    meta["format_version"] = 1
+    out.write_text(json.dumps(meta))
+    model_paths(out)[1].write_bytes(b"garbage")
+    with pytest.raises(ModelFileError, match="SHA-256"):
+        load_model(out)
+    with pytest.raises(ModelFileError, match="not found"):
+        load_model(tmp_path / "missing.json")
+
+
+def test_cli_train_and_eval_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from daemon.cli import main
+
+    s = synthetic_series(200, gap_at=(170,))
+    f = tmp_path / "s.csv"
+    rows = ["t_start_s,context_tokens,generated_tokens,gap"]
+    for i in range(len(s)):
+        rows.append(f"{i * STEP_S},{s.context_tokens[i]},{s.generated_tokens[i]},{int(s.gap[i])}")
+    f.write_text("\n".join(rows) + "\n")
+    model = tmp_path / "m.json"
+
+    def common(lookback: int = 8) -> list[str]:
+        args = ["--series", str(f), "--lookback", str(lookback), "--epochs", "2"]
+        return [*args, "--n-seeds", "1", "--json"]
+
+    assert main(["forecast", "train", *common(), "--model-out", str(model)]) == 0
+    capsys.readouterr()
+    assert main(["forecast", "eval", *common(), "--model", str(model)]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for k in ("lstm", "persistence", "seasonal_naive", "ridge"):
+        assert set(res[k]) == {"mape_pct", "nrmse_pct"} and np.isfinite(res[k]["mape_pct"])
+    assert res["n_test"] == 40 and res["n_test_scored"] == 39  # the gap target is masked
+    assert res["test_tail_seen_in_training"] is False
+    # A model that does not match the requested lookback is refused with the reason.
+    assert main(["forecast", "eval", *common(16), "--model", str(model)]) == 2
+    assert "lookback_steps is 8 in the model, 16" in capsys.readouterr().err

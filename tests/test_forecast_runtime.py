@@ -1,0 +1,140 @@
+"""The runtime Forecaster: fallback chain, status, gap handling, sub-step horizons."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from daemon.config import ForecasterConfig
+from daemon.forecast.forecaster import DEFAULT_MODEL, Forecaster
+from daemon.forecast.model_file import ModelFileError, save_model
+from tests.test_forecast_model import STEP_S, tiny_model
+
+NO_MODEL = ForecasterConfig(use_default_model=False)
+
+
+def feed(fc: Forecaster, totals: list[float], step_s: float = STEP_S, t0_s: float = 0.0) -> None:
+    for i, v in enumerate(totals):
+        fc.observe(t0_s + i * step_s, 0.9 * v, 0.1 * v, duration_s=step_s)
+
+
+def test_prior_then_persistence_then_ridge_without_a_model() -> None:
+    fc = Forecaster.from_config(NO_MODEL)
+    f = fc.forecast_tokens(1800.0, now_s=0.0)
+    assert f.source == "prior" and f.total_tokens == pytest.approx(1000.0 * 1800)
+    assert "no model configured" in fc.status(0.0)["reason"]
+    feed(fc, [5000.0])
+    f = fc.forecast_tokens(1800.0)
+    assert f.source == "persistence" and f.total_tokens == pytest.approx(5000.0)
+    feed(fc, list(1000.0 + 100.0 * np.arange(20)), t0_s=STEP_S)
+    st = fc.status()
+    assert st["active"] == "ridge" and "ridge on 21 steps" in st["reason"]
+    assert st["model_loaded"] is False
+    f = fc.forecast_tokens(1800.0)
+    assert 2500 < f.total_tokens < 3500  # continues the ramp (last 2900)
+
+
+def test_persistence_fallback_configured_and_partial_step() -> None:
+    fc = Forecaster(ForecasterConfig(use_default_model=False, fallback="persistence"))
+    fc.observe(0.0, 300.0, 0.0, duration_s=300.0)  # 1 token/s over the first 5 minutes
+    f = fc.forecast_tokens(300.0)
+    assert f.source == "persistence" and f.total_tokens == pytest.approx(300.0)
+    feed(fc, [1000.0 * (i + 1) for i in range(30)])
+    assert fc.forecast_tokens(1800.0).source == "persistence"
+
+
+def test_sub_step_horizon_is_the_covered_fraction_of_the_step_forecast() -> None:
+    fc = Forecaster.from_config(NO_MODEL)
+    feed(fc, [6000.0] * 3)
+    assert fc.forecast_tokens(300.0).total_tokens == pytest.approx(1000.0)
+    # Mid-step, a horizon crossing the boundary spans two steps.
+    assert fc.forecast_tokens(1800.0, now_s=3 * STEP_S + 900).total_tokens == pytest.approx(6000)
+    assert fc.forecast_tokens(3 * 1800.0).total_tokens == pytest.approx(18000.0)
+
+
+def test_gap_steps_are_not_read_as_lulls() -> None:
+    fc = Forecaster.from_config(ForecasterConfig(use_default_model=False, fallback="persistence"))
+    feed(fc, [4000.0] * 5)
+    # Steps 5 and 6 are never observed (an outage), then now_s moves on.
+    f = fc.forecast_tokens(1800.0, now_s=7 * STEP_S)
+    assert f.total_tokens == pytest.approx(4000.0)
+    # A step covered less than half is also a gap.
+    fc.observe(7 * STEP_S, 1.0, 0.0, duration_s=60.0)
+    assert fc.forecast_tokens(1800.0, now_s=8 * STEP_S).total_tokens == pytest.approx(4000.0)
+    assert fc.history_steps(8 * STEP_S) == 5
+
+
+def _saved(tmp_path: Path) -> Path:
+    return save_model(tmp_path / "fc", tiny_model())
+
+
+def test_lstm_is_used_when_model_matches_and_history_suffices(tmp_path: Path) -> None:
+    cfg = ForecasterConfig(model_path=str(_saved(tmp_path)), lookback_steps=8)
+    fc = Forecaster.from_config(cfg)
+    assert fc.model is not None
+    feed(fc, [2e6])
+    assert fc.forecast_tokens(1800.0).source == "persistence"  # 1 < lstm_min_history_steps
+    feed(fc, list(1e6 * (1.5 + np.sin(np.arange(1, 20) / 8))), t0_s=STEP_S)
+    f = fc.forecast_tokens(1800.0)
+    assert f.source == "lstm" and np.isfinite(f.total_tokens) and f.total_tokens > 0
+    assert fc.status()["active"] == "lstm"
+    f3 = fc.forecast_tokens(3 * 1800.0)  # multi-step roll-out
+    assert f3.source == "lstm" and f3.total_tokens > f.total_tokens
+
+
+def test_mismatched_or_missing_model_falls_back_and_says_why(tmp_path: Path) -> None:
+    path = _saved(tmp_path)
+    fc = Forecaster.from_config(ForecasterConfig(model_path=str(path), lookback_steps=48))
+    assert fc.model is None
+    st = fc.status(0.0)
+    assert st["active"] == "prior"
+    assert (
+        "model refused" in st["reason"] and "lookback_steps is 8 in the model, 48" in st["reason"]
+    )
+    with pytest.raises(ModelFileError):
+        Forecaster.from_config(ForecasterConfig(model_path=str(path)), strict=True)
+    fc = Forecaster.from_config(ForecasterConfig(model_path=str(tmp_path / "nope.json")))
+    assert "not found" in fc.model_note
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"format": "something-else"}))
+    assert (
+        "not a coolserve forecast model"
+        in Forecaster.from_config(ForecasterConfig(model_path=str(bad))).model_note
+    )
+
+
+def test_nan_model_output_falls_back_to_ridge(tmp_path: Path) -> None:
+    cfg = ForecasterConfig(model_path=str(_saved(tmp_path)), lookback_steps=8)
+    fc = Forecaster.from_config(cfg)
+    assert fc.model is not None
+    with torch.no_grad():
+        for m in fc.model.models:
+            m.head.bias.fill_(float("nan"))
+    feed(fc, list(1000.0 + 50.0 * np.arange(20)))
+    f = fc.forecast_tokens(1800.0)
+    assert f.source == "ridge" and "lstm output was not finite" in f.reason
+    assert np.isfinite(f.total_tokens)
+
+
+def test_shipped_default_model_loads_with_the_default_config() -> None:
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("no shipped default model")
+    fc = Forecaster.from_config(ForecasterConfig())
+    assert fc.model is not None, fc.model_note
+    feed(fc, list(3e8 * (1.0 + 0.3 * np.sin(np.arange(30) / 7))))
+    f = fc.forecast_tokens(1800.0)
+    assert f.source == "lstm" and 1e8 < f.total_tokens < 1e9
+
+
+def test_observe_rejects_bad_input() -> None:
+    fc = Forecaster.from_config(NO_MODEL)
+    with pytest.raises(ValueError):
+        fc.observe(0.0, -1.0, 0.0)
+    with pytest.raises(ValueError):
+        fc.observe(0.0, float("nan"), 0.0)
+    with pytest.raises(ValueError):
+        fc.forecast_tokens(0.0)
