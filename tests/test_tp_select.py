@@ -108,6 +108,18 @@ def test_fine_demand_sweep_starts_tp8_ends_tp2():
     assert gpus == sorted(gpus, reverse=True)
 
 
+def test_modes_from_profile_carries_pools_and_limits():
+    from daemon.profile import load_default_profile
+
+    prof = load_default_profile()
+    modes = modes_from_profile(prof, u_max={2: 0.5, 4: 0.6, 8: 0.7})
+    assert [m.tp for m in modes] == list(prof.tps)
+    for m in modes:
+        assert m.capacity_tokens_per_s == prof.pool(m.tp).capacity_tokens_per_s
+        assert m.busy_power_w == prof.pool(m.tp).busy_power_w
+    assert [m.u_max for m in modes] == [0.5, 0.6, 0.7]
+
+
 def test_shipped_profile_has_the_table_v_shape():
     from daemon.profile import load_default_profile
 
@@ -248,6 +260,9 @@ def test_rack_steady_state_limits_bind_at_warm_setpoints():
     hottest = rack_hottest_gpu(rack, 27.0, 0.9, on)
     for m in warm:
         assert hottest(linear_pool_gpu_power(m)(m.u_max)) <= 55.0 + 1e-6
+    assert rack_hottest_gpu(rack, 27.0, 0.9, np.zeros(rack.n_servers, bool))(300.0) == -math.inf
+    with pytest.raises(ValueError, match="shape"):
+        rack_hottest_gpu(rack, 27.0, 0.9, [True])
     demand = 0.8 * 0.85 * 300.0 * 750.0 * 80
     assert select_tp(demand, cool, 80).feasible
     hot_d = select_tp(demand, warm, 80)

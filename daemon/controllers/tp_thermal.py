@@ -16,6 +16,7 @@ The derivation is in ``docs/tp-and-sizing.md``.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Protocol
 
@@ -71,12 +72,13 @@ def rack_hottest_gpu(
     """Hottest steady-state GPU of the active servers of a ``simplant.thermal.ZonalRack``.
 
     ``server_on``: (N,) booleans, the servers sizing keeps on. Off servers draw standby power.
+    With no server on the limit is vacuous (u_max = 1).
     """
     on = np.asarray(server_on, dtype=bool)
     if on.shape != (rack.n_servers,):
         raise ValueError(f"server_on must have shape ({rack.n_servers},), got {on.shape}")
     if not on.any():
-        raise ValueError("no active server: the thermal limit needs at least one server on")
+        return lambda gpu_power_w: -math.inf  # no GPU on: nothing can overheat
 
     def hottest_c(gpu_power_w: float) -> float:
         p = np.where(on[:, None], gpu_power_w, 0.0) * np.ones((1, rack.gpus_per_server))
