@@ -119,3 +119,33 @@ def test_load_profile_file_errors(tmp_path):
     wrong.write_text(json.dumps({"format": "coolserve-profile"}))
     with pytest.raises(ProfileError, match=r"wrong\.json: missing field"):
         load_profile(wrong)
+
+
+# -- the shipped profile is the build script's output, and has the paper's shape -----------------
+def test_shipped_profile_is_the_build_output():
+    from daemon.profiles.build_v100 import build_profile, render
+
+    assert DEFAULT_PROFILE_PATH.read_text() == render(build_profile())
+
+
+def test_shipped_profile_follows_table_i_shape():
+    p = load_default_profile()
+    for c in CLASSES:
+        lat = {tp: p.dvfs_table(tp, c).latency_s for tp in p.tps}
+        assert np.all(lat[2] > lat[4]) and np.all(lat[4] > lat[8])  # TP2 > TP4 > TP8
+        # Table I: per-GPU power nearly independent of TP (pool power TP8 ~ 4 x TP2).
+        np.testing.assert_allclose(
+            p.dvfs_table(8, c).power_w, p.dvfs_table(2, c).power_w, rtol=0.05
+        )
+    assert p.pool(8).busy_power_w == pytest.approx(4 * p.pool(2).busy_power_w, rel=0.02)
+    # Capacity per GPU grows with TP (KV-cache headroom); TP8 is the sizing reference.
+    per_gpu = [p.pool(tp).capacity_tokens_per_s / tp for tp in p.tps]
+    assert per_gpu[0] < per_gpu[1] <= per_gpu[2]
+
+
+def test_latency_bounds_admit_low_clocks():
+    # Every profiled row meets its class bound, so DVFS may choose the lowest clock.
+    p = load_default_profile()
+    for tp in p.tps:
+        for c in CLASSES:
+            assert p.dvfs_table(tp, c).latency_s.max() <= p.latency_bound_s[c]
