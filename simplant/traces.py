@@ -13,7 +13,8 @@ that request's wall-clock time (``None`` for numeric time columns). Parsing is v
 what is wrong, and nothing is returned, so a bad file never loads half-way.
 
 Unsorted times are rejected by default (the error names the first line that goes back in time);
-``on_unsorted="sort"`` sorts instead, stably, so requests with equal times keep file order.
+``on_unsorted="sort"`` sorts instead, stably, so requests with equal times keep file order, and
+the origin becomes the earliest row.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import math
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
@@ -395,9 +396,9 @@ def read_csv(
     perm = _order(table, t_s, on_unsorted)
     if perm is not None:
         t_s, ctx, gen = t_s[perm], ctx[perm], gen[perm]
+        if start is not None:  # the origin moves to the earliest row
+            start = start + timedelta(seconds=float(t_s[0]))
         t_s = t_s - t_s[0]
-        if start is not None and time_format == "iso":
-            start = None  # the first row is no longer the origin; keep no misleading stamp
     return Trace(t_s, ctx, gen, source=str(p), start_timestamp=start)
 
 

@@ -111,6 +111,7 @@ def test_unsorted_rows_sort_stably_when_asked(tmp_path: Path) -> None:
     tr = read_azure_csv(_write(tmp_path, HEADER + "\n".join(rows) + "\n"), on_unsorted="sort")
     assert tr.context_tokens.tolist() == [374, 7, 396]  # equal times keep file order
     assert tr.arrival_s[0] == 0.0 and np.all(np.diff(tr.arrival_s) >= 0)
+    assert tr.start_timestamp == datetime(2023, 11, 16, 18, 15, 46, 680590)  # earliest row
 
 
 def test_generic_csv_seconds_and_extra_columns(tmp_path: Path) -> None:
