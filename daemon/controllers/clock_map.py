@@ -104,6 +104,8 @@ class ClockMap:
         lat, pw, temp = self.collapse(latency_s), self.collapse(power_w), self.collapse(temp_c)
         return DvfsRows(self.applied_mhz, lat, pw, temp)
 
+    dvfs_table = dvfs_rows  # alias used by daemon/core
+
     def describe(self) -> list[str]:
         """One line per requested level, plus one per collapsed group (for the start-up log)."""
         lines = [lv.describe() for lv in self.levels]

@@ -176,6 +176,10 @@ class DvfsRows:
         return self.clocks_mhz.index(int(clock_mhz))
 
 
+DvfsTable = DvfsRows
+"""Alias of :class:`DvfsRows` (not :class:`daemon.profile.DvfsTable`, the file's raw arrays)."""
+
+
 def decide_clock(
     clocks_mhz: Sequence[int],
     latency_s: Sequence[float],
