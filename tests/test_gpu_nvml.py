@@ -90,6 +90,16 @@ def test_backend_opens_selected_devices_and_shuts_down_once(nv: Any) -> None:
     assert len(NvmlGpuBackend().gpus()) == 4
 
 
+def test_backend_from_config_uses_memory_clock(nv: Any) -> None:
+    from daemon.config import GpuAdapterConfig
+
+    nv.nvmlDeviceGetSupportedMemoryClocks.return_value = [810, 877]
+    cfg = GpuAdapterConfig(adapter="nvml", device_indices=(2,), memory_clock_mhz=810)
+    (g,) = NvmlGpuBackend.from_config(cfg).gpus()
+    assert g.index == 2 and g.supported_graphics_clocks_mhz()[0] == 1530
+    nv.nvmlDeviceGetSupportedGraphicsClocks.assert_called_once_with("h2", 810)
+
+
 def test_backend_init_failures_are_typed(nv: Any) -> None:
     nv.nvmlInit.side_effect = err(pynvml.NVML_ERROR_DRIVER_NOT_LOADED)
     with pytest.raises(GpuInitError, match="nvidia-smi"):

@@ -101,9 +101,10 @@ def map_nvml_error(e: pynvml.NVMLError, gpu_index: int | None, what: str) -> Gpu
 class NvmlGpu(Gpu):
     """One NVIDIA GPU behind an NVML handle."""
 
-    def __init__(self, index: int, handle: Any) -> None:
+    def __init__(self, index: int, handle: Any, memory_clock_mhz: int | None = None) -> None:
         self.index = int(index)
         self._handle = handle
+        self._memory_clock_mhz = memory_clock_mhz  # None: the highest supported
         self._graphics_by_mem: dict[int, tuple[int, ...]] = {}
         self._locked: object = _UNKNOWN  # (min, max), None (reset) or _UNKNOWN
         self._power_limit_w: float | None = None
@@ -123,7 +124,10 @@ class NvmlGpu(Gpu):
         return tuple(sorted({int(m) for m in mem}, reverse=True))
 
     def supported_graphics_clocks_mhz(self, memory_clock_mhz: int | None = None) -> tuple[int, ...]:
-        """Legal graphics clocks at ``memory_clock_mhz`` (default: the highest), descending."""
+        """Legal graphics clocks at ``memory_clock_mhz`` (default: the configured memory clock,
+        else the highest), descending."""
+        if memory_clock_mhz is None:
+            memory_clock_mhz = self._memory_clock_mhz
         if memory_clock_mhz is None:
             mems = self.supported_memory_clocks_mhz()
             if not mems:
@@ -269,7 +273,9 @@ class NvmlGpu(Gpu):
 class NvmlGpuBackend(GpuBackend):
     """All (or the selected) NVIDIA GPUs of the node. Close it (or use ``with``) to shut NVML."""
 
-    def __init__(self, device_indices: Sequence[int] | None = None) -> None:
+    def __init__(
+        self, device_indices: Sequence[int] | None = None, memory_clock_mhz: int | None = None
+    ) -> None:
         try:
             pynvml.nvmlInit()
         except pynvml.NVMLError as e:
@@ -295,12 +301,18 @@ class NvmlGpuBackend(GpuBackend):
                 NvmlGpu(
                     int(i),
                     _nvml(int(i), "opening the device", pynvml.nvmlDeviceGetHandleByIndex, int(i)),
+                    memory_clock_mhz,
                 )
                 for i in indices
             ]
         except BaseException:
             self.close()
             raise
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> NvmlGpuBackend:
+        """From a ``GpuAdapterConfig`` (``device_indices``, ``memory_clock_mhz``)."""
+        return cls(cfg.device_indices, getattr(cfg, "memory_clock_mhz", None))
 
     def gpus(self) -> list[Gpu]:
         return list(self._gpus)
