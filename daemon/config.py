@@ -87,6 +87,9 @@ class TpConfig(_Section):
     min_pools: int = Field(1, ge=0, le=64)
     # Power charged for a starting pool during reconfig_cost_s: its profiled busy or idle power.
     reconfig_power: Literal["busy", "idle"] = "busy"
+    # Host-side power of one pool's server process, per pool in the MILP objective (breaks
+    # near-ties between e.g. one TP8 and two TP4 pools toward fewer processes).
+    pool_overhead_w: float = Field(1.0, ge=0.0, le=1000.0)
 
 
 class SizingConfig(_Section):

@@ -32,6 +32,7 @@ from daemon.controllers.tp_thermal import (
 from simplant.params import GpuThermalParams, PlantParams
 
 IDLE_GPU_W = 20.0
+POOL_W = 1.0  # per-pool overhead in the objective (the default)
 # Shipped-like V100 pools: power from Table I (150k-token row: 140 / 289 / 581 W per pool),
 # capacity per GPU rising with TP (500 / 625 / 750 tokens/s per GPU).
 V100 = [
@@ -140,7 +141,7 @@ def _brute_force(demand, modes, budget, headroom, idle_w, min_pools):
         if budget >= min_pools * min(tps) and sum(ys) < min_pools:
             continue
         ev = evaluate_mix(c, modes, demand, budget, 300.0, headroom, idle_w, True)
-        cost = ev.power_w + 1e-3 * sum(ys)
+        cost = ev.power_w + POOL_W * sum(ys)
         if ev.covers and ev.thermal_ok and (best is None or cost < best[0] - 1e-9):
             best = (cost, c)
         cap = ev.thermal_tokens
@@ -164,13 +165,15 @@ def test_milp_matches_brute_force(caps, powers, umax, budget, frac, solver):
         for t, c, p, u in zip((2, 4, 8), caps, powers, umax, strict=True)
     ]
     demand = frac * 0.85 * 300.0 * max(caps) * max(budget, 2) / 2
-    d = select_tp(demand, modes, budget, idle_gpu_power_w=10.0, solver=solver)
+    d = select_tp(
+        demand, modes, budget, idle_gpu_power_w=10.0, solver=solver, pool_overhead_w=POOL_W
+    )
     best, best_cap = _brute_force(demand, modes, budget, 0.15, 10.0, 1)
     assert d.feasible == (best is not None)
     ev = evaluate_mix(d.counts, modes, demand, budget, 300.0, 0.15, 10.0, True)
     assert ev.within_budget
     if best is not None:
-        assert ev.power_w + 1e-3 * sum(d.counts.values()) == pytest.approx(best[0], abs=1e-6)
+        assert ev.power_w + POOL_W * sum(d.counts.values()) == pytest.approx(best[0], abs=1e-6)
     else:
         assert ev.thermal_tokens == pytest.approx(best_cap, rel=1e-9, abs=1e-6)
         assert "max-capacity" in d.reason
@@ -298,6 +301,11 @@ def test_should_switch_economics():
     # A restart as long as the window leaves no time to save anything.
     ok, _ = should_switch({8: 1}, target, 300.0, 300.0, V100, 0.6e6, 8, 0.15, IDLE_GPU_W)
     assert not ok
+
+
+def test_pools_of_a_mode_outside_the_profile_are_replaced():
+    w = decide_tp_window(0.6e6, V100, 8, {1: 2}, idle_gpu_power_w=IDLE_GPU_W)
+    assert w.switch and "not in tp.modes" in w.reason and w.counts == {2: 0, 4: 1, 8: 0}
 
 
 def test_solver_choice_and_config_entry_point():

@@ -2,14 +2,15 @@
 
 Every window (5 min) :func:`decide_tp_window` chooses integers Y_m (pools of TP degree m) that
 
-    minimize   sum_m (P_m - k * m * p_idle) Y_m          (GPU power of the active cluster, W)
+    minimize   sum_m (P_m - k * m * p_idle + o) Y_m      (power of the active cluster, W)
     subject to sum_m (1 - h) C_m Y_m >= L                 (coverage with utilisation headroom h)
                sum_m u_max,m C_m Y_m >= L                 (thermal: GPUs stay <= theta_max)
                sum_m m Y_m <= G_max                       (GPU budget from sizing)
                sum_m Y_m >= min_pools                     (somewhere to send requests)
 
 with P_m the busy power of one TP_m pool, C_m its capacity in tokens per window, p_idle the power of
-a GPU that is on but in no pool (k = 1 when ``count_idle_gpus``), L the forecast tokens of the
+a GPU that is on but in no pool (k = 1 when ``count_idle_gpus``), o the host-side overhead of one
+pool's server process (``pool_overhead_w``), L the forecast tokens of the
 window and u_max,m the thermal utilisation limit from :mod:`daemon.controllers.tp_thermal`. The
 derivation and the solver choice are in ``docs/tp-and-sizing.md``. Then :func:`should_switch` weighs
 the switch's saving over the window against the restart cost of the pools it must start.
@@ -32,7 +33,7 @@ SolverName = Literal["cbc", "highs", "auto"]
 # Measured in docs/tp-and-sizing.md: HiGHS in-process with one thread (~1 ms per solve) beats
 # CBC, whose process spawn costs 4-15 ms per solve on this 3-variable MILP.
 AUTO_SOLVER: Literal["cbc", "highs"] = "highs"
-# Tie-break: per pool, prefer fewer pools (fewer processes) between equal-power mixes (W).
+# Smallest per-pool objective term: between equal-power mixes, fewer pools (processes) win (W).
 _POOL_TIE_BREAK_W = 1e-3
 # Coverage is met to within half a token: far above solver tolerances, far below any demand.
 _TOKEN_TOL = 0.5
@@ -254,6 +255,7 @@ def _select_tp(
     count_idle_gpus: bool = True,
     min_pools: int = 1,
     solver: SolverName = "auto",
+    pool_overhead_w: float = 1.0,
 ) -> TpDecision:
     pm = _mode_map(modes)
     if gpu_budget < 0:
@@ -266,6 +268,7 @@ def _select_tp(
     cap = {m: pm[m].capacity_tokens_per_s * window_s for m in tps}
     cost = {m: _pool_cost_w(pm[m], idle_gpu_power_w, count_idle_gpus) for m in tps}
     pools_min = min_pools if gpu_budget >= min_pools * min(tps) else 0
+    per_pool_w = max(pool_overhead_w, _POOL_TIE_BREAK_W)
 
     def decision(counts: dict[int, int], feasible: bool, reason: str) -> TpDecision:
         ev = evaluate_mix(
@@ -301,7 +304,7 @@ def _select_tp(
         need = _need_tokens(forecast_tokens)
         prob = pulp.LpProblem("tp_window", pulp.LpMinimize)
         y = variables(prob)
-        prob += pulp.lpSum((cost[m] + _POOL_TIE_BREAK_W) * y[m] for m in tps)
+        prob += pulp.lpSum((cost[m] + per_pool_w) * y[m] for m in tps)
         prob += pulp.lpSum((1.0 - headroom_frac) * cap[m] * y[m] for m in tps) >= need, "coverage"
         prob += pulp.lpSum(pm[m].u_max * cap[m] * y[m] for m in tps) >= need, "thermal"
         sol = _solve(prob, y, name, used)
@@ -322,7 +325,7 @@ def _select_tp(
     best_cap = sum(eff[m] * best[m] for m in tps)
     prob2 = pulp.LpProblem("tp_max_capacity_min_power", pulp.LpMinimize)
     y2 = variables(prob2)
-    prob2 += pulp.lpSum((cost[m] + _POOL_TIE_BREAK_W) * y2[m] for m in tps)
+    prob2 += pulp.lpSum((cost[m] + per_pool_w) * y2[m] for m in tps)
     prob2 += pulp.lpSum(eff[m] * y2[m] for m in tps) >= best_cap - _TOKEN_TOL, "capacity"
     counts = _solve(prob2, y2, name, used) or best
     if not demand_ok:
@@ -349,11 +352,14 @@ def select_tp(
     count_idle_gpus: bool = True,
     min_pools: int = 1,
     solver: SolverName = "auto",
+    pool_overhead_w: float = 1.0,
 ) -> TpDecision:
     """Solve eq. 8 for one window. Never raises on infeasible demand: returns the max-capacity mix.
 
     ``forecast_tokens``: L_w, tokens expected in the window. ``gpu_budget``: G_max (GPUs of the
-    active servers). Capacities are ``capacity_tokens_per_s * window_s``. If no solver answers,
+    active servers). Capacities are ``capacity_tokens_per_s * window_s``. ``pool_overhead_w``:
+    host-side power of one pool's server process, added per pool to the objective only (not to
+    ``power_w``); it also breaks near-ties toward fewer pools. If no solver answers,
     the decision has ``solved=False`` and no pools; :func:`decide_tp_window` then keeps the
     current mix.
     """
@@ -368,6 +374,7 @@ def select_tp(
             count_idle_gpus,
             min_pools,
             solver,
+            pool_overhead_w,
         )
     except _SolverError as e:
         tps = sorted(_mode_map(modes))
@@ -433,8 +440,9 @@ def _switch_rule(
     reconfig_power: Literal["busy", "idle"],
 ) -> tuple[bool, str, float, float, MixEval]:
     pm = _mode_map(modes)
+    foreign = sorted(m for m, n in current_counts.items() if n and m not in pm)
     cur = evaluate_mix(
-        current_counts,
+        {m: n for m, n in current_counts.items() if m in pm},
         modes,
         forecast_tokens,
         gpu_budget,
@@ -461,6 +469,8 @@ def _switch_rule(
 
     if not target.solved:
         return out(False, f"keeping the current mix: {target.reason}")
+    if foreign:
+        return out(True, f"the current mix runs TP degrees {foreign} that are not in tp.modes")
     if cur.counts == target.counts:
         return out(False, "already running the target mix")
     better = target.usable_tokens > cur.usable_tokens
@@ -490,6 +500,7 @@ def decide_tp_window(
     min_pools: int = 1,
     reconfig_power: Literal["busy", "idle"] = "busy",
     solver: SolverName = "auto",
+    pool_overhead_w: float = 1.0,
 ) -> TpWindowDecision:
     """The daemon's entry point every window: solve eq. 8, then apply the reconfiguration rule."""
     target = select_tp(
@@ -502,6 +513,7 @@ def decide_tp_window(
         count_idle_gpus=count_idle_gpus,
         min_pools=min_pools,
         solver=solver,
+        pool_overhead_w=pool_overhead_w,
     )
     switch, reason, saving_j, cost_j, cur = _switch_rule(
         current_counts,
@@ -549,4 +561,5 @@ def decide_tp_window_from_config(
         min_pools=tp.min_pools,
         reconfig_power=tp.reconfig_power,
         solver=tp.solver,
+        pool_overhead_w=tp.pool_overhead_w,
     )
