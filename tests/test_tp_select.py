@@ -250,8 +250,8 @@ def test_cold_zone_limits_fall_as_the_cold_zone_warms():
 
 
 def test_rack_steady_state_limits_bind_at_warm_setpoints():
-    thermal = pytest.importorskip("simplant.thermal")
     from daemon.controllers.tp_thermal import rack_hottest_gpu, thermal_modes
+    from simplant import thermal
 
     # Pools drawing ~250 W per GPU when busy: hot enough for the limit to bind.
     modes = [ModeProfile(t, 750.0 * t, 250.0 * t, 60.0 * t) for t in (2, 4, 8)]
@@ -350,3 +350,20 @@ def test_solver_error_falls_back_to_the_next_solver(monkeypatch):
     assert not d.feasible and not d.solved and "solver error" in d.reason
     w = decide_tp_window(0.6e6, V100, 8, {8: 1}, idle_gpu_power_w=IDLE_GPU_W, solver="highs")
     assert not w.switch and w.counts == {2: 0, 4: 0, 8: 1} and "keeping" in w.reason
+
+
+def test_limits_from_the_plant_power_fit_follow_the_cooling():
+    from daemon.controllers.tp_thermal import plant_gpu_power, thermal_modes
+    from simplant.thermal import ZonalRack
+
+    plant = PlantParams()
+    rack = ZonalRack(plant)
+    on = np.ones(rack.n_servers, dtype=bool)
+    power = {m.tp: plant_gpu_power(plant.gpu_power, 1312.0) for m in V100}
+    limits = [
+        [m.u_max for m in thermal_modes(V100, rack, sup, air, on, 50.0, power)]
+        for sup, air in [(18.0, 3.0), (24.0, 1.5), (27.0, 0.9)]
+    ]
+    for m in range(3):
+        assert limits[0][m] >= limits[1][m] >= limits[2][m]
+    assert limits[2][0] < 1.0

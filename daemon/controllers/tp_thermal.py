@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from daemon.controllers.tp_select import ModeProfile
-from simplant.params import GpuThermalParams
+from simplant.params import GpuPowerParams, GpuThermalParams
 
 # Temperature (deg C) of the hottest GPU when every active GPU draws this power (W).
 HottestGpuFn = Callable[[float], float]
@@ -61,6 +61,13 @@ def clocked_gpu_power(
 ) -> GpuPowerAtUtilFn:
     """GPU power from a P_GPU(f_mhz, U) model (e.g. simplant's fit) at a pool's clock."""
     return lambda u: float(power_w(clock_mhz, u))
+
+
+def plant_gpu_power(params: GpuPowerParams, clock_mhz: float) -> GpuPowerAtUtilFn:
+    """simplant's fitted P_GPU(f, U) (``simplant.gpu_power.gpu_power_w``) at a pool's clock."""
+    from simplant.gpu_power import gpu_power_w
+
+    return lambda u: float(gpu_power_w(clock_mhz, u, params))
 
 
 def rack_hottest_gpu(
