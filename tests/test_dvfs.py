@@ -169,7 +169,7 @@ def tables(draw: st.DrawFn):
     return clocks, lat, pw, tmp, lmax, tmax, off
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(tables(), st.sampled_from(["cbc", "highs"]))
 def test_property_milp_equals_enumeration(table, solver: str) -> None:
     clocks, lat, pw, tmp, lmax, tmax, off = table

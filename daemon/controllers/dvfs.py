@@ -149,9 +149,16 @@ class DvfsRows:
         return self._infeasible(lat_b, tmp_b, latency_max_s, temp_max_c, temp_offset_c)
 
     def _infeasible(
-        self, lat_b: int, tmp_b: int, latency_max_s: float, temp_max_c: float, offset_c: float
+        self,
+        lat_b: int,
+        tmp_b: int,
+        latency_max_s: float,
+        temp_max_c: float,
+        offset_c: float,
+        safe_index: int | None = None,
     ) -> DvfsDecision:
-        s = self._safest
+        """The safest row (``safe_index``, else the precomputed one) with the reason."""
+        s = self._safest if safe_index is None else self._rows[safe_index]
         lat_ok = [r for r in self._rows if r[1] <= lat_b]
         if not lat_ok:
             reason = (
@@ -223,7 +230,7 @@ def _lex_solve(
     objectives: Sequence[int],
     solver: Any,
 ) -> int | None:
-    """Lexicographic binary MILP over one-hot ``x``; returns the chosen row index or None.
+    """Lexicographic binary MILP over one-hot ``x``: the chosen row, or None if infeasible.
 
     ``rows`` hold integer columns; ``bounds`` are (column, limit) constraints
     ``sum_f rows[f][column] x_f <= limit``; ``objectives`` are columns minimised in turn, each
@@ -244,9 +251,11 @@ def _lex_solve(
             prob.setObjective(pulp.lpSum(r[col] * xi for r, xi in zip(rows, x, strict=True)))
         else:  # all-zero objective: use sum(x) == 1, constant on the feasible set (PuLP would
             prob.setObjective(pulp.lpSum(x))  # otherwise write a dummy column CBC rejects)
-        status = prob.solve(solver)
-        if pulp.LpStatus[status] != "Optimal":
+        status = pulp.LpStatus[prob.solve(solver)]
+        if status == "Infeasible" and chosen is None:
             return None
+        if status != "Optimal":
+            raise RuntimeError(f"DVFS MILP: solver {solver.name} returned status {status!r}")
         values = [xi.value() or 0.0 for xi in x]
         chosen = max(range(len(rows)), key=lambda i: values[i])
         # Next stage: only rows that reach this optimum (x_f = 0 elsewhere; exact for one-hot).
@@ -256,6 +265,10 @@ def _lex_solve(
                 xi.upBound = 0
         if sum(1 for xi in x if xi.upBound != 0) == 1:
             break  # a single candidate left: later stages cannot change the choice
+    assert chosen is not None
+    for col, limit in bounds:  # exact check of the solver's answer on the integer data
+        if rows[chosen][col] > limit:
+            raise RuntimeError(f"DVFS MILP: solver {solver.name} returned a row over a bound")
     return chosen
 
 
@@ -302,16 +315,10 @@ def decide_clock_milp(
             table.latency_s[idx],
             table.temp_c[idx] + temp_offset_c,
         )
-    safe = _lex_solve(rows, [], [2, 3, 0], s)
+    safe = _lex_solve(rows, [], [2, 3, 0], s)  # lowest latency, temperature, clock
     if safe is None:  # an unconstrained one-hot problem is always feasible
-        raise RuntimeError("MILP solver failed on the unconstrained fallback problem")
-    fallback = table._infeasible(lat_b, tmp_b, latency_max_s, temp_max_c, temp_offset_c)
-    if fallback.clock_mhz != table.clocks_mhz[safe]:
-        raise RuntimeError(
-            f"MILP fallback {table.clocks_mhz[safe]} MHz disagrees with enumeration "
-            f"{fallback.clock_mhz} MHz"
-        )
-    return fallback
+        raise RuntimeError("DVFS MILP: solver failed on the unconstrained fallback problem")
+    return table._infeasible(lat_b, tmp_b, latency_max_s, temp_max_c, temp_offset_c, safe)
 
 
 def temperature_offset_c(
