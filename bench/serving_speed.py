@@ -1,7 +1,9 @@
 """Time PoolBank.advance for 10-40 TP8/TP4/TP2 pools at ~85 % load (Azure-like token mix).
 
-Prints one JSON object as its last line: advance_p50_us, advance_p99_us (over all pool counts),
-plus per-pool-count medians and the mean number of jobs in flight per pool.
+Prints one JSON object as its last line: advance_p50_us, advance_p99_us (wall time over all pool
+counts), the same in thread CPU time (advance_cpu_*), per-pool-count medians and the mean number
+of jobs in flight per pool. Arrivals per step follow the pools' capacities (~100 per step for 20
+pools), so each step admits, prefills and finishes many jobs.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 from simplant.serving_model import PoolBank, ServingModel
 
 
-def _run(n_pools: int, steps: int, load: float, seed: int) -> tuple[np.ndarray, float]:
+def _run(n_pools: int, steps: int, load: float, seed: int) -> tuple[np.ndarray, np.ndarray, float]:
     model = ServingModel()
     p = model.p
     bank = PoolBank(model, max_pools=n_pools)
@@ -31,6 +33,7 @@ def _run(n_pools: int, steps: int, load: float, seed: int) -> tuple[np.ndarray, 
     rng = np.random.default_rng(seed)
     clock = np.full(n_pools, 1312.0)
     times = np.empty(steps)
+    cpu = np.empty(steps)
     jid = 0
     in_flight = 0.0
     for s in range(steps):
@@ -42,11 +45,13 @@ def _run(n_pools: int, steps: int, load: float, seed: int) -> tuple[np.ndarray, 
                 gen = int(rng.lognormal(4.3, 1.0)) + 1
                 bank.admit(int(i), jid, now + float(rng.random()), min(ctx, 8000), min(gen, 1500))
                 jid += 1
+        c = time.thread_time_ns()
         t = time.perf_counter_ns()
         bank.advance(now, 1.0, clock)
         times[s] = (time.perf_counter_ns() - t) / 1e3
+        cpu[s] = (time.thread_time_ns() - c) / 1e3
         in_flight += sum(bank.in_flight(i) for i in range(n_pools)) / n_pools
-    return times, in_flight / steps
+    return times, cpu, in_flight / steps
 
 
 def main() -> None:
@@ -56,16 +61,22 @@ def main() -> None:
     ap.add_argument("--load", type=float, default=0.85)
     args = ap.parse_args()
     out: dict[str, float] = {}
-    all_t = []
+    all_t, all_c = [], []
     for n in (10, 20, 40):
-        t, jobs = _run(n, args.steps, args.load, seed=n)
-        t = t[200:]  # skip the warm-up while queues fill
+        t, c, jobs = _run(n, args.steps, args.load, seed=n)
+        t, c = t[200:], c[200:]  # skip the warm-up while queues fill
         all_t.append(t)
+        all_c.append(c)
         out[f"p50_us_{n}_pools"] = round(float(np.percentile(t, 50)), 1)
+        out[f"cpu_p50_us_{n}_pools"] = round(float(np.percentile(c, 50)), 1)
         out[f"jobs_per_pool_{n}_pools"] = round(jobs, 1)
     t = np.concatenate(all_t)
+    c = np.concatenate(all_c)
     out["advance_p50_us"] = round(float(np.percentile(t, 50)), 1)
     out["advance_p99_us"] = round(float(np.percentile(t, 99)), 1)
+    # Thread CPU time: robust to other processes on a shared machine.
+    out["advance_cpu_p50_us"] = round(float(np.percentile(c, 50)), 1)
+    out["advance_cpu_p99_us"] = round(float(np.percentile(c, 99)), 1)
     if not args.json:
         for k, v in out.items():
             print(f"{k}: {v}")

@@ -330,8 +330,10 @@ def _seg_cumsum(x: np.ndarray, first: np.ndarray) -> np.ndarray:
     return c - np.maximum.accumulate(np.where(first, excl, 0.0))
 
 
-# waiting-queue columns
+# waiting-queue columns: pool, job id, arrival, ctx, gen, KV reserve
 _WP, _WJ, _WA, _WC, _WG, _WR = range(6)
+# running-job columns: pool, job id, arrival, ctx + gen, KV reserve, tokens left, first token
+_RP, _RJ, _RA, _RT, _RR, _RL, _RF = range(7)
 
 
 class PoolBank:
@@ -369,19 +371,11 @@ class PoolBank:
         self._n_in = [0] * n
         self._active = [False] * n
         self._pending: list[tuple[int, int, float, float, float]] = []
-        # waiting queue: (k, 6) rows pool, job id, arrival, ctx, gen, reserve; FIFO per pool
-        self._w = np.zeros((max(16, capacity_jobs), 6))
+        cap = max(16, int(capacity_jobs))
+        self._w = np.zeros((cap, 6))  # waiting, FIFO per pool
         self._nw = 0
-        # running jobs, unordered
-        cap = max(16, capacity_jobs)
-        self._r_pool = np.zeros(cap, dtype=np.int64)
-        self._r_jid = np.zeros(cap, dtype=np.int64)
-        self._r_arr = np.zeros(cap)
-        self._r_ctx = np.zeros(cap)
-        self._r_gen = np.zeros(cap)
-        self._r_res = np.zeros(cap)
-        self._r_left = np.zeros(cap)
-        self._r_first = np.zeros(cap)
+        self._r = np.zeros((cap, 7))  # running, unordered
+        self._rp = np.zeros(cap, dtype=np.int64)  # running pool index (int copy of _RP)
         self._nr = 0
         self._empty_i = np.zeros(0, dtype=np.int64)
         self._empty_f = np.zeros(0)
@@ -445,25 +439,6 @@ class PoolBank:
         w[:, _WR] = np.minimum(ctx + self._gen_frac * gen, self.kv_cap[new[:, 0].astype(np.int64)])
         self._nw = need
 
-    def _grow_running(self, need: int) -> None:
-        cap = self._r_pool.shape[0]
-        while cap < need:
-            cap *= 2
-        for name in (
-            "_r_pool",
-            "_r_jid",
-            "_r_arr",
-            "_r_ctx",
-            "_r_gen",
-            "_r_res",
-            "_r_left",
-            "_r_first",
-        ):
-            a = getattr(self, name)
-            b = np.zeros(cap, dtype=a.dtype)
-            b[: self._nr] = a[: self._nr]
-            setattr(self, name, b)
-
     # -- simulation --------------------------------------------------------------------------
     def advance(self, now_s: float, dt_s: float, clock_mhz: np.ndarray) -> StepResult:
         """Simulate [now_s, now_s + dt_s) at per-pool applied clocks ``clock_mhz`` (MHz)."""
@@ -474,135 +449,146 @@ class PoolBank:
         flops = self._flops_g * f
         t0 = np.maximum(now_s, self.busy_until)
         nr = self._nr
-        rp = self._r_pool[:nr]
-        n_run = np.bincount(rp, minlength=n).astype(float)
-        pf_busy = np.zeros(n)
-        tokens = np.zeros(n)
+        n_run = np.bincount(self._rp[:nr], minlength=n)
+        pf_busy = tokens = None
         if self._pending:
             self._take_pending()
         nw = self._nw
+        waiting = None
         if nw:
             w = self._w[:nw]
             order = np.argsort(w[:, _WP], kind="stable")
             ws = w[order]
             wp = ws[:, _WP].astype(np.int64)
-            first = np.empty(nw, dtype=bool)
-            first[0] = True
-            np.not_equal(wp[1:], wp[:-1], out=first[1:])
-            res = np.where(ws[:, _WA] < t_end, ws[:, _WR], 1e30)
-            used = np.bincount(rp, self._r_res[:nr], minlength=n)
-            cum = _seg_cumsum(res, first)
-            rank = _seg_cumsum(np.ones(nw), first)
-            adm = (cum <= (self.kv_cap - used)[wp] + 1e-6) & (rank <= (self._max_seqs - n_run)[wp])
-            k = int(np.count_nonzero(adm))
+            cnt = np.bincount(wp, minlength=n)
+            eligible = ws[:, _WA] < t_end
+            all_elig = bool(eligible.all())
+            res = ws[:, _WR]
+            used = np.bincount(self._rp[:nr], self._r[:nr, _RR], minlength=n)
+            free = self.kv_cap - used
+            room = self._max_seqs - n_run
+            if (
+                all_elig
+                and bool(np.all(np.bincount(wp, res, minlength=n) <= free + 1e-6))
+                and bool(np.all(cnt <= room))
+            ):
+                adm = None  # everything waiting fits: admit all
+                k = nw
+            else:
+                first = np.empty(nw, dtype=bool)
+                first[0] = True
+                np.not_equal(wp[1:], wp[:-1], out=first[1:])
+                r_el = np.where(eligible, res, 1e30)
+                adm = (_seg_cumsum(r_el, first) <= free[wp] + 1e-6) & (
+                    _seg_cumsum(np.ones(nw), first) <= room[wp]
+                )
+                k = int(np.count_nonzero(adm))
             if k:
-                a = ws[adm]
-                ap = wp[adm]
+                a = ws if adm is None else ws[adm]
+                ap = wp if adm is None else wp[adm]
+                first_a = np.empty(k, dtype=bool)
+                first_a[0] = True
+                np.not_equal(ap[1:], ap[:-1], out=first_a[1:])
                 c = a[:, _WC]
                 own = (self._flop_tok * c + self._flop_ctx2 * c * c) / flops[ap]
-                first_a = first[adm] if k == nw else np.r_[True, ap[1:] != ap[:-1]]
-                cum_c = _seg_cumsum(c, first_a)
-                cost = _seg_cumsum(own, first_a) + fixed[ap] * np.ceil(cum_c / self._mbt)
                 fx = fixed[ap]
+                cost = _seg_cumsum(own, first_a) + fx * np.ceil(_seg_cumsum(c, first_a) / self._mbt)
                 t_first = np.maximum(a[:, _WA] + own + fx, t0[ap] + cost)
                 c_pool = np.bincount(ap, c, minlength=n)
+                n_adm = np.bincount(ap, minlength=n)
                 pf_busy = np.bincount(ap, own, minlength=n) + fixed * np.ceil(c_pool / self._mbt)
-                tokens = c_pool + np.bincount(ap, minlength=n)
-                n_run = n_run + np.bincount(ap, minlength=n)
-                if nr + k > self._r_pool.shape[0]:
-                    self._grow_running(nr + k)
-                sl = slice(nr, nr + k)
-                self._r_pool[sl] = ap
-                self._r_jid[sl] = a[:, _WJ]
-                self._r_arr[sl] = a[:, _WA]
-                self._r_ctx[sl] = c
-                self._r_gen[sl] = a[:, _WG]
-                self._r_res[sl] = a[:, _WR]
-                self._r_left[sl] = a[:, _WG] - 1.0
-                self._r_first[sl] = t_first
-                nr += k
-                self._nr = nr
-                rest = ws[~adm]
-                self._nw = rest.shape[0]
-                self._w[: self._nw] = rest
+                tokens = c_pool + n_adm
+                n_run = n_run + n_adm
+                need = nr + k
+                if need > self._r.shape[0]:
+                    grow = max(need, 2 * self._r.shape[0])
+                    r_new = np.zeros((grow, 7))
+                    r_new[:nr] = self._r[:nr]
+                    rp_new = np.zeros(grow, dtype=np.int64)
+                    rp_new[:nr] = self._rp[:nr]
+                    self._r, self._rp = r_new, rp_new
+                blk = self._r[nr:need]
+                blk[:, :3] = a[:, :3]
+                blk[:, _RT] = c + a[:, _WG]
+                blk[:, _RR] = a[:, _WR]
+                blk[:, _RL] = a[:, _WG] - 1.0
+                blk[:, _RF] = t_first
+                self._rp[nr:need] = ap
+                nr = self._nr = need
+                if adm is None:
+                    self._nw = 0
+                    waiting = np.zeros(n, dtype=np.int64)
+                else:
+                    rest = ws[~adm]
+                    self._nw = rest.shape[0]
+                    self._w[: self._nw] = rest
+                    waiting = cnt - n_adm
             else:
                 self._w[:nw] = ws
-            waiting = np.bincount(self._w[: self._nw, _WP].astype(np.int64), minlength=n)
-        else:
+                waiting = cnt
+        if waiting is None:
             waiting = np.zeros(n, dtype=np.int64)
+        if pf_busy is None:
+            pf_busy = np.zeros(n)
+            tokens = np.zeros(n)
 
         if nr == 0:
             self.busy_until = np.where(pf_busy > 0, t0 + pf_busy, self.busy_until)
             busy = np.minimum(np.maximum(self.busy_until, now_s), t_end) - np.minimum(t0, t_end)
             e = self._empty_f
             return StepResult(
-                self._empty_i,
-                self._empty_i,
-                e,
-                e,
-                e,
-                busy / dt_s,
-                np.zeros(n, dtype=np.int64),
-                waiting,
-                tokens,
-            )
+                self._empty_i, self._empty_i, e, e, e, busy / dt_s,
+                np.zeros(n, dtype=np.int64), waiting, tokens,
+            )  # fmt: skip
 
         # Decode for the rest of the interval: the interval's prefill work comes first (running
         # decodes stall meanwhile); a new job decodes from its first token on.
-        rp = self._r_pool[:nr]
-        left = self._r_left[:nr]
-        first_t = self._r_first[:nr]
-        kv = np.bincount(rp, self._r_ctx[:nr] + self._r_gen[:nr] - left, minlength=n)
+        r = self._r[:nr]
+        rp = self._rp[:nr]
+        left = r[:, _RL]
+        kv = np.bincount(rp, r[:, _RT] - left, minlength=n)
         step = fixed + n_run * (self._per_seq + self._flop_tok / flops) + kv * self._kv_s
         pf_end = t0 + pf_busy
         step_j = step[rp]
-        start = np.maximum(pf_end[rp], first_t)
+        start = np.maximum(pf_end[rp], r[:, _RF])
         can = np.maximum(0.0, t_end - start) / step_j
         done = left <= can
         prog = np.minimum(left, can)
         tokens = tokens + np.bincount(rp, prog, minlength=n)
-        left -= prog
         n_done = int(np.count_nonzero(done))
-        remaining = n_run - (np.bincount(rp[done], minlength=n) if n_done else 0)
         if n_done:
+            d = r[done]
             dp = rp[done]
-            fin = start[done] + (left[done] + prog[done]) * step_j[done]
+            fin = start[done] + d[:, _RL] * step_j[done]
             last = np.zeros(n)
             np.maximum.at(last, dp, fin)
-            jid = self._r_jid[:nr][done]
-            arr = self._r_arr[:nr][done]
-            ttft = first_t[done] - arr
-            n_in = np.array(self._n_in) - np.bincount(dp, minlength=n)
-            self._n_in = n_in.tolist()
+            done_cnt = np.bincount(dp, minlength=n)
+            self._n_in = (np.array(self._n_in) - done_cnt).tolist()
+            remaining = n_run - done_cnt
+            jid = d[:, _RJ].astype(np.int64)
+            arr = d[:, _RA]
+            ttft = d[:, _RF] - arr
             keep = ~done
+            r[:, _RL] = left - prog
             m = nr - n_done
-            for name in (
-                "_r_pool",
-                "_r_jid",
-                "_r_arr",
-                "_r_ctx",
-                "_r_gen",
-                "_r_res",
-                "_r_left",
-                "_r_first",
-            ):
-                a = getattr(self, name)
-                a[:m] = a[:nr][keep]
+            self._r[:m] = r[keep]
+            self._rp[:m] = rp[keep]
             self._nr = m
         else:
+            r[:, _RL] = left - prog
             dp = jid = self._empty_i
             fin = arr = ttft = self._empty_f
             last = np.zeros(n)
+            remaining = n_run
         self.busy_until = np.where(
             remaining > 0,
             np.maximum(t_end, pf_end),
             np.where(n_run > 0, np.maximum(last, pf_end), self.busy_until),
         )
         busy = np.where(
-            n_run > 0,
-            np.clip(np.minimum(self.busy_until, t_end) - np.minimum(t0, t_end), 0, None),
+            n_run > 0, np.clip(np.minimum(self.busy_until, t_end) - np.minimum(t0, t_end), 0, None),
             0.0,
-        )
+        )  # fmt: skip
         return StepResult(
             job_ids=jid,
             pool_idx=dp,

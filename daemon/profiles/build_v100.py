@@ -98,14 +98,15 @@ def build_profile(
     pools: dict[str, dict[str, float]] = {}
     f_ref = float(DEFAULT_CLOCK_MHZ)
     for tp in TP_DEGREES:
-        busy_gpu_w = float(gpu_power_w(f_ref, 1.0, pp))
-        idle_gpu_w = float(gpu_power_w(f_ref, 0.0, pp))
+        # Rounded per GPU first, so pool powers are exact multiples (TP8 = 2 x TP4 ties stay ties).
+        busy_gpu_w = round(float(gpu_power_w(f_ref, 1.0, pp)), 3)
+        idle_gpu_w = round(float(gpu_power_w(f_ref, 0.0, pp)), 3)
         pools[str(tp)] = {
             "capacity_tokens_per_s": _round(
                 model.capacity_tokens_per_s(tp, f_ref, sp.ref_ctx_tokens, sp.ref_gen_tokens), 1
             ),
-            "busy_power_w": _round(tp * busy_gpu_w, 2),
-            "idle_power_w": _round(tp * idle_gpu_w, 2),
+            "busy_power_w": tp * busy_gpu_w,
+            "idle_power_w": tp * idle_gpu_w,
             "temp_c": _round(
                 REFERENCE_COLD_C + tp_.resistance_k_per_w * busy_gpu_w + tp_.offset_k, 2
             ),
