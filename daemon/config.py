@@ -106,17 +106,38 @@ class MpcConfig(_Section):
     supply_slew_c_per_step: float = Field(2.0, gt=0.0, le=20.0)
     airflow_slew_m3s_per_step: float = Field(0.5, gt=0.0, le=20.0)
     max_iterations: int = Field(100, ge=5, le=10_000)
+    # Back-off (K) from the cold, return and GPU limits inside the optimizer (model mismatch).
+    temp_margin_c: float = Field(0.3, ge=0.0, le=10.0)
+    # Also require the steady state at the last planned input and load to meet the limits
+    # (a terminal constraint: a 2-step horizon cannot see a GPU creeping up over minutes).
+    terminal_steady_state: bool = True
+    # Weight (kW per unit^2) of the squared move size in normalised units; helps convergence.
+    move_penalty_kw: float = Field(0.01, ge=0.0, le=100.0)
+    # SLSQP objective tolerance (kW) and forward-difference step (normalised input units).
+    tolerance_kw: float = Field(1e-4, gt=0.0, le=1.0)
+    fd_step: float = Field(1e-6, gt=0.0, le=1e-2)
+    # Offset-free correction of the GPU prediction from the one-sample prediction error
+    # (used when decide() gets elapsed_s): gain per decision (0 disables) and bound (K).
+    gpu_bias_gain: float = Field(0.5, ge=0.0, le=1.0)
+    gpu_bias_max_c: float = Field(5.0, ge=0.0, le=30.0)
 
 
 class PidConfig(_Section):
-    """PID on return-air temperature driving the supply-air setpoint (gains per second)."""
+    """PID on return-air temperature driving the supply-air setpoint (gains per second).
 
-    kp: float = Field(4.5, ge=0.0, le=1000.0)
-    ki_per_s: float = Field(0.18, ge=0.0, le=1000.0)
+    Defaults are tuned for the simplant rack (docs/cooling-control.md): the paper's gains
+    (kp 4.5, ki_per_s 0.18, kd_s 0.1) put this plant into a 60 s limit cycle between the supply
+    limits, because the return responds within one sample (feedthrough ~0.3 K/K).
+    """
+
+    kp: float = Field(1.0, ge=0.0, le=1000.0)
+    ki_per_s: float = Field(0.03, ge=0.0, le=1000.0)
     kd_s: float = Field(0.1, ge=0.0, le=1000.0)
     return_setpoint_c: float = Field(32.0, ge=15.0, le=80.0)
     sample_s: float = Field(30.0, ge=1.0, le=600.0)
     fixed_airflow_m3s: float = Field(2.5, gt=0.0, le=20.0)
+    # Supply setpoint at zero error and zero integral; None: the middle of the supply limits.
+    bias_supply_c: float | None = Field(None, ge=5.0, le=35.0)
 
 
 class ServingConfig(_Section):

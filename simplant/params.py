@@ -45,6 +45,10 @@ class RackGeometry(_Strict):
     hot_coupling_frac: float = Field(0.2, ge=0.0, le=5.0)
     # Share of RCU supply air entering the cold zone of server i: b_i ~ exp(-decay * i).
     supply_distance_decay: float = Field(0.15, ge=0.0, le=2.0)
+    # Width (m^3/s) of the smooth split of signed flows into their two directions (leakage into
+    # bypass/back-flow, aisle through-flows into forward/backward): softplus instead of max(., 0)
+    # keeps the model differentiable for the MPC; net flows are unchanged. 0: sharp split.
+    flow_smoothing_m3s: float = Field(0.03, ge=0.0, le=0.5)
     # Zone volumes only set the air residence time V / Phi (0.1-1 s); the zone air is treated
     # as quasi-steady, so they do not change the trajectories at the 1 s step.
     cold_zone_volume_m3: float = Field(0.24, gt=0.0, le=10.0)

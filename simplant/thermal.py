@@ -148,6 +148,7 @@ class ZonalRack:
         n = r.n_servers
         idx = np.arange(n)
         self._zeros_n = np.zeros(n)
+        self._smooth_m3s = r.flow_smoothing_m3s
         # Directed edges between zones (cold i = i, hot i = n + i): cold forward, cold backward,
         # hot forward, hot backward, hot->cold (recirculation + back-flow), cold->hot (bypass).
         ef = np.concatenate((idx[:-1], idx[1:], n + idx[:-1], n + idx[1:], n + idx, idx))
@@ -202,7 +203,12 @@ class ZonalRack:
         share = self._supply_share
         b = share * phi
         leak = phi + m.rec_minus_server_m3s
-        if leak >= 0.0:
+        w = self._smooth_m3s
+        if w > 0.0:  # softplus split: bypass - back-flow = leak exactly, smooth in leak
+            pos = max(leak, 0.0) + w * math.log1p(math.exp(-abs(leak) / w))
+            bypass = share * pos
+            back = m.back_share * (pos - leak)
+        elif leak >= 0.0:
             bypass = share * leak
             back = self._zeros_n
         else:
@@ -212,6 +218,13 @@ class ZonalRack:
         cold_net = b + m.rec + back - m.s - bypass
         hot_net = m.s + bypass - m.rec - back - ret
         return b, bypass, back, ret, np.cumsum(cold_net)[:-1], np.cumsum(hot_net)[:-1], leak
+
+    def _pos(self, t: np.ndarray) -> np.ndarray:
+        """Forward part of a signed flow: max(t, 0), or its softplus (fwd - bwd = t exactly)."""
+        w = self._smooth_m3s
+        if w > 0.0:
+            return w * np.logaddexp(0.0, t / w)
+        return np.maximum(t, 0.0)
 
     def flows(self, airflow_m3s: float, server_on: ArrayLike | None = None) -> Flows:
         """The mass-consistent flow network at RCU airflow ``airflow_m3s``."""
@@ -246,8 +259,8 @@ class ZonalRack:
         r = self.params.rack
         xc = r.cold_coupling_frac * phi / n
         xh = r.hot_coupling_frac * phi / n
-        c_fwd = np.maximum(tc, 0.0) + xc  # cold_i -> cold_{i+1} (upwinded net flow + mixing)
-        h_fwd = np.maximum(th, 0.0) + xh  # hot_i -> hot_{i+1}
+        c_fwd = self._pos(tc) + xc  # cold_i -> cold_{i+1} (upwinded net flow + mixing)
+        h_fwd = self._pos(th) + xh  # hot_i -> hot_{i+1}
         # Edge flows in the order of self._edge_from / self._edge_to (see __init__).
         q = np.concatenate((c_fwd, c_fwd - tc, h_fwd, h_fwd - th, m.rec + back, bypass))
         # Row z of the balance: (total outflow of z) * theta_z - sum(inflows * theta_src) = ext.
@@ -372,6 +385,45 @@ class ZonalRack:
         server_c = t.a_s * state.server_c + t.w_s * cold + t.w_s_psum * p.sum(axis=1) + t.w_s_base
         gpu_c = t.a_g * state.gpu_c + t.w_g_power * p + (t.w_g * cold + t.w_g_offset)[:, None]
         return RackState(server_c, gpu_c)
+
+    def predict_sample(
+        self,
+        state: RackState,
+        supply_c: float,
+        airflow_m3s: float,
+        gpu_power_w: ArrayLike,
+        server_on: ArrayLike | None,
+        dt_s: float,
+    ) -> tuple[RackState, np.ndarray, float, np.ndarray, float]:
+        """One held-input sample for predictors: ``(new_state, cold_start_c, return_start_c,
+        cold_end_c, return_end_c)``; the same as ``zones`` + ``step`` + ``zones`` with one
+        operator lookup (the MPC's inner loop)."""
+        on = self._server_on(server_on)
+        op = self._operator(airflow_m3s, on)
+        n = self.n_servers
+        z0 = op.k_supply * supply_c + op.k_server @ state.server_c
+        new = self.step(state, supply_c, airflow_m3s, gpu_power_w, on, dt_s)
+        z1 = op.k_supply * supply_c + op.k_server @ new.server_c
+        return new, z0[:n], float(z0[n:].sum()) / n, z1[:n], float(z1[n:].sum()) / n
+
+    def steady_temps(
+        self,
+        supply_c: float,
+        airflow_m3s: float,
+        gpu_power_w: ArrayLike,
+        server_on: ArrayLike | None = None,
+    ) -> tuple[np.ndarray, float, np.ndarray]:
+        """Steady ``(cold_c (N,), return_c, gpu_c (N, G))`` without the power bookkeeping."""
+        on = self._server_on(server_on)
+        p = self._gpu_power(gpu_power_w)
+        op = self._operator(airflow_m3s, on)
+        n = self.n_servers
+        q_srv = self._server_power_w(p, on)
+        lhs = np.eye(n) - op.k_cold_server
+        server_c = np.linalg.solve(lhs, op.k_cold_supply * supply_c + q_srv / op.conductance_w_k)
+        z = op.k_supply * supply_c + op.k_server @ server_c
+        cold = z[:n]
+        return cold, float(z[n:].sum()) / n, gpu_target_c(cold, p, on, self.params.gpu_thermal)
 
     def steady_state(
         self,

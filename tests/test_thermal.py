@@ -190,7 +190,7 @@ def test_step_matches_fine_reference_at_coarse_dt() -> None:
 
 def test_gpu_time_constant() -> None:
     """One tau after a power step the GPU covers 1 - 1/e of the way (cold zone fixed)."""
-    p = PlantParams(rack=RackGeometry(recirculation_frac=0.0))
+    p = PlantParams(rack=RackGeometry(recirculation_frac=0.0, flow_smoothing_m3s=0.0))
     rack = ZonalRack(p)
     lo, hi = rack.steady_state(22.0, 2.0, 70.0), rack.steady_state(22.0, 2.0, 220.0)
     state = rack.initial_state()

@@ -1,0 +1,465 @@
+"""Cooling MPC (paper eq. 9): choose (theta_RCU, Phi_RCU) over a short horizon with SLSQP.
+
+Decision variables: u_k = (supply_c, airflow_m3s), k = 0..Np-1, each held for ``sample_s``.
+Objective: sum over the horizon of the cooling power (source Q_load/COP + fan), trapezoid over
+each sample, plus a tiny move penalty. Constraints: actuator bounds, slew limits between samples
+(and from the applied setpoint), cold zones <= cold_max, return <= return_max at the start and
+end of each sample, every GPU <= gpu_max at the end of each sample, and optionally the same
+limits on the steady state at the last input (terminal constraint). All temperature limits are
+backed off by ``temp_margin_c``.
+
+The prediction model is the MPC's own :class:`ZonalRack` (quasi-steady zones, exact exponential
+servers/GPUs), so a mismatched model can be tested. Measured zone temperatures, when given, shift
+the predicted cold and return temperatures by the current model error (offset-free correction).
+
+On infeasibility or solver failure the decision is the safe setpoint (coldest supply, most
+airflow, regardless of slew limits) with ``feasible=False`` and the reason. No clocks here: the
+caller measures solve time; the decision reports SLSQP's iteration count.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.optimize import minimize
+
+from daemon.config import LimitsConfig, MpcConfig
+from simplant.cooling_power import fan_power_w
+from simplant.thermal import RackState, ZonalRack, Zones
+
+_FEAS_TOL_C = 1e-3
+
+
+@dataclass(frozen=True, slots=True)
+class MpcDecision:
+    supply_c: float
+    airflow_m3s: float
+    feasible: bool
+    reason: str
+    predicted_cooling_power_w: float  # mean over the horizon
+    predicted_cold_max_c: float
+    predicted_return_max_c: float
+    predicted_gpu_max_c: float
+    iterations: int
+    plan: tuple[tuple[float, float], ...]  # (supply_c, airflow_m3s) per horizon step
+    safe_mode: bool
+
+
+@dataclass(frozen=True, slots=True)
+class _Prediction:
+    objective_kw: float
+    cooling_w: np.ndarray  # (Np,) mean cooling power per sample
+    slack: np.ndarray  # constraint values, >= 0 when feasible (K)
+    cold_max_c: float
+    return_max_c: float
+    gpu_max_c: float
+    terminal: tuple[float, ...]  # (supply, airflow, GPU max, cold max, return) at steady state
+
+
+class CoolingMpc:
+    """Economic MPC of the RCU; keeps its last plan for the warm start (``reset`` clears it)."""
+
+    def __init__(self, model: ZonalRack, limits: LimitsConfig, cfg: MpcConfig) -> None:
+        self.model = model
+        self.limits = limits
+        self.cfg = cfg
+        self._lo = np.array([limits.supply_min_c, limits.airflow_min_m3s])
+        self._span = np.array(
+            [
+                limits.supply_max_c - limits.supply_min_c,
+                limits.airflow_max_m3s - limits.airflow_min_m3s,
+            ]
+        )
+        self._span[self._span <= 0.0] = 1.0  # a fixed actuator: z is irrelevant there
+        self._slew_z = (
+            np.array([cfg.supply_slew_c_per_step, cfg.airflow_slew_m3s_per_step]) / self._span
+        )
+        self._gpu_decay = float(np.exp(-cfg.sample_s / model.params.gpu_thermal.tau_s))
+        self._last_plan_z: np.ndarray | None = None
+        self.gpu_bias_c = np.zeros((model.n_servers, model.gpus_per_server))
+        self._last_obs: tuple[RackState, np.ndarray, np.ndarray] | None = None
+        np_ = cfg.horizon_steps
+        self._z_safe = np.tile([0.0, 1.0], np_)
+
+    def reset(self) -> None:
+        """Forget the previous plan and the GPU bias estimate (next decision starts cold)."""
+        self._last_plan_z = None
+        self.gpu_bias_c = np.zeros_like(self.gpu_bias_c)
+        self._last_obs = None
+
+    def _update_gpu_bias(
+        self,
+        state: RackState,
+        previous_u: tuple[float, float],
+        elapsed_s: float,
+        applied_power_w: np.ndarray | None,
+    ) -> None:
+        """Offset-free correction: the one-sample GPU prediction error, scaled to a steady bias.
+
+        A constant error b in the GPU target shows up after dt as (1 - e^(-dt/tau)) * b.
+        """
+        if self._last_obs is None or not elapsed_s > 0.0 or self.cfg.gpu_bias_gain <= 0.0:
+            return
+        last_state, last_power, last_on = self._last_obs
+        power = last_power if applied_power_w is None else applied_power_w
+        m = self.model
+        pred = m.step(last_state, previous_u[0], previous_u[1], power, last_on, elapsed_s).gpu_c
+        w = 1.0 - float(np.exp(-elapsed_s / m.params.gpu_thermal.tau_s))
+        pred = pred + w * self.gpu_bias_c
+        err = np.where(last_on[:, None], state.gpu_c - pred, 0.0)
+        lim = self.cfg.gpu_bias_max_c
+        self.gpu_bias_c = np.clip(self.gpu_bias_c + self.cfg.gpu_bias_gain * err / w, -lim, lim)
+
+    # ------------------------------------------------------------------ helpers
+    def _u(self, z: np.ndarray) -> np.ndarray:
+        return self._lo + z.reshape(-1, 2) * self._span
+
+    def _forecast(self, gpu_power_forecast_w: ArrayLike) -> np.ndarray:
+        n, g, np_ = self.model.n_servers, self.model.gpus_per_server, self.cfg.horizon_steps
+        p = np.asarray(gpu_power_forecast_w, dtype=float)
+        if p.ndim == 0 or p.shape == (n, g):
+            return np.broadcast_to(p, (np_, n, g))
+        if p.ndim == 3 and p.shape[1:] == (n, g) and p.shape[0] >= 1:
+            if p.shape[0] >= np_:
+                return p[:np_]
+            return np.concatenate([p, np.repeat(p[-1:], np_ - p.shape[0], axis=0)])
+        raise ValueError(
+            f"gpu_power_forecast_w must be scalar, ({n},{g}) or (Np,{n},{g}); got {p.shape}"
+        )
+
+    def _predict(
+        self,
+        z: np.ndarray,
+        state: RackState,
+        power: np.ndarray,
+        on: np.ndarray,
+        bias_cold: np.ndarray,
+        bias_ret: float,
+        bias_gpu: np.ndarray,
+    ) -> _Prediction:
+        m, lim, cfg = self.model, self.limits, self.cfg
+        rho_cp = m.params.air.rho_cp_j_m3k
+        cp = m.params.cooling_power
+        margin = cfg.temp_margin_c
+        cold_lim = lim.cold_max_c - margin
+        ret_lim = lim.return_max_c - margin
+        gpu_lim = lim.gpu_max_c - margin
+        u = self._u(z)
+        x = state
+        a_g = self._gpu_decay
+        has_gbias = bool(np.any(bias_gpu))
+        any_on = bool(on.any())
+        slack: list[np.ndarray] = []
+        cooling = np.empty(len(u))
+        cold_max = ret_max = gpu_max = -np.inf
+        for k in range(len(u)):
+            sup, air = float(u[k, 0]), float(u[k, 1])
+            x, c0, r0, c1, r1 = m.predict_sample(x, sup, air, power[k], on, cfg.sample_s)
+            c0, c1 = c0 + bias_cold, c1 + bias_cold
+            r0, r1 = r0 + bias_ret, r1 + bias_ret
+            # Trapezoid of the cooling power over the sample (source + fan), paper eqs. 5-8.
+            cop_k = (cp.cop_a2 * sup + cp.cop_a1) * sup + cp.cop_a0
+            if cop_k <= 0.0:
+                raise ValueError(f"COP {cop_k} <= 0 at supply {sup} C; check cop_a* params")
+            q_mean = 0.5 * (max(r0 - sup, 0.0) + max(r1 - sup, 0.0)) * rho_cp * air
+            cooling[k] = q_mean / cop_k + float(fan_power_w(air, cp))
+            gpu = x.gpu_c + bias_gpu * (1.0 - a_g ** (k + 1)) if has_gbias else x.gpu_c
+            gmax = gpu.max(axis=1)
+            slack += [cold_lim - c0, cold_lim - c1, np.array([ret_lim - r0, ret_lim - r1])]
+            if any_on:
+                slack.append(gpu_lim - gmax[on])
+                gpu_max = max(gpu_max, float(gmax[on].max()))
+            cold_max = max(cold_max, float(c0.max()), float(c1.max()))
+            ret_max = max(ret_max, r0, r1)
+        terminal: tuple[float, ...] = ()
+        if cfg.terminal_steady_state:
+            sup, air = float(u[-1, 0]), float(u[-1, 1])
+            cold_ss, ret_ss, gpu_ss = m.steady_temps(sup, air, power[-1], on)
+            cold_ss = cold_ss + bias_cold
+            ret_ss += bias_ret
+            slack += [cold_lim - cold_ss, np.array([ret_lim - ret_ss])]
+            gpu_ss_max = np.nan
+            if any_on:
+                g = (gpu_ss + bias_gpu)[on].max(axis=1)
+                slack.append(gpu_lim - g)
+                gpu_ss_max = float(g.max())
+            terminal = (sup, air, gpu_ss_max, float(cold_ss.max()), ret_ss)
+        return _Prediction(
+            objective_kw=float(cooling.sum()) / 1000.0,
+            cooling_w=cooling,
+            slack=np.concatenate(slack),
+            cold_max_c=float(cold_max),
+            return_max_c=float(ret_max),
+            gpu_max_c=float(gpu_max),
+            terminal=terminal,
+        )
+
+    def _moves(self, z: np.ndarray, z_prev: np.ndarray | None) -> np.ndarray:
+        zz = z.reshape(-1, 2)
+        if z_prev is not None:
+            zz = np.vstack([z_prev, zz])
+        return np.diff(zz, axis=0).ravel()
+
+    def _slew_matrix(self, np_: int, z_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Linear slew constraints  b + A z >= 0  in normalised units."""
+        rows, rhs = [], []
+        nz = 2 * np_
+        for k in range(np_):
+            for j in range(2):
+                if k == 0 and z_prev is None:
+                    continue
+                d = np.zeros(nz)
+                d[2 * k + j] = 1.0
+                off = 0.0
+                if k > 0:
+                    d[2 * (k - 1) + j] = -1.0
+                else:
+                    off = -z_prev[j]
+                # slew - (d.z + off) >= 0  and  slew + (d.z + off) >= 0
+                rows += [-d, d]
+                rhs += [self._slew_z[j] - off, self._slew_z[j] + off]
+        if not rows:
+            return np.zeros((0, nz)), np.zeros(0)
+        return np.array(rows), np.array(rhs)
+
+    def _safe(self, reason: str, pred: _Prediction | None, iterations: int) -> MpcDecision:
+        lim = self.limits
+        np_ = self.cfg.horizon_steps
+        self._last_plan_z = None
+        nan = float("nan")
+        return MpcDecision(
+            supply_c=lim.supply_min_c,
+            airflow_m3s=lim.airflow_max_m3s,
+            feasible=False,
+            reason=reason,
+            predicted_cooling_power_w=float(pred.cooling_w.mean()) if pred else nan,
+            predicted_cold_max_c=pred.cold_max_c if pred else nan,
+            predicted_return_max_c=pred.return_max_c if pred else nan,
+            predicted_gpu_max_c=pred.gpu_max_c if pred else nan,
+            iterations=iterations,
+            plan=tuple((lim.supply_min_c, lim.airflow_max_m3s) for _ in range(np_)),
+            safe_mode=True,
+        )
+
+    # ------------------------------------------------------------------ decision
+    def decide(
+        self,
+        state: RackState,
+        gpu_power_forecast_w: ArrayLike,
+        server_on: ArrayLike | None = None,
+        previous_u: tuple[float, float] | None = None,
+        measured: Zones | None = None,
+        elapsed_s: float | None = None,
+        applied_power_w: ArrayLike | None = None,
+    ) -> MpcDecision:
+        """Setpoints for the next sample.
+
+        ``state``: measured/estimated server and GPU temperatures; ``gpu_power_forecast_w``:
+        predicted GPU powers, scalar, (N, G) held over the horizon, or (Np, N, G);
+        ``server_on``: (N,) bool; ``previous_u``: the applied (supply_c, airflow_m3s), the
+        origin of the slew limits; ``measured``: measured zone temperatures at ``previous_u``,
+        used to correct the model's cold/return bias; ``elapsed_s``: time since the previous
+        decision, with ``applied_power_w`` (N, G) the mean GPU power over it (default: the
+        previous forecast's first step): updates the GPU bias estimate (offset-free MPC).
+        """
+        cfg, m = self.cfg, self.model
+        np_ = cfg.horizon_steps
+        power = self._forecast(gpu_power_forecast_w)
+        on = np.ones(m.n_servers, dtype=bool) if server_on is None else np.asarray(server_on, bool)
+        bias_cold = np.zeros(m.n_servers)
+        bias_ret = 0.0
+        z_prev = None
+        if previous_u is not None:
+            z_prev = (np.asarray(previous_u, dtype=float) - self._lo) / self._span
+            if measured is not None:
+                zm = m.zones(state, previous_u[0], previous_u[1], on)
+                bias_cold = np.asarray(measured.cold_c, dtype=float) - zm.cold_c
+                bias_ret = float(measured.return_c) - zm.return_c
+            if elapsed_s is not None:
+                ap = None if applied_power_w is None else self._forecast(applied_power_w)[0]
+                self._update_gpu_bias(state, previous_u, elapsed_s, ap)
+        self._last_obs = (state.copy(), power[0].copy(), on.copy())
+        args = (state, power, on, bias_cold, bias_ret, self.gpu_bias_c)
+
+        # 1. Is the problem feasible at all? Maximum cooling is the most feasible input.
+        safe_pred = self._predict(self._z_safe, *args)
+        if safe_pred.slack.min() < -_FEAS_TOL_C:
+            worst = self._describe_violation(safe_pred)
+            return self._safe(f"infeasible even at maximum cooling: {worst}", safe_pred, 0)
+
+        # 2. Warm start: the previous plan shifted by one sample, else hold the applied input.
+        if self._last_plan_z is not None and self._last_plan_z.size == 2 * np_:
+            z0 = np.concatenate([self._last_plan_z[2:], self._last_plan_z[-2:]])
+        elif z_prev is not None:
+            z0 = np.tile(np.clip(z_prev, 0.0, 1.0), np_)
+        else:
+            z0 = self._z_safe.copy()
+        z0 = self._project_slew(z0, z_prev)
+
+        a_slew, b_slew = self._slew_matrix(np_, z_prev)
+        cache: dict[str, object] = {}
+
+        best: dict[str, object] = {}
+
+        def evaluate(z: np.ndarray) -> _Prediction:
+            key = z.tobytes()
+            if cache.get("key") != key:
+                zc = np.clip(z, 0.0, 1.0)
+                pred = self._predict(zc, *args)
+                cache["key"], cache["pred"] = key, pred
+                # Remember the best verified-feasible point the solver has visited.
+                if pred.slack.min() >= -_FEAS_TOL_C and (
+                    a_slew.shape[0] == 0 or float((b_slew + a_slew @ zc).min()) >= -1e-9
+                ):
+                    mv = self._moves(zc, z_prev)
+                    f = pred.objective_kw + cfg.move_penalty_kw * float(mv @ mv)
+                    if f < best.get("f", np.inf):  # type: ignore[operator]
+                        best["f"], best["z"] = f, zc
+            return cache["pred"]  # type: ignore[return-value]
+
+        def objective(z: np.ndarray) -> float:
+            mv = self._moves(z, z_prev)
+            return evaluate(z).objective_kw + cfg.move_penalty_kw * float(mv @ mv)
+
+        jcache: dict[str, object] = {}
+
+        def jacobians(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            key = z.tobytes()
+            if jcache.get("key") != key:
+                base = evaluate(z)
+                f0, g0 = base.objective_kw, base.slack
+                jf = np.empty(z.size)
+                jg = np.empty((g0.size, z.size))
+                for i in range(z.size):
+                    h = cfg.fd_step if z[i] + cfg.fd_step <= 1.0 else -cfg.fd_step
+                    zi = z.copy()
+                    zi[i] += h
+                    p = self._predict(np.clip(zi, 0.0, 1.0), *args)
+                    jf[i] = (p.objective_kw - f0) / h
+                    jg[:, i] = (p.slack - g0) / h
+                mv_grad = np.zeros(z.size)
+                if cfg.move_penalty_kw > 0.0:
+                    zz = z.reshape(-1, 2)
+                    prev = z_prev if z_prev is not None else None
+                    for k in range(zz.shape[0]):
+                        ref = zz[k - 1] if k > 0 else prev
+                        if ref is not None:
+                            d = zz[k] - ref
+                            mv_grad[2 * k : 2 * k + 2] += 2.0 * cfg.move_penalty_kw * d
+                            if k > 0:
+                                mv_grad[2 * (k - 1) : 2 * k] -= 2.0 * cfg.move_penalty_kw * d
+                jcache["key"] = key
+                jcache["val"] = (jf + mv_grad, jg)
+            return jcache["val"]  # type: ignore[return-value]
+
+        constraints = [
+            {
+                "type": "ineq",
+                "fun": lambda z: evaluate(z).slack,
+                "jac": lambda z: jacobians(z)[1],
+            }
+        ]
+        if a_slew.shape[0]:
+            constraints.append(
+                {"type": "ineq", "fun": lambda z: b_slew + a_slew @ z, "jac": lambda z: a_slew}
+            )
+        # 3. SLSQP from the warm start; if it ends without a verified-feasible point, once more
+        # from the strongest cooling the slew limits allow.
+        starts = [z0]
+        z_cool = self._project_slew(self._z_safe, z_prev)
+        if not np.allclose(z_cool, z0):
+            starts.append(z_cool)
+        iterations = 0
+        for attempt, start in enumerate(starts):
+            try:
+                res = minimize(
+                    objective,
+                    start,
+                    jac=lambda z: jacobians(z)[0],
+                    method="SLSQP",
+                    bounds=[(0.0, 1.0)] * (2 * np_),
+                    constraints=constraints,
+                    options={"maxiter": cfg.max_iterations, "ftol": cfg.tolerance_kw},
+                )
+            except (ValueError, np.linalg.LinAlgError, FloatingPointError) as e:
+                return self._safe(f"solver error: {e}", safe_pred, iterations)
+            iterations += int(res.nit)
+            z = np.clip(res.x, 0.0, 1.0)
+            pred = self._predict(z, *args)
+            slew_ok = a_slew.shape[0] == 0 or float((b_slew + a_slew @ z).min()) >= -1e-6
+            if res.success and pred.slack.min() >= -_FEAS_TOL_C and slew_ok:
+                reason = "optimal" if attempt == 0 else "optimal (second start)"
+                break
+            if "z" in best:
+                # Not converged, but the solver visited points meeting every predicted
+                # constraint; the best of them is as safe as the safe setpoint and cheaper.
+                z = best["z"]  # type: ignore[assignment]
+                pred = self._predict(z, *args)
+                reason = f"solver stopped ({res.message}); best feasible point visited"
+                break
+        else:
+            why = "slew limits" if not slew_ok else self._describe_violation(pred)
+            return self._safe(
+                f"solver failed ({res.message}; {why}); no feasible point found",
+                safe_pred,
+                iterations,
+            )
+        self._last_plan_z = z
+        u = self._u(z)
+        binding = self._binding(pred)
+        if binding:
+            reason += f"; binding: {binding}"
+        return MpcDecision(
+            supply_c=float(u[0, 0]),
+            airflow_m3s=float(u[0, 1]),
+            feasible=True,
+            reason=reason,
+            predicted_cooling_power_w=float(pred.cooling_w.mean()),
+            predicted_cold_max_c=pred.cold_max_c,
+            predicted_return_max_c=pred.return_max_c,
+            predicted_gpu_max_c=pred.gpu_max_c,
+            iterations=iterations,
+            plan=tuple((float(a), float(b)) for a, b in u),
+            safe_mode=False,
+        )
+
+    def _project_slew(self, z: np.ndarray, z_prev: np.ndarray | None) -> np.ndarray:
+        zz = np.clip(z.reshape(-1, 2).copy(), 0.0, 1.0)
+        ref = z_prev
+        for k in range(zz.shape[0]):
+            if ref is not None:
+                zz[k] = np.clip(zz[k], ref - self._slew_z, ref + self._slew_z)
+            ref = zz[k]
+        return np.clip(zz.ravel(), 0.0, 1.0)
+
+    def _describe_violation(self, pred: _Prediction) -> str:
+        lim, margin = self.limits, self.cfg.temp_margin_c
+        parts = []
+        if pred.gpu_max_c > lim.gpu_max_c - margin + _FEAS_TOL_C:
+            parts.append(f"GPU {pred.gpu_max_c:.2f} C > {lim.gpu_max_c - margin:.2f} C")
+        if pred.cold_max_c > lim.cold_max_c - margin + _FEAS_TOL_C:
+            parts.append(f"cold zone {pred.cold_max_c:.2f} C > {lim.cold_max_c - margin:.2f} C")
+        if pred.return_max_c > lim.return_max_c - margin + _FEAS_TOL_C:
+            parts.append(f"return {pred.return_max_c:.2f} C > {lim.return_max_c - margin:.2f} C")
+        if not parts and pred.terminal:
+            sup, air, g, c, r = pred.terminal
+            parts.append(
+                f"steady state at ({sup:.2f} C, {air:.2f} m3/s) over a limit: GPU {g:.2f} C, "
+                f"cold {c:.2f} C, return {r:.2f} C"
+            )
+        if not parts:
+            parts.append("a temperature constraint is violated")
+        return ", ".join(parts)
+
+    def _binding(self, pred: _Prediction) -> str:
+        lim, margin = self.limits, self.cfg.temp_margin_c
+        parts = []
+        if pred.gpu_max_c > lim.gpu_max_c - margin - 0.05:
+            parts.append("GPU")
+        if pred.cold_max_c > lim.cold_max_c - margin - 0.05:
+            parts.append("cold zone")
+        if pred.return_max_c > lim.return_max_c - margin - 0.05:
+            parts.append("return")
+        return ", ".join(parts)
