@@ -218,3 +218,19 @@ def test_forecast_shapes_and_server_mask() -> None:
     hot[5:] = 400.0
     on = np.arange(N) < 5
     assert mpc.decide(state, hot, on, None).feasible
+
+
+def test_measured_return_alone_shifts_the_return_prediction() -> None:
+    mpc = _mpc()
+    state = _settled(mpc.model, 22.0, 2.0, 150.0)
+    u = (22.0, 2.0)
+    ret = mpc.model.zones(state, *u).return_c
+    plain = mpc.decide(state, 150.0, None, u)
+    mpc.reset()
+    biased = mpc.decide(state, 150.0, None, u, measured_return_c=ret + 2.0)
+    assert biased.predicted_return_max_c == pytest.approx(
+        plain.predicted_return_max_c + 2.0, abs=0.5
+    )
+    mpc.reset()
+    hot = mpc.decide(state, 150.0, None, u, measured_return_c=LIM.return_max_c + 5.0)
+    assert hot.safe_mode and "return" in hot.reason

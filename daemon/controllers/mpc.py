@@ -253,6 +253,7 @@ class CoolingMpc:
         measured: Zones | None = None,
         elapsed_s: float | None = None,
         applied_power_w: ArrayLike | None = None,
+        measured_return_c: float | None = None,
     ) -> MpcDecision:
         """Setpoints for the next sample.
 
@@ -260,7 +261,8 @@ class CoolingMpc:
         predicted GPU powers, scalar, (N, G) held over the horizon, or (Np, N, G);
         ``server_on``: (N,) bool; ``previous_u``: the applied (supply_c, airflow_m3s), the
         origin of the slew limits; ``measured``: measured zone temperatures at ``previous_u``,
-        used to correct the model's cold/return bias; ``elapsed_s``: time since the previous
+        used to correct the model's cold/return bias (``measured_return_c`` alone: the return
+        bias only, when the cold zones are not measured); ``elapsed_s``: time since the previous
         decision, with ``applied_power_w`` (N, G) the mean GPU power over it (default: the
         previous forecast's first step): updates the GPU bias estimate (offset-free MPC).
         """
@@ -273,10 +275,13 @@ class CoolingMpc:
         z_prev = None
         if previous_u is not None:
             z_prev = (np.asarray(previous_u, dtype=float) - self._lo) / self._span
-            if measured is not None:
+            if measured is not None or measured_return_c is not None:
                 zm = m.zones(state, previous_u[0], previous_u[1], on)
-                bias_cold = np.asarray(measured.cold_c, dtype=float) - zm.cold_c
-                bias_ret = float(measured.return_c) - zm.return_c
+                if measured is not None:
+                    bias_cold = np.asarray(measured.cold_c, dtype=float) - zm.cold_c
+                    bias_ret = float(measured.return_c) - zm.return_c
+                else:
+                    bias_ret = float(measured_return_c) - zm.return_c
             if elapsed_s is not None:
                 ap = None if applied_power_w is None else self._forecast(applied_power_w)[0]
                 self._update_gpu_bias(state, previous_u, elapsed_s, ap)
