@@ -91,6 +91,16 @@ def test_infeasible_returns_fastest_with_reason_never_raises() -> None:
     assert "exceed temperature" in a.reason
 
 
+def test_unbounded_and_nan_bounds() -> None:
+    inf = float("inf")
+    a, b = both(CLOCKS, LAT_L, POW_L, TMP_L, latency_max_s=inf, temp_max_c=inf)
+    assert a == b and a.clock_mhz == 1000 and a.feasible
+    a, b = both(CLOCKS, LAT_L, POW_L, TMP_L, latency_max_s=-inf, temp_max_c=inf)
+    assert a == b and not a.feasible and a.clock_mhz == 1800
+    with pytest.raises(ValueError, match="latency bound"):
+        decide_clock(CLOCKS, LAT_L, POW_L, TMP_L, latency_max_s=float("nan"), temp_max_c=50.0)
+
+
 def test_safest_tie_on_latency_prefers_cooler_then_lower_clock() -> None:
     clocks, lat, pw = (1000, 1200, 1400), (3.0, 2.0, 2.0), (50.0, 60.0, 70.0)
     a, b = both(clocks, lat, pw, (40.0, 48.0, 47.0), latency_max_s=1.0, temp_max_c=90.0)

@@ -43,13 +43,13 @@ if TYPE_CHECKING:
     from daemon.controllers.clock_map import ClockMap
     from daemon.profile import Profile
 
-POWER_QUANTUM_W = 1e-3
-LATENCY_QUANTUM_S = 1e-5
-TEMP_QUANTUM_C = 1e-3
-
-_PQ = 1.0 / POWER_QUANTUM_W
-_LQ = 1.0 / LATENCY_QUANTUM_S
-_TQ = 1.0 / TEMP_QUANTUM_C
+# Comparison grid: steps per unit (exact floats) and the step sizes they imply.
+_PQ = 1_000.0  # steps per W (1 mW)
+_LQ = 100_000.0  # steps per s (10 us)
+_TQ = 1_000.0  # steps per °C (0.001 °C)
+POWER_QUANTUM_W = 1.0 / _PQ
+LATENCY_QUANTUM_S = 1.0 / _LQ
+TEMP_QUANTUM_C = 1.0 / _TQ
 
 _FEASIBLE = "lowest power meeting the latency and temperature bounds"
 
@@ -78,6 +78,19 @@ def _q_latency(x: float) -> int:
 
 def _q_temp(x: float) -> int:
     return round(x * _TQ)
+
+
+_NO_BOUND = 1 << 62
+
+
+def _q_bound(x: float, scale: float, name: str) -> int:
+    """A bound (or offset) on the grid; +-inf is no bound, NaN a ``ValueError``."""
+    try:
+        return round(x * scale)
+    except OverflowError:
+        return _NO_BOUND if x > 0 else -_NO_BOUND
+    except ValueError:
+        raise ValueError(f"DVFS {name} must be a number; got {x!r}") from None
 
 
 # Row layout (tuple for speed): power_q, latency_q, clock, temp_q, power_w, latency_s, temp_c.
@@ -140,9 +153,10 @@ class DvfsRows:
         self, latency_max_s: float, temp_max_c: float, temp_offset_c: float = 0.0
     ) -> DvfsDecision:
         """Lowest-power clock meeting ``latency_max_s`` and ``temp_max_c`` (enumeration)."""
-        lat_b = round(latency_max_s * _LQ)
-        off_q = round(temp_offset_c * _TQ)
-        tmp_b = round(temp_max_c * _TQ) - off_q
+        lat_b = _q_bound(latency_max_s, _LQ, "latency bound")
+        tmp_b = _q_bound(temp_max_c, _TQ, "temperature bound") - _q_bound(
+            temp_offset_c, _TQ, "temperature offset"
+        )
         for r in self._by_key:
             if r[1] <= lat_b and r[3] <= tmp_b:
                 return DvfsDecision(r[2], True, _FEASIBLE, r[4], r[5], r[6] + temp_offset_c)
@@ -163,14 +177,14 @@ class DvfsRows:
         if not lat_ok:
             reason = (
                 f"infeasible: no clock meets latency <= {latency_max_s:.4g} s "
-                f"(fastest {s[5]:.4g} s at {s[2]} MHz); running the fastest clock"
+                f"(fastest {s[5]:.4g} s at {s[2]} MHz); running the lowest-latency clock"
             )
         else:
             coolest = min(lat_ok, key=lambda r: (r[3], r[2]))
             reason = (
                 f"infeasible: clocks meeting latency <= {latency_max_s:.4g} s exceed "
                 f"temperature {temp_max_c:.4g} °C (coolest {coolest[6] + offset_c:.4g} °C at "
-                f"{coolest[2]} MHz, offset {offset_c:+.3g} °C); running the fastest clock"
+                f"{coolest[2]} MHz, offset {offset_c:+.3g} °C); running the lowest-latency clock"
             )
         return DvfsDecision(s[2], False, reason, s[4], s[5], s[6] + offset_c)
 
@@ -302,8 +316,10 @@ def decide_clock_milp(
     """The paper's binary MILP (eq. 10) through PuLP, with the same tie-break and fallback."""
     table = DvfsRows(clocks_mhz, latency_s, power_w, temp_c)
     rows = table.quantized_rows()  # (clock, power_q, latency_q, temp_q)
-    lat_b = round(latency_max_s * _LQ)
-    tmp_b = round(temp_max_c * _TQ) - round(temp_offset_c * _TQ)
+    lat_b = _q_bound(latency_max_s, _LQ, "latency bound")
+    tmp_b = _q_bound(temp_max_c, _TQ, "temperature bound") - _q_bound(
+        temp_offset_c, _TQ, "temperature offset"
+    )
     s = _solver(solver)
     idx = _lex_solve(rows, [(2, lat_b), (3, tmp_b)], [1, 2, 0], s)
     if idx is not None:
