@@ -19,6 +19,7 @@ ways) and fewer than ``max_num_seqs`` run; the rest wait in FIFO order (queueing
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -370,7 +371,7 @@ class PoolBank:
         self.busy_until = np.zeros(n)
         self._n_in = [0] * n
         self._active = [False] * n
-        self._pending: list[tuple[int, int, float, float, float]] = []
+        self._pending = array("d")  # admitted since the last step: pool, id, arrival, ctx, gen
         cap = max(16, int(capacity_jobs))
         self._w = np.zeros((cap, 6))  # waiting, FIFO per pool
         self._nw = 0
@@ -419,13 +420,13 @@ class PoolBank:
         i = int(pool_idx)
         if not 0 <= i < self.n_pools or not self._active[i]:
             raise ValueError(f"pool {i} is not an active pool")
-        self._pending.append((i, job_id, now_s, ctx_tokens, gen_tokens))
+        self._pending.extend((i, job_id, now_s, ctx_tokens, gen_tokens))
         self._n_in[i] += 1
 
     def _take_pending(self) -> None:
         """Move the jobs admitted since the last step into the waiting queue (vectorized)."""
-        new = np.array(self._pending, dtype=float)
-        self._pending.clear()
+        new = np.frombuffer(self._pending, dtype=float).reshape(-1, 5).copy()
+        self._pending = array("d")
         k = new.shape[0]
         need = self._nw + k
         if need > self._w.shape[0]:
@@ -458,7 +459,7 @@ class PoolBank:
         if nw:
             w = self._w[:nw]
             order = np.argsort(w[:, _WP], kind="stable")
-            ws = w[order]
+            ws = w.take(order, axis=0)
             wp = ws[:, _WP].astype(np.int64)
             cnt = np.bincount(wp, minlength=n)
             eligible = ws[:, _WA] < t_end
@@ -484,8 +485,9 @@ class PoolBank:
                 )
                 k = int(np.count_nonzero(adm))
             if k:
-                a = ws if adm is None else ws[adm]
-                ap = wp if adm is None else wp[adm]
+                idx_adm = None if adm is None else np.flatnonzero(adm)
+                a = ws if idx_adm is None else ws.take(idx_adm, axis=0)
+                ap = wp if idx_adm is None else wp[idx_adm]
                 first_a = np.empty(k, dtype=bool)
                 first_a[0] = True
                 np.not_equal(ap[1:], ap[:-1], out=first_a[1:])
@@ -519,7 +521,7 @@ class PoolBank:
                     self._nw = 0
                     waiting = np.zeros(n, dtype=np.int64)
                 else:
-                    rest = ws[~adm]
+                    rest = ws.take(np.flatnonzero(~adm), axis=0)
                     self._nw = rest.shape[0]
                     self._w[: self._nw] = rest
                     waiting = cnt - n_adm
@@ -557,9 +559,10 @@ class PoolBank:
         tokens = tokens + np.bincount(rp, prog, minlength=n)
         n_done = int(np.count_nonzero(done))
         if n_done:
-            d = r[done]
-            dp = rp[done]
-            fin = start[done] + d[:, _RL] * step_j[done]
+            idx_done = np.flatnonzero(done)
+            d = r.take(idx_done, axis=0)
+            dp = rp[idx_done]
+            fin = start[idx_done] + d[:, _RL] * step_j[idx_done]
             last = np.zeros(n)
             np.maximum.at(last, dp, fin)
             done_cnt = np.bincount(dp, minlength=n)
@@ -568,10 +571,10 @@ class PoolBank:
             jid = d[:, _RJ].astype(np.int64)
             arr = d[:, _RA]
             ttft = d[:, _RF] - arr
-            keep = ~done
+            keep = np.flatnonzero(~done)
             r[:, _RL] = left - prog
             m = nr - n_done
-            self._r[:m] = r[keep]
+            self._r[:m] = r.take(keep, axis=0)
             self._rp[:m] = rp[keep]
             self._nr = m
         else:

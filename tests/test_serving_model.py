@@ -246,3 +246,14 @@ def test_idle_bank_reports_zero(model):
     assert r.job_ids.size == 0
     np.testing.assert_array_equal(r.utilization, 0.0)
     np.testing.assert_array_equal(r.running, 0)
+
+
+def test_large_job_ids_and_numpy_inputs_round_trip(model):
+    bank = PoolBank(model, 2)
+    bank.set_pool(1, 8, True)
+    big = 10**12 + 7
+    bank.admit(np.int64(1), big, np.float64(0.25), np.int64(300), np.int32(20))
+    ids = []
+    for s in range(10):
+        ids += bank.advance(float(s), 1.0, np.full(2, 1312.0)).job_ids.tolist()
+    assert ids == [big]
