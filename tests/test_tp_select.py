@@ -367,3 +367,38 @@ def test_limits_from_the_plant_power_fit_follow_the_cooling():
     for m in range(3):
         assert limits[0][m] >= limits[1][m] >= limits[2][m]
     assert limits[2][0] < 1.0
+
+
+def test_highs_started_multithreaded_elsewhere_still_solves_on_one_thread():
+    # Fresh process: another component solves first with HiGHS's default thread count, which
+    # makes threads=1 error until the global scheduler is restarted.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = """
+import pulp
+p = pulp.LpProblem("other", pulp.LpMinimize)
+x = p.add_variable("x", 0, 3, cat="Integer")
+p += x
+p += x >= 1
+assert pulp.LpStatus[p.solve(pulp.HiGHS(msg=False))] == "Optimal"
+from daemon.controllers.tp_select import ModeProfile, select_tp
+modes = [ModeProfile(2, 1000.0, 140.0, 60.0), ModeProfile(4, 2500.0, 289.0, 120.0)]
+d = select_tp(0.6e6, modes, 8, idle_gpu_power_w=20.0, solver="highs")
+print("RESULT", d.solver, d.counts[4], d.feasible)
+q = pulp.LpProblem("other2", pulp.LpMinimize)
+z = q.add_variable("z", 0, 3, cat="Integer")
+q += z
+q += z >= 2
+print("OTHER", pulp.LpStatus[q.solve(pulp.HiGHS(msg=False))])
+print("ONE", pulp.LpStatus[q.solve(pulp.HiGHS(msg=False, threads=1))])
+"""
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert "RESULT highs 1 True" in out.stdout
+    assert "OTHER Optimal" in out.stdout
+    assert "ONE Optimal" in out.stdout  # the scheduler now runs one thread

@@ -147,8 +147,8 @@ def _pulp_solvers(name: Literal["cbc", "highs"]) -> list[pulp.LpSolver]:
         return [cbc]
     # Presolve, primal heuristics and feasibility jump cost 5-12 ms per solve and buy nothing on a
     # 3-variable MILP; so does HiGHS's thread pool on a loaded host. One thread, plain B&B: ~1 ms.
-    # HiGHS fixes its thread count for the whole process at the first solve, so if another
-    # component started it with more threads, threads=1 errors and the default setting is used.
+    # HiGHS fixes its thread count for the whole process at its first solve; see _solve for what
+    # happens when another component started it with more threads.
     opts = dict(
         msg=False,
         gapRel=0.0,
@@ -217,6 +217,19 @@ def evaluate_mix(
     )
 
 
+_ANSWERED = ("Optimal", "Infeasible", "Unbounded")
+
+
+def _reset_highs_scheduler() -> bool:
+    try:
+        import highspy
+
+        highspy.Highs.resetGlobalScheduler(True)
+    except Exception:  # an older highspy without it: fall through to the next solver
+        return False
+    return True
+
+
 class _SolverError(RuntimeError):
     """No solver returned a usable status (not even 'infeasible')."""
 
@@ -229,10 +242,16 @@ def _solve(
 ) -> dict[int, int] | None:
     """Optimal counts, or None if the problem is infeasible; _SolverError if every solver errs."""
     statuses = []
-    for s in _pulp_solvers(solver):
+    for i, s in enumerate(_pulp_solvers(solver)):
         status = pulp.LpStatus[prob.solve(s)]
+        if i == 0 and solver == "highs" and status not in _ANSWERED and _reset_highs_scheduler():
+            # Another component (e.g. a DVFS MILP with default options) started HiGHS's global
+            # scheduler with several threads, so threads=1 errors. Restart the scheduler (safe:
+            # controllers solve on one thread, none is running now) and retry; later default
+            # solves elsewhere then run on the 1-thread pool, so this happens once per process.
+            status = pulp.LpStatus[prob.solve(s)]
         statuses.append(f"{s.name}: {status}")
-        if status in ("Optimal", "Infeasible", "Unbounded"):
+        if status in _ANSWERED:
             used.append("cbc" if isinstance(s, pulp.COIN_CMD) else "highs")
         if status == "Optimal":
             out: dict[int, int] = {}
