@@ -445,7 +445,7 @@ class PoolBank:
         """Simulate [now_s, now_s + dt_s) at per-pool applied clocks ``clock_mhz`` (MHz)."""
         n = self.n_pools
         t_end = now_s + dt_s
-        f = np.minimum(clock_mhz, self._fmax)
+        f = np.clip(clock_mhz, 1.0, self._fmax)
         fixed = self._fixed_a + self._clk_s / f
         flops = self._flops_g * f
         t0 = np.maximum(now_s, self.busy_until)
@@ -552,9 +552,11 @@ class PoolBank:
         step = fixed + n_run * (self._per_seq + self._flop_tok / flops) + kv * self._kv_s
         pf_end = t0 + pf_busy
         step_j = step[rp]
-        start = np.maximum(pf_end[rp], r[:, _RF])
+        first_tok = r[:, _RF]
+        # a job with no token left after its prefill is done at its first token
+        start = np.where(left > 0, np.maximum(pf_end[rp], first_tok), first_tok)
         can = np.maximum(0.0, t_end - start) / step_j
-        done = left <= can
+        done = (left <= can) & (start <= t_end)
         prog = np.minimum(left, can)
         tokens = tokens + np.bincount(rp, prog, minlength=n)
         n_done = int(np.count_nonzero(done))

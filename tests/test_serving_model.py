@@ -257,3 +257,19 @@ def test_large_job_ids_and_numpy_inputs_round_trip(model):
     for s in range(10):
         ids += bank.advance(float(s), 1.0, np.full(2, 1312.0)).job_ids.tolist()
     assert ids == [big]
+
+
+def test_job_finishes_inside_the_step_that_reports_it(model):
+    # A long prompt on TP2 overruns the first step; a 1-token job behind it finishes later.
+    bank = PoolBank(model, 1)
+    bank.set_pool(0, 2, True)
+    bank.admit(0, 1, 0.0, 7000, 1)
+    bank.admit(0, 2, 0.0, 7000, 1)
+    seen = {}
+    for s in range(5):
+        r = bank.advance(float(s), 1.0, np.array([1000.0]))
+        for j, fin in zip(r.job_ids, r.finish_s, strict=True):
+            assert s <= fin <= s + 1.0 + 1e-9
+            seen[int(j)] = fin
+    assert set(seen) == {1, 2}
+    assert seen[2] > seen[1] > 0.5
