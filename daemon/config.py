@@ -152,6 +152,14 @@ class ServingConfig(_Section):
     restart_backoff_s: float = Field(2.0, gt=0.0, le=600.0)
     restart_backoff_max_s: float = Field(60.0, gt=0.0, le=3600.0)
     log_dir: str = "runs/vllm-logs"
+    # vLLM process pools (adapters/serving/vllm_process.py; placeholders: docs/proxy.md).
+    host: str = "127.0.0.1"
+    append_standard_args: bool = True  # add --model/--served-model-name/--host/--port/--tp
+    env: dict[str, str] = Field(default_factory=dict)  # extra env of every server
+    env_by_tp: dict[int, dict[str, str]] = Field(default_factory=dict)  # extra env per TP
+    health_interval_s: float = Field(2.0, gt=0.0, le=600.0)
+    max_restarts: int = Field(5, ge=0, le=1000)
+    stop_timeout_s: float = Field(30.0, gt=0.0, le=600.0)
 
 
 class ProxyConfig(_Section):
@@ -160,6 +168,13 @@ class ProxyConfig(_Section):
     max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, le=1 << 30)
     upstream_timeout_s: float = Field(600.0, gt=0.0, le=86400.0)
     retry_after_s: int = Field(5, ge=1, le=3600)
+    connect_timeout_s: float = Field(5.0, gt=0.0, le=600.0)
+    # Streamed events between router.progress calls (a job outgrowing its class).
+    progress_every: int = Field(16, ge=1, le=100_000)
+    # How long a pool that could not be reached stays out of dispatch.
+    exclude_for_s: float = Field(5.0, ge=0.0, le=3600.0)
+    # Length fallback classifier: assumed output of a request without max_tokens.
+    expected_gen_tokens: int = Field(128, ge=1, le=1_000_000)
 
 
 class ForecasterConfig(_Section):
