@@ -319,7 +319,10 @@ def _select_tp(
         return y
 
     demand_ok = math.isfinite(forecast_tokens) and forecast_tokens >= 0.0
-    if demand_ok:
+    # LP-relaxation bound: no mix within the budget serves more than G_max times the best usable
+    # tokens per GPU of any mode; above it the coverage MILP is infeasible and is not solved.
+    per_gpu = max(min(1.0 - headroom_frac, pm[m].u_max) * cap[m] / m for m in tps)
+    if demand_ok and _need_tokens(forecast_tokens) <= gpu_budget * per_gpu * (1.0 + 1e-9):
         need = _need_tokens(forecast_tokens)
         prob = pulp.LpProblem("tp_window", pulp.LpMinimize)
         y = variables(prob)
