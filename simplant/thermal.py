@@ -94,6 +94,21 @@ class SteadyState:
 
 
 @dataclass(frozen=True, slots=True)
+class HorizonPrediction:
+    """Output of :meth:`ZonalRack.predict_horizon` for B candidates over K held samples."""
+
+    cold_start_c: np.ndarray  # (B, K, N) cold zones right after each input is applied
+    return_start_c: np.ndarray  # (B, K)
+    cold_end_c: np.ndarray  # (B, K, N) at the end of each sample
+    return_end_c: np.ndarray  # (B, K)
+    gpu_max_end_c: np.ndarray  # (B, K, N) hottest GPU of each server at the end of each sample
+    gpu_end_c: np.ndarray  # (B, N, G) GPUs at the end of the horizon
+    steady_cold_c: np.ndarray | None  # (B, N) steady state at the last input
+    steady_return_c: np.ndarray | None  # (B,)
+    steady_gpu_c: np.ndarray | None  # (B, N, G)
+
+
+@dataclass(frozen=True, slots=True)
 class _MaskTerms:
     """Flow terms that depend only on which servers are on."""
 
@@ -115,6 +130,7 @@ class _Operator:
     k_cold_supply: np.ndarray  # (N,) cold rows of k_supply
     k_cold_server: np.ndarray  # (N, N) cold rows of k_server
     conductance_w_k: np.ndarray  # (N,) rho*c_p*s_i
+    steady_inv: np.ndarray  # (N, N) (I - k_cold_server)^-1: steady server temperatures
 
 
 @dataclass(frozen=True, slots=True)
@@ -281,6 +297,7 @@ class ZonalRack:
             k_cold_supply=k[:n, 0].copy(),
             k_cold_server=np.ascontiguousarray(k[:n, 1:]),
             conductance_w_k=m.conductance_w_k,
+            steady_inv=np.linalg.inv(np.eye(n) - k[:n, 1:]),
         )
 
     def _operator(
@@ -406,6 +423,82 @@ class ZonalRack:
         z1 = op.k_supply * supply_c + op.k_server @ new.server_c
         return new, z0[:n], float(z0[n:].sum()) / n, z1[:n], float(z1[n:].sum()) / n
 
+    def predict_horizon(
+        self,
+        state: RackState,
+        supply_c: np.ndarray,
+        airflow_m3s: np.ndarray,
+        gpu_power_w: np.ndarray,
+        server_on: ArrayLike | None,
+        dt_s: float,
+        steady: bool = True,
+        gpu_offset_c: np.ndarray | None = None,
+    ) -> HorizonPrediction:
+        """B candidate input sequences from one state, vectorised (the MPC's inner loop).
+
+        ``supply_c``, ``airflow_m3s``: (B, K) inputs, each held for ``dt_s``; ``gpu_power_w``:
+        (K, N, G). Identical to K times ``zones`` + ``step`` + ``zones`` per candidate, plus
+        (``steady``) the steady state at each candidate's last input and last power.
+        ``gpu_offset_c`` (N, G) is added to every GPU's steady target (a model-error estimate).
+        """
+        on = self._server_on(server_on)
+        key = on.tobytes()
+        sup = np.asarray(supply_c, dtype=float)
+        air = np.asarray(airflow_m3s, dtype=float)
+        b_n, k_n = sup.shape
+        n = self.n_servers
+        power = np.asarray(gpu_power_w, dtype=float)
+        xs = np.broadcast_to(state.server_c, (b_n, n))
+        xg = np.broadcast_to(state.gpu_c, (b_n, *state.gpu_c.shape))
+        cold0 = np.empty((b_n, k_n, n))
+        cold1 = np.empty((b_n, k_n, n))
+        ret0 = np.empty((b_n, k_n))
+        ret1 = np.empty((b_n, k_n))
+        gpu_max = np.empty((b_n, k_n, n))
+        ops: list[_Operator] = []
+        for k in range(k_n):
+            ops = [self._operator(a, on, key) for a in air[:, k]]
+            ks = np.stack([op.k_supply for op in ops])  # (B, 2N)
+            km = np.stack([op.k_server for op in ops])  # (B, 2N, N)
+            t = self._step_terms(ops[0], on, key, dt_s)
+            p = power[k]
+            g_off = t.w_g * gpu_offset_c if gpu_offset_c is not None else 0.0
+            z0 = ks * sup[:, k, None] + (km @ xs[:, :, None])[:, :, 0]
+            c0 = z0[:, :n]
+            xs = t.a_s * xs + t.w_s * c0 + t.w_s_psum * p.sum(axis=1) + t.w_s_base
+            xg = t.a_g * xg + t.w_g_power * p + (t.w_g * c0 + t.w_g_offset)[:, :, None] + g_off
+            z1 = ks * sup[:, k, None] + (km @ xs[:, :, None])[:, :, 0]
+            cold0[:, k], cold1[:, k] = c0, z1[:, :n]
+            ret0[:, k], ret1[:, k] = z0[:, n:].mean(axis=1), z1[:, n:].mean(axis=1)
+            gpu_max[:, k] = xg.max(axis=2)
+        ss_cold = ss_ret = ss_gpu = None
+        if steady:
+            p = power[-1]
+            inv = np.stack([op.steady_inv for op in ops])
+            kcs = ks[:, :n]
+            q_srv = self._server_power_w(p, on)
+            rhs = kcs * sup[:, -1, None] + q_srv / ops[0].conductance_w_k
+            srv = (inv @ rhs[:, :, None])[:, :, 0]
+            z = ks * sup[:, -1, None] + (km @ srv[:, :, None])[:, :, 0]
+            ss_cold, ss_ret = z[:, :n], z[:, n:].mean(axis=1)
+            g = self.params.gpu_thermal
+            ss_gpu = ss_cold[:, :, None] + np.where(
+                on[:, None], g.resistance_k_per_w * p + g.offset_k, 0.0
+            )
+            if gpu_offset_c is not None:
+                ss_gpu = ss_gpu + gpu_offset_c
+        return HorizonPrediction(
+            cold_start_c=cold0,
+            return_start_c=ret0,
+            cold_end_c=cold1,
+            return_end_c=ret1,
+            gpu_max_end_c=gpu_max,
+            gpu_end_c=xg,
+            steady_cold_c=ss_cold,
+            steady_return_c=ss_ret,
+            steady_gpu_c=ss_gpu,
+        )
+
     def steady_temps(
         self,
         supply_c: float,
@@ -419,8 +512,7 @@ class ZonalRack:
         op = self._operator(airflow_m3s, on)
         n = self.n_servers
         q_srv = self._server_power_w(p, on)
-        lhs = np.eye(n) - op.k_cold_server
-        server_c = np.linalg.solve(lhs, op.k_cold_supply * supply_c + q_srv / op.conductance_w_k)
+        server_c = op.steady_inv @ (op.k_cold_supply * supply_c + q_srv / op.conductance_w_k)
         z = op.k_supply * supply_c + op.k_server @ server_c
         cold = z[:n]
         return cold, float(z[n:].sum()) / n, gpu_target_c(cold, p, on, self.params.gpu_thermal)

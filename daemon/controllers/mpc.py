@@ -129,70 +129,85 @@ class CoolingMpc:
             f"gpu_power_forecast_w must be scalar, ({n},{g}) or (Np,{n},{g}); got {p.shape}"
         )
 
-    def _predict(
+    def _predict_batch(
         self,
-        z: np.ndarray,
+        zb: np.ndarray,
         state: RackState,
         power: np.ndarray,
         on: np.ndarray,
         bias_cold: np.ndarray,
         bias_ret: float,
         bias_gpu: np.ndarray,
-    ) -> _Prediction:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Objective (B,) kW, slack (B, m) K (>= 0 feasible) and cooling (B, Np) W for B inputs."""
         m, lim, cfg = self.model, self.limits, self.cfg
-        rho_cp = m.params.air.rho_cp_j_m3k
         cp = m.params.cooling_power
         margin = cfg.temp_margin_c
+        b_n = zb.shape[0]
+        u = self._lo + zb.reshape(b_n, -1, 2) * self._span  # (B, Np, 2)
+        sup, air = u[:, :, 0], u[:, :, 1]
+        h = m.predict_horizon(
+            state,
+            sup,
+            air,
+            power,
+            on,
+            cfg.sample_s,
+            steady=cfg.terminal_steady_state,
+            gpu_offset_c=bias_gpu if np.any(bias_gpu) else None,
+        )
+        c0 = h.cold_start_c + bias_cold
+        c1 = h.cold_end_c + bias_cold
+        r0 = h.return_start_c + bias_ret
+        r1 = h.return_end_c + bias_ret
+        # Trapezoid of the cooling power over each sample (source + fan), paper eqs. 5-8.
+        cop = (cp.cop_a2 * sup + cp.cop_a1) * sup + cp.cop_a0
+        if np.any(cop <= 0.0):
+            raise ValueError("COP <= 0 inside the supply limits; check plant.cooling_power.cop_*")
+        rho_cp = m.params.air.rho_cp_j_m3k
+        q = 0.5 * (np.maximum(r0 - sup, 0.0) + np.maximum(r1 - sup, 0.0)) * rho_cp * air
+        cooling = q / cop + np.asarray(fan_power_w(air, cp))
+        objective = cooling.sum(axis=1) / 1000.0
         cold_lim = lim.cold_max_c - margin
         ret_lim = lim.return_max_c - margin
         gpu_lim = lim.gpu_max_c - margin
-        u = self._u(z)
-        x = state
-        a_g = self._gpu_decay
-        has_gbias = bool(np.any(bias_gpu))
-        any_on = bool(on.any())
-        slack: list[np.ndarray] = []
-        cooling = np.empty(len(u))
-        cold_max = ret_max = gpu_max = -np.inf
-        for k in range(len(u)):
-            sup, air = float(u[k, 0]), float(u[k, 1])
-            x, c0, r0, c1, r1 = m.predict_sample(x, sup, air, power[k], on, cfg.sample_s)
-            c0, c1 = c0 + bias_cold, c1 + bias_cold
-            r0, r1 = r0 + bias_ret, r1 + bias_ret
-            # Trapezoid of the cooling power over the sample (source + fan), paper eqs. 5-8.
-            cop_k = (cp.cop_a2 * sup + cp.cop_a1) * sup + cp.cop_a0
-            if cop_k <= 0.0:
-                raise ValueError(f"COP {cop_k} <= 0 at supply {sup} C; check cop_a* params")
-            q_mean = 0.5 * (max(r0 - sup, 0.0) + max(r1 - sup, 0.0)) * rho_cp * air
-            cooling[k] = q_mean / cop_k + float(fan_power_w(air, cp))
-            gpu = x.gpu_c + bias_gpu * (1.0 - a_g ** (k + 1)) if has_gbias else x.gpu_c
-            gmax = gpu.max(axis=1)
-            slack += [cold_lim - c0, cold_lim - c1, np.array([ret_lim - r0, ret_lim - r1])]
-            if any_on:
-                slack.append(gpu_lim - gmax[on])
-                gpu_max = max(gpu_max, float(gmax[on].max()))
-            cold_max = max(cold_max, float(c0.max()), float(c1.max()))
-            ret_max = max(ret_max, r0, r1)
-        terminal: tuple[float, ...] = ()
+        gpu = h.gpu_max_end_c[:, :, on]  # (B, Np, N_on)
+        parts = [
+            (cold_lim - c0).reshape(b_n, -1),
+            (cold_lim - c1).reshape(b_n, -1),
+            ret_lim - r0,
+            ret_lim - r1,
+            (gpu_lim - gpu).reshape(b_n, -1),
+        ]
+        diag = {
+            "cold_max_c": np.maximum(c0.max(axis=(1, 2)), c1.max(axis=(1, 2))),
+            "return_max_c": np.maximum(r0.max(axis=1), r1.max(axis=1)),
+            "gpu_max_c": gpu.max(axis=(1, 2)) if gpu.size else np.full(b_n, -np.inf),
+        }
         if cfg.terminal_steady_state:
-            sup, air = float(u[-1, 0]), float(u[-1, 1])
-            cold_ss, ret_ss, gpu_ss = m.steady_temps(sup, air, power[-1], on)
-            cold_ss = cold_ss + bias_cold
-            ret_ss += bias_ret
-            slack += [cold_lim - cold_ss, np.array([ret_lim - ret_ss])]
-            gpu_ss_max = np.nan
-            if any_on:
-                g = (gpu_ss + bias_gpu)[on].max(axis=1)
-                slack.append(gpu_lim - g)
-                gpu_ss_max = float(g.max())
-            terminal = (sup, air, gpu_ss_max, float(cold_ss.max()), ret_ss)
+            ss_cold = h.steady_cold_c + bias_cold
+            ss_ret = h.steady_return_c + bias_ret
+            ss_gpu = h.steady_gpu_c[:, on].max(axis=2)  # (B, N_on)
+            parts += [cold_lim - ss_cold, (ret_lim - ss_ret)[:, None], gpu_lim - ss_gpu]
+            diag["terminal"] = (
+                sup[:, -1],
+                air[:, -1],
+                ss_gpu.max(axis=1) if ss_gpu.size else np.full(b_n, np.nan),
+                ss_cold.max(axis=1),
+                ss_ret,
+            )
+        return objective, np.concatenate(parts, axis=1), cooling, diag
+
+    def _predict(self, z: np.ndarray, *args) -> _Prediction:
+        obj, slack, cooling, d = self._predict_batch(z[None, :], *args)
+        terminal = tuple(float(v[0]) for v in d["terminal"]) if "terminal" in d else ()
         return _Prediction(
-            objective_kw=float(cooling.sum()) / 1000.0,
-            cooling_w=cooling,
-            slack=np.concatenate(slack),
-            cold_max_c=float(cold_max),
-            return_max_c=float(ret_max),
-            gpu_max_c=float(gpu_max),
+            objective_kw=float(obj[0]),
+            cooling_w=cooling[0],
+            slack=slack[0],
+            cold_max_c=float(d["cold_max_c"][0]),
+            return_max_c=float(d["return_max_c"][0]),
+            gpu_max_c=float(d["gpu_max_c"][0]),
             terminal=terminal,
         )
 
@@ -334,16 +349,11 @@ class CoolingMpc:
             key = z.tobytes()
             if jcache.get("key") != key:
                 base = evaluate(z)
-                f0, g0 = base.objective_kw, base.slack
-                jf = np.empty(z.size)
-                jg = np.empty((g0.size, z.size))
-                for i in range(z.size):
-                    h = cfg.fd_step if z[i] + cfg.fd_step <= 1.0 else -cfg.fd_step
-                    zi = z.copy()
-                    zi[i] += h
-                    p = self._predict(np.clip(zi, 0.0, 1.0), *args)
-                    jf[i] = (p.objective_kw - f0) / h
-                    jg[:, i] = (p.slack - g0) / h
+                steps = np.where(z + cfg.fd_step <= 1.0, cfg.fd_step, -cfg.fd_step)
+                zb = np.clip(z[None, :] + np.diag(steps), 0.0, 1.0)
+                obj_b, slack_b, _, _ = self._predict_batch(zb, *args)
+                jf = (obj_b - base.objective_kw) / steps
+                jg = ((slack_b - base.slack[None, :]) / steps[:, None]).T
                 mv_grad = np.zeros(z.size)
                 if cfg.move_penalty_kw > 0.0:
                     zz = z.reshape(-1, 2)
