@@ -297,3 +297,45 @@ def test_cli_table(capsys) -> None:
     )
     out = capsys.readouterr().out
     assert "return air" in out and "cooling power" in out
+
+
+def test_predictor_fast_paths_match_step_and_zones() -> None:
+    rng = np.random.default_rng(3)
+    on = np.arange(N) % 4 != 1
+    state = RACK.initial_state()
+    state.server_c[:] = rng.uniform(25.0, 35.0, N)
+    state.gpu_c[:] = rng.uniform(30.0, 60.0, (N, G))
+    power = rng.uniform(50.0, 250.0, (3, N, G))
+    sup, air = rng.uniform(18.0, 27.0, (4, 3)), rng.uniform(0.9, 3.0, (4, 3))
+    offset = rng.uniform(-1.0, 1.0, (N, G))
+    h = RACK.predict_horizon(state, sup, air, power, on, 30.0, gpu_offset_c=offset)
+    shifted = ZonalRack(PlantParams())
+    for b in range(4):
+        x = state
+        for k in range(3):
+            z0 = RACK.zones(x, sup[b, k], air[b, k], on)
+            new, c0, r0, c1, r1 = RACK.predict_sample(x, sup[b, k], air[b, k], power[k], on, 30.0)
+            x = RACK.step(x, sup[b, k], air[b, k], power[k], on, 30.0)
+            z1 = RACK.zones(x, sup[b, k], air[b, k], on)
+            np.testing.assert_allclose(new.gpu_c, x.gpu_c)
+            np.testing.assert_allclose([c0, c1], [z0.cold_c, z1.cold_c])
+            assert (r0, r1) == pytest.approx((z0.return_c, z1.return_c))
+            np.testing.assert_allclose(h.cold_start_c[b, k], z0.cold_c)
+            np.testing.assert_allclose(h.cold_end_c[b, k], z1.cold_c)
+            assert h.return_start_c[b, k] == pytest.approx(z0.return_c)
+            assert h.return_end_c[b, k] == pytest.approx(z1.return_c)
+        ss = shifted.steady_state(sup[b, -1], air[b, -1], power[-1], on)
+        cold, ret, gpu = RACK.steady_temps(sup[b, -1], air[b, -1], power[-1], on)
+        assert ret == pytest.approx(ss.return_c)
+        np.testing.assert_allclose(cold, ss.cold_c)
+        np.testing.assert_allclose(gpu, ss.gpu_c)
+        np.testing.assert_allclose(h.steady_cold_c[b], ss.cold_c)
+        assert h.steady_return_c[b] == pytest.approx(ss.return_c)
+        np.testing.assert_allclose(h.steady_gpu_c[b], ss.gpu_c + offset)
+    # The offset enters every GPU target: after k samples it has moved the GPUs by
+    # offset * (1 - a^k) relative to the prediction without it.
+    h0 = RACK.predict_horizon(state, sup, air, power, on, 30.0)
+    a = np.exp(-30.0 / RACK.params.gpu_thermal.tau_s)
+    np.testing.assert_allclose(
+        h.gpu_end_c - h0.gpu_end_c, np.broadcast_to(offset * (1 - a**3), h.gpu_end_c.shape)
+    )
