@@ -1,0 +1,204 @@
+"""The FastAPI app: status, decisions, overrides, health, metrics. Its lifespan runs the daemon.
+
+``create_api(runtime)`` serves a :class:`daemon.live.LiveRuntime`; with ``manage_lifecycle`` (the
+default) the app's lifespan calls ``runtime.start()`` on start-up and ``runtime.stop()`` on
+shutdown, so uvicorn's start and stop are the daemon's.
+
+Routes (JSON unless noted): ``GET /status``, ``GET /decisions?layer=&n=``,
+``GET|PUT|DELETE /overrides``, ``DELETE /overrides/{field}``, ``GET /healthz``,
+``GET /metrics`` (Prometheus text format). Errors are ``{"error": ..., "detail": [...]}`` with
+422 for invalid input (each detail names the field and its allowed range).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from typing import TYPE_CHECKING, Any
+
+from fastapi import Body, FastAPI, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+
+from daemon.api import overrides as ov
+from daemon.metrics import CONTENT_TYPE
+
+if TYPE_CHECKING:
+    from daemon.core.service import Daemon
+    from daemon.live import LiveRuntime
+
+
+def safe_mode_active(daemon: Daemon) -> bool:
+    """Safe mode holds while the daemon's hold time has not run out (status flag and timer)."""
+    if not daemon.status.safe_mode:
+        return False
+    until = getattr(daemon, "_safe_until_s", math.inf)
+    try:
+        return daemon.clock.now_s() < until
+    except RuntimeError:
+        return True
+
+
+def status_of(runtime: LiveRuntime) -> dict[str, Any]:
+    d = runtime.daemon
+    st = d.status
+    serving = {s.spec.pool_id: s for s in d.a.serving.pools()}
+    pools = []
+    for p in list(d.jobs.pools.values()):
+        s = serving.get(p.pool_id)
+        pools.append(
+            {
+                "pool_id": p.pool_id,
+                "tp": p.tp,
+                "gpus": list(p.gpu_indices),
+                "server": p.gpu_indices[0] // d.gpus_per_server if p.gpu_indices else None,
+                "ready": p.ready,
+                "draining": p.draining,
+                "clock_mhz": p.clock_mhz,
+                "in_flight": p.in_flight,
+                "capacity_tokens_per_s": p.capacity_tokens_per_s,
+                "state": s.state.value if s else None,
+                "base_url": s.base_url if s else None,
+                "restarts": s.restarts if s else 0,
+                "last_error": s.last_error if s else None,
+            }
+        )
+    serving_errors = [
+        {"pool_id": pid, "state": s.state.value, "error": s.last_error}
+        for pid, s in serving.items()
+        if s.last_error
+    ]
+    return {
+        "started": st.started,
+        "stopped": runtime.stopped,
+        "dry_run": runtime.dry_run,
+        "policy": {
+            "name": d.policy.name,
+            "sizing": d.policy.sizing,
+            "tp": d.policy.tp,
+            "dvfs": d.policy.dvfs,
+            "cooling": d.policy.cooling,
+        },
+        "adapters": runtime.names,
+        "safe_mode": safe_mode_active(d),
+        "switching": st.switching,
+        "active_servers": st.active_servers,
+        "n_servers": d.n_servers,
+        "servers_on": [i for i, on in enumerate(d.active_servers) if on],
+        "pools": pools,
+        "setpoints": {"supply_c": st.supply_c, "airflow_m3s": st.airflow_m3s},
+        "forecast_source": st.forecast_source,
+        "overrides": ov.current(d),
+        "jobs": {"admitted": d.jobs.admitted, "finished": d.jobs.finished},
+        "proxy_url": runtime.proxy_url,
+        "uptime_s": runtime.uptime_s(),
+        "decision_counts": dict(d.decisions.counts),
+        "serving_errors": serving_errors,
+    }
+
+
+def _error(status: int, error: str, detail: list[dict[str, Any]]) -> JSONResponse:
+    return JSONResponse({"error": error, "detail": detail}, status_code=status)
+
+
+def create_api(
+    runtime: LiveRuntime,
+    *,
+    manage_lifecycle: bool = True,
+    on_started: Callable[[], None] | None = None,
+) -> FastAPI:
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if manage_lifecycle:
+            await runtime.start()
+            if on_started is not None:
+                on_started()
+        try:
+            yield
+        finally:
+            if manage_lifecycle:
+                await runtime.stop()
+
+    app = FastAPI(title="coolserve", version="0.1.0", lifespan=lifespan)
+    app.state.runtime = runtime
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        detail = []
+        for e in exc.errors():
+            loc = [str(p) for p in e.get("loc", ()) if p not in ("body", "query", "path")]
+            detail.append(
+                {
+                    "field": ".".join(loc) or "(body)",
+                    "msg": e.get("msg", ""),
+                    "value": e.get("input"),
+                }
+            )
+        return _error(422, "invalid request", json.loads(json.dumps(detail, default=str)))
+
+    @app.get("/healthz")
+    async def healthz() -> JSONResponse:
+        d = runtime.daemon
+        ok = d.status.started and not runtime.stopped
+        body = {"ok": ok, "safe_mode": safe_mode_active(d)}
+        if not ok:
+            body["reason"] = "stopped" if runtime.stopped else "starting"
+        return JSONResponse(body, status_code=200 if ok else 503)
+
+    @app.get("/status")
+    async def status() -> dict[str, Any]:
+        return status_of(runtime)
+
+    @app.get("/decisions")
+    async def decisions(
+        layer: str | None = Query(None, description="only this layer (sizing, tp_window, ...)"),
+        n: int = Query(100, ge=1, le=10_000, description="newest n records"),
+    ) -> dict[str, Any]:
+        log = runtime.daemon.decisions
+        items = [json.loads(d.to_json()) for d in log.tail(layer, n)]
+        return {"layer": layer, "n": len(items), "layers": sorted(log.counts), "decisions": items}
+
+    @app.get("/overrides")
+    async def get_overrides() -> dict[str, Any]:
+        return ov.describe(runtime.daemon)
+
+    @app.put("/overrides", response_model=None)
+    async def put_overrides(
+        body: ov.OverridesBody = Body(...),
+    ) -> dict[str, Any] | JSONResponse:
+        values = {k: getattr(body, k) for k in body.model_fields_set}
+        if not values:
+            return _error(
+                422,
+                "invalid override",
+                [{"field": "(body)", "msg": f"give at least one of {', '.join(ov.FIELDS)}"}],
+            )
+        errors = ov.validate_overrides(runtime.daemon, values)
+        if errors:
+            return _error(422, "invalid override", [e.to_dict() for e in errors])
+        ov.apply_overrides(runtime.daemon, values, reason="PUT /overrides")
+        return ov.describe(runtime.daemon)
+
+    @app.delete("/overrides")
+    async def clear_overrides() -> dict[str, Any]:
+        ov.apply_overrides(
+            runtime.daemon, dict.fromkeys(ov.FIELDS), reason="DELETE /overrides (all cleared)"
+        )
+        return ov.describe(runtime.daemon)
+
+    @app.delete("/overrides/{name}", response_model=None)
+    async def clear_override(name: str) -> dict[str, Any] | JSONResponse:
+        if name not in ov.FIELDS:
+            return _error(
+                404, "unknown override", [{"field": name, "msg": f"one of {', '.join(ov.FIELDS)}"}]
+            )
+        ov.apply_overrides(runtime.daemon, {name: None}, reason=f"DELETE /overrides/{name}")
+        return ov.describe(runtime.daemon)
+
+    @app.get("/metrics")
+    def metrics() -> Response:  # sync: runs in the threadpool (adapter reads may block)
+        return Response(runtime.metrics.render(), media_type=CONTENT_TYPE)
+
+    return app

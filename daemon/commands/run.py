@@ -1,0 +1,167 @@
+"""``coolserve run [--policy coolserve] [--dry-run]``: the live daemon.
+
+Order: load the config (invalid -> one message, nothing starts), compose the adapters (NVML,
+cooling unit and serving backend are probed; a failure closes what was opened and exits 2),
+then serve the REST API (``api.host:api.port``) with uvicorn. The API's lifespan starts the
+daemon, the simulated-rack stepper and the proxy (``proxy.host:proxy.port``), and stops them
+again. SIGINT / SIGTERM stop the server, so the lifespan runs ``Daemon.stop()``: clocks reset,
+cooling to its safe setpoint, then every saved GPU and cooling-unit control restored. A second
+signal forces the exit (the restore still runs). ``--dry-run`` runs everything on the simulated
+rack in wall-clock time, with synthetic clients (``--load-rps``) instead of the proxy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+from typing import Any
+
+from daemon.config import load_config
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from daemon.core.policy import NAMED
+
+    p = sub.add_parser("run", help="run the live daemon (REST API, metrics, proxy)")
+    p.add_argument("--policy", default="coolserve", choices=sorted(NAMED))
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="simulated rack, GPUs, cooling and pools in wall-clock time (no hardware)",
+    )
+    p.add_argument("--host", default=None, help="API listen address (default: api.host)")
+    p.add_argument("--port", type=int, default=None, help="API listen port (default: api.port)")
+    p.add_argument("--no-proxy", action="store_true", help="do not start the proxy")
+    p.add_argument("--decision-log", metavar="FILE", default=None, help="JSON-lines log file")
+    p.add_argument(
+        "--load-rps", type=float, default=2.0, help="dry run: synthetic requests per second"
+    )
+    p.add_argument("--seed", type=int, default=0, help="dry run: synthetic load seed")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--json", action="store_true", help="print the stop summary as JSON")
+    p.set_defaults(func=run)
+
+
+class _DropStartupTraceback(logging.Filter):
+    """uvicorn logs a failed lifespan with a traceback; ours is printed as one line instead."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        from daemon.compose import StartupError
+
+        exc = record.exc_info[1] if record.exc_info else None
+        return not isinstance(exc, StartupError)
+
+
+def run(args: argparse.Namespace) -> int:
+    from daemon.cli import CommandError
+    from daemon.compose import StartupError, compose
+    from daemon.core.policy import policy_by_name
+    from daemon.proxy.server import bind_socket
+
+    cfg = load_config(args.config)
+    try:
+        policy = policy_by_name(args.policy)
+    except ValueError as e:
+        raise CommandError(str(e)) from None
+    if args.load_rps < 0:
+        raise CommandError("--load-rps must be >= 0")
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    host = args.host or cfg.api.host
+    port = args.port if args.port is not None else cfg.api.port
+    try:
+        sock = bind_socket(host, port)
+    except OSError as e:
+        raise CommandError(f"api: cannot listen on {host}:{port}: {e.strerror}") from None
+    try:
+        try:
+            comp = compose(cfg, dry_run=args.dry_run)
+        except StartupError as e:
+            raise CommandError(str(e)) from None
+        try:
+            summary = asyncio.run(_serve(args, comp, policy, sock))
+        except StartupError as e:
+            raise CommandError(str(e)) from None
+    finally:
+        with contextlib.suppress(OSError):
+            sock.close()
+    if args.json:
+        from daemon.cli import print_json
+
+        print_json(summary)
+    errors = summary.get("errors") or []
+    for e in errors:
+        sys.stderr.write(f"coolserve: restore failed: {e}\n")
+    return 1 if errors else 0
+
+
+async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) -> dict[str, Any]:
+    import uvicorn
+
+    from daemon.api import create_api
+    from daemon.live import LiveRuntime, SyntheticLoad
+
+    try:
+        runtime = LiveRuntime(
+            comp.cfg,
+            policy,
+            comp,
+            dry_run=args.dry_run,
+            load=SyntheticLoad(rate_per_s=args.load_rps, seed=args.seed),
+            run_proxy=not args.no_proxy,
+            decision_log_path=args.decision_log,
+        )
+    except BaseException:
+        await comp.aclose()
+        raise
+    host, port = sock.getsockname()[:2]
+
+    def started() -> None:
+        where = f"; proxy on {runtime.proxy_url}" if runtime.proxy_url else ""
+        names = ", ".join(f"{k} {v}" for k, v in runtime.names.items())
+        sys.stderr.write(
+            f"coolserve: running policy {policy.name} ({names}); "
+            f"API on http://{host}:{port}{where}\n"
+        )
+
+    app = create_api(runtime, on_started=started)
+    logging.getLogger("uvicorn.error").addFilter(_DropStartupTraceback())
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app,
+            lifespan="on",
+            log_level=args.log_level,
+            access_log=False,
+            timeout_graceful_shutdown=5,
+        )
+    )
+    server.capture_signals = contextlib.nullcontext  # type: ignore[method-assign]
+    loop = asyncio.get_running_loop()
+    n_signals = 0
+
+    def on_signal(signum: int) -> None:
+        nonlocal n_signals
+        n_signals += 1
+        name = signal.Signals(signum).name
+        sys.stderr.write(f"coolserve: {name}: stopping, restoring clocks and cooling\n")
+        server.should_exit = True
+        if n_signals > 1:
+            server.force_exit = True
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, on_signal, sig)
+    try:
+        await server.serve(sockets=[sock])
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        summary = await runtime.stop()  # no-op when the lifespan already stopped it
+    if runtime.start_error is not None:
+        raise runtime.start_error
+    sys.stderr.write("coolserve: stopped; GPU clocks reset, cooling at its safe setpoint\n")
+    return summary

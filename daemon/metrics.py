@@ -1,0 +1,253 @@
+"""Prometheus metrics of the live daemon: prefix ``coolserve_``, base units (W, J, °C, Hz, m³/s, s).
+
+Two kinds of series (``docs/operations.md`` lists every one with its DCGM equivalent):
+
+* read on scrape by :class:`DaemonCollector` from the daemon and its adapters (GPU power,
+  temperature, clock, energy; cooling temperatures, airflow, power; pools, active servers, safe
+  mode, decision counts). Nothing is cached: a scrape costs one ``read()`` per GPU and one
+  cooling-unit read. A failed read drops that series for the scrape and counts
+  ``coolserve_telemetry_errors_total{source}``.
+* observed as events happen: ``coolserve_decision_seconds{layer}`` (solver time of each logged
+  decision, through :class:`MetricsDecisionLog`), ``coolserve_requests_total{class,pool}`` and
+  ``coolserve_request_latency_seconds{class}`` (each finished request, from the proxy's recorder
+  or the dry run's driver).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator
+from typing import TYPE_CHECKING
+
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
+
+from daemon.core.decision_log import Decision, DecisionLog
+
+if TYPE_CHECKING:
+    from daemon.core.service import Daemon
+
+log = logging.getLogger("coolserve.metrics")
+
+CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+PREFIX = "coolserve_"
+DECISION_BUCKETS_S = (1e-4, 5e-4, 1e-3, 5e-3, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0, 10.0, 60.0)
+LATENCY_BUCKETS_S = (0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 40.0, 80.0, 160.0, 320.0)
+
+
+class Metrics:
+    """The registry of one daemon process, with the event-driven series."""
+
+    def __init__(self, registry: CollectorRegistry | None = None) -> None:
+        self.registry = registry or CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.requests = Counter(
+            "coolserve_requests",
+            "Finished requests by job class and pool",
+            ["class", "pool"],
+            registry=r,
+        )
+        self.request_failures = Counter(
+            "coolserve_request_failures",
+            "Requests that did not complete (error, disconnect, no pool)",
+            ["pool"],
+            registry=r,
+        )
+        self.request_latency = Histogram(
+            "coolserve_request_latency_seconds",
+            "End-to-end request latency (arrival to last token) by job class",
+            ["class"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=r,
+        )
+        self.decision_seconds = Histogram(
+            "coolserve_decision_seconds",
+            "Solver time of each decision, by layer",
+            ["layer"],
+            buckets=DECISION_BUCKETS_S,
+            registry=r,
+        )
+        self.telemetry_errors = Counter(
+            "coolserve_telemetry_errors",
+            "Adapter reads that failed during a scrape",
+            ["source"],
+            registry=r,
+        )
+        self._collector: DaemonCollector | None = None
+
+    def attach(self, daemon: Daemon) -> None:
+        """Read the daemon's state on every scrape (once per registry)."""
+        if self._collector is not None:
+            self.registry.unregister(self._collector)
+        self._collector = DaemonCollector(daemon, self)
+        self.registry.register(self._collector)
+
+    def observe_request(
+        self, job_class: str | None, pool: str | None, latency_s: float | None, ok: bool = True
+    ) -> None:
+        pool = pool or "none"
+        if not ok:
+            self.request_failures.labels(pool).inc()
+            return
+        cls = job_class or "unknown"
+        self.requests.labels(cls, pool).inc()
+        if latency_s is not None:
+            self.request_latency.labels(cls).observe(max(0.0, latency_s))
+
+    def observe_decision(self, d: Decision) -> None:
+        if d.solve_ms is not None:
+            self.decision_seconds.labels(d.layer).observe(d.solve_ms / 1e3)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)
+
+
+class MetricsDecisionLog(DecisionLog):
+    """A :class:`DecisionLog` that also feeds ``coolserve_decision_seconds``."""
+
+    def __init__(
+        self,
+        metrics: Metrics,
+        path: str | os.PathLike[str] | None = None,
+        keep_last: int = 10_000,
+    ) -> None:
+        super().__init__(path, keep_last)
+        self.metrics = metrics
+
+    def record(self, d: Decision) -> Decision:
+        super().record(d)
+        self.metrics.observe_decision(d)
+        return d
+
+
+class DaemonCollector(Collector):
+    """Reads the daemon and its adapters at scrape time."""
+
+    def __init__(self, daemon: Daemon, metrics: Metrics) -> None:
+        self.daemon = daemon
+        self.metrics = metrics
+
+    def describe(self) -> list[Metric]:
+        return []  # unchecked collector: families vary with what the adapters can read
+
+    def collect(self) -> Iterator[Metric]:
+        yield from self._gpus()
+        yield from self._cooling()
+        yield from self._daemon()
+
+    def _gpus(self) -> Iterator[Metric]:
+        d = self.daemon
+        power = GaugeMetricFamily(
+            PREFIX + "gpu_power_watts", "GPU board power draw", labels=["gpu"]
+        )
+        temp = GaugeMetricFamily(
+            PREFIX + "gpu_temperature_celsius", "GPU die temperature", labels=["gpu"]
+        )
+        clock = GaugeMetricFamily(
+            PREFIX + "gpu_clock_hertz", "GPU graphics (SM) clock", labels=["gpu"]
+        )
+        util = GaugeMetricFamily(
+            PREFIX + "gpu_utilization_ratio", "GPU utilisation (0-1)", labels=["gpu"]
+        )
+        throttled = GaugeMetricFamily(
+            PREFIX + "gpu_throttled",
+            "1 when the GPU runs below its requested clock (power/thermal slowdown)",
+            labels=["gpu"],
+        )
+        energy = CounterMetricFamily(
+            PREFIX + "gpu_energy_joules",
+            "GPU energy since the driver (or the simulation) started",
+            labels=["gpu"],
+        )
+        for g in d.a.gpu.gpus():
+            try:
+                r = g.read()
+            except Exception as e:
+                self._error("gpu", e)
+                continue
+            lbl = [str(g.index)]
+            power.add_metric(lbl, r.power_w)
+            temp.add_metric(lbl, r.temperature_c)
+            clock.add_metric(lbl, r.graphics_clock_mhz * 1e6)
+            util.add_metric(lbl, r.utilization_frac)
+            throttled.add_metric(lbl, 1.0 if r.throttled else 0.0)
+            energy.add_metric(lbl, r.energy_j)
+        yield from (power, temp, clock, util, throttled, energy)
+
+    def _cooling(self) -> Iterator[Metric]:
+        try:
+            r = self.daemon.a.cooling.read()
+        except Exception as e:
+            self._error("cooling", e)
+            return
+        for name, doc, value in (
+            ("cooling_supply_celsius", "Supply-air temperature (measured)", r.supply_c),
+            ("cooling_return_celsius", "Return-air temperature (measured)", r.return_c),
+            (
+                "cooling_airflow_cubic_meters_per_second",
+                "Airflow of the cooling unit (measured)",
+                r.airflow_m3s,
+            ),
+            (
+                "cooling_supply_setpoint_celsius",
+                "Supply-air setpoint the unit holds",
+                r.supply_setpoint_c,
+            ),
+            (
+                "cooling_airflow_setpoint_cubic_meters_per_second",
+                "Airflow setpoint the unit holds",
+                r.airflow_setpoint_m3s,
+            ),
+            ("cooling_power_watts", "Cooling-unit electrical power", r.power_w),
+        ):
+            if value is None:
+                continue
+            yield GaugeMetricFamily(PREFIX + name, doc, value=float(value))
+
+    def _daemon(self) -> Iterator[Metric]:
+        d = self.daemon
+        st = d.status
+        yield GaugeMetricFamily(
+            PREFIX + "daemon_started", "1 while the daemon runs", value=1.0 if st.started else 0.0
+        )
+        yield GaugeMetricFamily(
+            PREFIX + "safe_mode",
+            "1 while thermal safe mode holds cooling at its safe setpoint",
+            value=1.0 if st.safe_mode else 0.0,
+        )
+        yield GaugeMetricFamily(
+            PREFIX + "active_servers", "Servers kept on by sizing", value=float(st.active_servers)
+        )
+        pools = GaugeMetricFamily(PREFIX + "pools", "Serving pools by TP degree", labels=["tp"])
+        counts: dict[int, int] = {m: 0 for m in d.cfg.tp.modes}
+        in_flight = GaugeMetricFamily(
+            PREFIX + "pool_jobs_in_flight", "Jobs in flight per pool", labels=["pool", "tp"]
+        )
+        pool_clock = GaugeMetricFamily(
+            PREFIX + "pool_clock_hertz", "Clock applied to a pool's GPUs", labels=["pool", "tp"]
+        )
+        for p in list(d.jobs.pools.values()):
+            counts[p.tp] = counts.get(p.tp, 0) + 1
+            in_flight.add_metric([p.pool_id, str(p.tp)], float(p.in_flight))
+            pool_clock.add_metric([p.pool_id, str(p.tp)], float(p.clock_mhz) * 1e6)
+        for tp, n in sorted(counts.items()):
+            pools.add_metric([str(tp)], float(n))
+        yield from (pools, in_flight, pool_clock)
+        ov = GaugeMetricFamily(
+            PREFIX + "override_active", "1 when an operator override is set", labels=["field"]
+        )
+        for name in ("supply_c", "airflow_m3s", "clock_mhz", "servers"):
+            ov.add_metric([name], 0.0 if getattr(d.overrides, name) is None else 1.0)
+        yield ov
+        dec = CounterMetricFamily(
+            PREFIX + "decisions", "Logged decisions by layer", labels=["layer"]
+        )
+        for layer, n in sorted(dict(d.decisions.counts).items()):
+            dec.add_metric([layer], float(n))
+        yield dec
+
+    def _error(self, source: str, e: Exception) -> None:
+        self.metrics.telemetry_errors.labels(source).inc()
+        log.warning("metrics: %s read failed: %s", source, e)

@@ -1,0 +1,257 @@
+"""REST API on the daemon running on simulated adapters (FastAPI TestClient runs the lifespan)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from daemon.api import create_api
+from daemon.compose import compose
+from daemon.config import config_from_mapping
+from daemon.core.policy import policy_by_name
+from daemon.job_classes import JobClass
+from daemon.live import DaemonJobRouter, LiveRuntime
+from daemon.proxy.router import JobInfo
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = {"plant": {"rack": {"n_servers": 2}}}
+
+
+def _forecast(now_s: float, horizon_s: float) -> tuple[float, str]:
+    return 500.0 * horizon_s, "test-constant"
+
+
+@pytest.fixture(scope="module")
+def live():
+    cfg = config_from_mapping(CFG)
+    comp = compose(cfg, dry_run=True)
+    rt = LiveRuntime(
+        comp.cfg,
+        policy_by_name("coolserve"),
+        comp,
+        dry_run=True,
+        forecast=_forecast,
+        stepper_dt_s=0.05,
+    )
+    with TestClient(create_api(rt)) as client:
+        yield rt, client
+    # after the lifespan ended: the fail-safe ran and the adapters are closed
+    assert rt.stopped
+
+
+def test_healthz_and_status(live):
+    rt, c = live
+    h = c.get("/healthz")
+    assert h.status_code == 200 and h.json()["ok"] is True
+    s = c.get("/status").json()
+    assert s["started"] is True and s["dry_run"] is True
+    assert s["adapters"] == {"gpu": "sim", "cooling": "sim", "serving": "sim-inprocess"}
+    assert s["policy"]["name"] == "coolserve"
+    assert s["pools"] and all(p["ready"] and p["state"] == "ready" for p in s["pools"])
+    assert s["active_servers"] >= 1 and s["n_servers"] == 2
+    lim = rt.cfg.limits
+    sp = s["setpoints"]
+    assert lim.supply_min_c <= sp["supply_c"] <= lim.supply_max_c
+    assert lim.airflow_min_m3s <= sp["airflow_m3s"] <= lim.airflow_max_m3s
+    assert s["forecast_source"] == "test-constant"
+    assert s["safe_mode"] is False
+    assert s["overrides"] == {
+        "supply_c": None,
+        "airflow_m3s": None,
+        "clock_mhz": None,
+        "servers": None,
+    }
+
+
+def test_decisions_tail_and_filter(live):
+    _, c = live
+    r = c.get("/decisions", params={"layer": "clock_map", "n": 5}).json()
+    assert r["n"] == 1 and r["decisions"][0]["layer"] == "clock_map"
+    assert {"clock_map", "sizing", "tp_window"} <= set(r["layers"])
+    all_ = c.get("/decisions", params={"n": 3}).json()
+    assert all_["n"] == 3
+    bad = c.get("/decisions", params={"n": 0})
+    assert bad.status_code == 422 and bad.json()["detail"][0]["field"] == "n"
+
+
+def test_override_out_of_range_names_field_and_range(live):
+    _, c = live
+    r = c.put("/overrides", json={"supply_c": 40.0, "airflow_m3s": 0.1, "servers": 3})
+    assert r.status_code == 422
+    errs = {e["field"]: e for e in r.json()["detail"]}
+    assert set(errs) == {"supply_c", "airflow_m3s", "servers"}
+    assert errs["supply_c"]["min"] == 18.0 and errs["supply_c"]["max"] == 27.0
+    assert "limits.supply_min_c" in errs["supply_c"]["msg"]
+    assert errs["servers"]["max"] == 2
+    # nothing was applied
+    assert c.get("/overrides").json()["overrides"]["supply_c"] is None
+
+
+def test_override_type_unknown_and_empty_bodies_are_422(live):
+    _, c = live
+    r = c.put("/overrides", json={"supply_c": "cold"})
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "supply_c"
+    r = c.put("/overrides", json={"fan_pct": 50})
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "fan_pct"
+    r = c.put("/overrides", json={})
+    assert r.status_code == 422
+    assert c.delete("/overrides/fan_pct").status_code == 404
+
+
+def test_override_set_clear_and_logged(live):
+    rt, c = live
+    r = c.put("/overrides", json={"supply_c": 22.0, "clock_mhz": 1000})
+    assert r.status_code == 200
+    body = r.json()
+    assert body["overrides"]["supply_c"] == 22.0 and body["applied_clock_mhz"] == 997
+    assert rt.daemon.overrides.clock_mhz == 1000
+    # new jobs get the override clock (snapped down to a supported one)
+    assert rt.daemon.jobs.decide_clock(2, JobClass.L, 0.0) == 997
+    logged = c.get("/decisions", params={"layer": "override", "n": 1}).json()["decisions"][0]
+    assert logged["output"]["supply_c"] == 22.0 and logged["inputs"]["request"]["clock_mhz"] == 1000
+    r = c.delete("/overrides/clock_mhz").json()
+    assert r["overrides"]["clock_mhz"] is None and r["overrides"]["supply_c"] == 22.0
+    r = c.delete("/overrides").json()
+    assert all(v is None for v in r["overrides"].values())
+
+
+def test_safe_mode_outranks_cooling_override(live):
+    rt, c = live
+    d = rt.daemon
+    lim = rt.cfg.limits
+    assert c.put("/overrides", json={"supply_c": 27.0, "airflow_m3s": 1.0}).status_code == 200
+    try:
+        d._enter_safe_mode(d.clock.now_s(), "test: GPU above the hard limit")
+        assert rt.composition.world.supply_c == lim.supply_min_c
+        assert rt.composition.world.airflow_m3s == lim.airflow_max_m3s
+        s = c.get("/status").json()
+        assert s["safe_mode"] is True
+        assert c.get("/healthz").json()["safe_mode"] is True
+        assert any("safe mode" in n for n in c.get("/overrides").json()["notes"])
+    finally:
+        d._safe_until_s = -1.0  # let the hold expire for the other tests
+        c.delete("/overrides")
+    assert c.get("/status").json()["safe_mode"] is False
+
+
+def test_metrics_endpoint(live):
+    _, c = live
+    r = c.get("/metrics")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
+    text = r.text
+    for name in (
+        'coolserve_gpu_power_watts{gpu="0"}',
+        'coolserve_gpu_clock_hertz{gpu="15"}',
+        "coolserve_cooling_supply_celsius",
+        "coolserve_active_servers",
+        'coolserve_decisions_total{layer="sizing"}',
+        "coolserve_safe_mode",
+    ):
+        assert name in text
+
+
+def test_dry_run_clients_flow_through_the_job_path(live):
+    rt, c = live
+    st = rt.stepper
+    for _ in range(400):
+        st.step(0.5)  # synthetic arrivals, rack step, finishes (called directly: deterministic)
+    assert st.admitted > 0 and st.finished > 0
+    s = c.get("/status").json()
+    assert s["jobs"]["admitted"] >= st.admitted
+    assert "coolserve_requests_total{" in c.get("/metrics").text
+
+
+def test_daemon_job_router_admits_onto_the_daemon_pools(live):
+    rt, _ = live
+    router = DaemonJobRouter(rt.daemon)
+    job = JobInfo("req-1", "m", "chat", False, 50, 20, JobClass.S, (1.0, 0.0, 0.0), 0.0)
+    before = rt.daemon.jobs.finished
+    adm = router.admit(job)
+    assert adm.pool_id in rt.daemon.jobs.pools
+    assert adm.base_url.startswith("sim://") and adm.clock_mhz > 0
+    router.progress("req-1", 400)  # outgrew S: the job is L now
+    router.finish("req-1", 0.0, 50, 400, ok=True)
+    assert rt.daemon.jobs.finished == before + 1
+    router.finish("req-1", 0.0, 50, 400, ok=True)  # a second finish is ignored
+    assert rt.daemon.jobs.finished == before + 1
+
+
+def test_stop_restores_clocks_and_cooling():
+    cfg = config_from_mapping(CFG)
+    comp = compose(cfg, dry_run=True)
+    rt = LiveRuntime(comp.cfg, policy_by_name("coolserve"), comp, dry_run=True, forecast=_forecast)
+    gpus = comp.adapters.gpu.gpus()
+    with TestClient(create_api(rt)) as c:
+        assert c.get("/healthz").status_code == 200
+        assert any(g.read().graphics_clock_mhz != g.default_clock_mhz() for g in gpus)
+        c.put("/overrides", json={"supply_c": 26.0})
+    assert all(g.read().graphics_clock_mhz == g.default_clock_mhz() for g in gpus)
+    assert all(g._locked is None for g in gpus)
+    assert comp.world.supply_c == cfg.limits.supply_min_c
+    assert comp.world.airflow_m3s == cfg.limits.airflow_max_m3s
+    assert rt.decisions.last("safety").reason == "daemon stopped"
+    assert rt.stop_summary["errors"] == []
+    # stopped: health says so (the app object still answers without its lifespan)
+    with TestClient(create_api(rt, manage_lifecycle=False)) as c:
+        assert c.get("/healthz").status_code == 503
+
+
+# --- the real command: start, answer, SIGTERM, restore -----------------------------------------
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+@pytest.mark.slow
+def test_coolserve_run_dry_run_smoke(tmp_path):
+    port = _free_port()
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("plant: {rack: {n_servers: 2}}\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "daemon", "--config", str(cfg), "run", "--dry-run", "--port",
+         str(port), "--load-rps", "20", "--json", "--log-level", "warning"],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            assert proc.poll() is None, proc.communicate()[1]
+            try:
+                if httpx.get(base + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.monotonic() < deadline, "daemon did not come up"
+            time.sleep(0.2)
+        status = httpx.get(base + "/status", timeout=5).json()
+        assert status["started"] and status["pools"]
+        metrics = httpx.get(base + "/metrics", timeout=5).text
+        clocks = [
+            float(line.split()[-1])
+            for line in metrics.splitlines()
+            if line.startswith("coolserve_gpu_clock_hertz{")
+        ]
+        assert len(clocks) == 16 and any(c != 1312e6 for c in clocks)  # standby / pool clocks
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["stopped"] and summary["errors"] == []
+    assert summary["gpu_clocks_after_reset_mhz"] == {"1312": 16}  # every clock back at default
+    assert "SIGTERM: stopping" in err
