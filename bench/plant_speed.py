@@ -49,7 +49,7 @@ def run(seconds: int, setpoint_period_s: int, with_zones: bool, seed: int = 0) -
     power_w, supply_c, airflow_m3s, masks = _inputs(rack, seconds, setpoint_period_s, seed)
     state = rack.initial_state()
     ret_sum = 0.0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for s in range(seconds):
         k = s // setpoint_period_s
         on = masks[s // 1800]
@@ -57,6 +57,7 @@ def run(seconds: int, setpoint_period_s: int, with_zones: bool, seed: int = 0) -
             ret_sum += rack.zones(state, supply_c[k], airflow_m3s[k], on).return_c
         state = rack.step(state, supply_c[k], airflow_m3s[k], power_w[s], on, 1.0)
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     if not np.all(np.isfinite(state.gpu_c)):
         raise RuntimeError("simulation diverged")
     return {
@@ -64,6 +65,8 @@ def run(seconds: int, setpoint_period_s: int, with_zones: bool, seed: int = 0) -
         "wall_s": wall,
         "sim_seconds_per_wall_second": seconds / wall,
         "us_per_step": wall / seconds * 1e6,
+        "cpu_s": cpu,
+        "sim_seconds_per_cpu_second": seconds / cpu,
         "final_gpu_max_c": float(state.gpu_c.max()),
         "mean_return_c": ret_sum / seconds if with_zones else None,
     }
@@ -82,6 +85,7 @@ def main() -> int:
     worst = run(min(seconds, 6 * 3600), 1, with_zones=True)
     out = {
         "sim_seconds_per_wall_second": main_run["sim_seconds_per_wall_second"],
+        "sim_seconds_per_cpu_second": main_run["sim_seconds_per_cpu_second"],
         "target": 20000.0,
         "meets_target": main_run["sim_seconds_per_wall_second"] >= 20000.0,
         "sim_hours": args.hours,

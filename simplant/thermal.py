@@ -130,7 +130,15 @@ class _Operator:
     k_cold_supply: np.ndarray  # (N,) cold rows of k_supply
     k_cold_server: np.ndarray  # (N, N) cold rows of k_server
     conductance_w_k: np.ndarray  # (N,) rho*c_p*s_i
-    steady_inv: np.ndarray  # (N, N) (I - k_cold_server)^-1: steady server temperatures
+    _steady_inv: list[np.ndarray]  # lazily [(I - k_cold_server)^-1] for steady states
+
+    @property
+    def steady_inv(self) -> np.ndarray:
+        """(I - k_cold_server)^-1: maps the steady right-hand side to server temperatures."""
+        if not self._steady_inv:
+            n = self.k_cold_server.shape[0]
+            self._steady_inv.append(np.linalg.inv(np.eye(n) - self.k_cold_server))
+        return self._steady_inv[0]
 
 
 @dataclass(frozen=True, slots=True)
@@ -297,7 +305,7 @@ class ZonalRack:
             k_cold_supply=k[:n, 0].copy(),
             k_cold_server=np.ascontiguousarray(k[:n, 1:]),
             conductance_w_k=m.conductance_w_k,
-            steady_inv=np.linalg.inv(np.eye(n) - k[:n, 1:]),
+            _steady_inv=[],
         )
 
     def _operator(
