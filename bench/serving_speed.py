@@ -17,7 +17,9 @@ import numpy as np
 from simplant.serving_model import PoolBank, ServingModel
 
 
-def _run(n_pools: int, steps: int, load: float, seed: int) -> tuple[np.ndarray, np.ndarray, float]:
+def _run(
+    n_pools: int, steps: int, load: float, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     model = ServingModel()
     p = model.p
     bank = PoolBank(model, max_pools=n_pools)
@@ -34,6 +36,8 @@ def _run(n_pools: int, steps: int, load: float, seed: int) -> tuple[np.ndarray, 
     clock = np.full(n_pools, 1312.0)
     times = np.empty(steps)
     cpu = np.empty(steps)
+    ref = np.empty(steps)
+    x = np.zeros(2000)
     jid = 0
     in_flight = 0.0
     for s in range(steps):
@@ -50,8 +54,11 @@ def _run(n_pools: int, steps: int, load: float, seed: int) -> tuple[np.ndarray, 
         bank.advance(now, 1.0, clock)
         times[s] = (time.perf_counter_ns() - t) / 1e3
         cpu[s] = (time.thread_time_ns() - c) / 1e3
+        t = time.perf_counter_ns()
+        _ = x + 1.0  # reference op, same contention as advance
+        ref[s] = (time.perf_counter_ns() - t) / 1e3
         in_flight += sum(bank.in_flight(i) for i in range(n_pools)) / n_pools
-    return times, cpu, in_flight / steps
+    return times, cpu, ref, in_flight / steps
 
 
 def main() -> None:
@@ -61,10 +68,11 @@ def main() -> None:
     ap.add_argument("--load", type=float, default=0.85)
     args = ap.parse_args()
     out: dict[str, float] = {}
-    all_t, all_c = [], []
+    all_t, all_c, all_r = [], [], []
     for n in (10, 20, 40):
-        t, c, jobs = _run(n, args.steps, args.load, seed=n)
-        t, c = t[200:], c[200:]  # skip the warm-up while queues fill
+        t, c, r, jobs = _run(n, args.steps, args.load, seed=n)
+        t, c, r = t[200:], c[200:], r[200:]  # skip the warm-up while queues fill
+        all_r.append(r)
         all_t.append(t)
         all_c.append(c)
         out[f"p50_us_{n}_pools"] = round(float(np.percentile(t, 50)), 1)
@@ -77,6 +85,13 @@ def main() -> None:
     # Thread CPU time: robust to other processes on a shared machine.
     out["advance_cpu_p50_us"] = round(float(np.percentile(c, 50)), 1)
     out["advance_cpu_p99_us"] = round(float(np.percentile(c, 99)), 1)
+    # x + 1.0 on 2,000 floats, timed beside every advance: ~0.6-1 us on an idle core. The ratio
+    # says how loaded the machine was; advance_p50_us / ref_op_p50_us is machine-independent-ish.
+    r = np.concatenate(all_r)
+    out["ref_op_p50_us"] = round(float(np.percentile(r, 50)), 2)
+    out["advance_p50_in_ref_ops"] = round(
+        out["advance_p50_us"] / max(out["ref_op_p50_us"], 1e-3), 1
+    )
     if not args.json:
         for k, v in out.items():
             print(f"{k}: {v}")

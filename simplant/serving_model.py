@@ -303,7 +303,7 @@ def fit_serving_params(
 
 
 # -- multi-pool simulator ------------------------------------------------------------------------
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class StepResult:
     """What :meth:`PoolBank.advance` did over [now_s, now_s + dt_s).
 
@@ -333,8 +333,8 @@ def _seg_cumsum(x: np.ndarray, first: np.ndarray) -> np.ndarray:
 
 # waiting-queue columns: pool, job id, arrival, ctx, gen, KV reserve
 _WP, _WJ, _WA, _WC, _WG, _WR = range(6)
-# running-job columns: pool, job id, arrival, ctx + gen, KV reserve, tokens left, first token
-_RP, _RJ, _RA, _RT, _RR, _RL, _RF = range(7)
+# running-job columns: pool, job id, arrival, ctx + gen, KV reserve, finish step, first token
+_RP, _RJ, _RA, _RT, _RR, _RS, _RF = range(7)
 
 
 class PoolBank:
@@ -346,6 +346,10 @@ class PoolBank:
     in vLLM without chunked prefill), and decodes for the rest of the interval. Work that
     overruns the interval carries over (``busy_until``): overload shows up as queueing delay,
     never as extra throughput. Jobs are simulated in whichever pool holds them, active or not.
+
+    Every running job of a pool advances one token per decode step, so each pool keeps a step
+    counter ``S`` and each job the counter value at which it finishes: a step is O(pools) plus
+    O(jobs) comparisons, and per-job work only for jobs that start or finish.
     """
 
     def __init__(self, model: ServingModel, max_pools: int, capacity_jobs: int = 4096) -> None:
@@ -369,6 +373,11 @@ class PoolBank:
         self._flops_g = np.ones(n)  # FLOP/s per MHz of applied clock
         self._kv_s = np.zeros(n)  # seconds per KV-cache token read per decode step
         self.busy_until = np.zeros(n)
+        self._s = np.zeros(n)  # decode steps done by each pool (the step counter S)
+        self._n_run = np.zeros(n)  # running jobs per pool
+        self._used = np.zeros(n)  # KV reserve held by running jobs (tokens)
+        self._sum_tot = np.zeros(n)  # sum of ctx + gen over running jobs
+        self._sum_s = np.zeros(n)  # sum of finish-step targets over running jobs
         self._n_in = [0] * n
         self._active = [False] * n
         self._pending = array("d")  # admitted since the last step: pool, id, arrival, ctx, gen
@@ -445,17 +454,20 @@ class PoolBank:
         """Simulate [now_s, now_s + dt_s) at per-pool applied clocks ``clock_mhz`` (MHz)."""
         n = self.n_pools
         t_end = now_s + dt_s
-        f = np.clip(clock_mhz, 1.0, self._fmax)
+        f = np.minimum(np.maximum(clock_mhz, 1.0), self._fmax)
         fixed = self._fixed_a + self._clk_s / f
         flops = self._flops_g * f
         t0 = np.maximum(now_s, self.busy_until)
         nr = self._nr
-        n_run = np.bincount(self._rp[:nr], minlength=n)
+        n_old = self._n_run
+        n_run = n_old
         pf_busy = tokens = None
+        new_gen_left = None
         if self._pending:
             self._take_pending()
         nw = self._nw
         waiting = None
+        k = 0
         if nw:
             w = self._w[:nw]
             order = np.argsort(w[:, _WP], kind="stable")
@@ -463,15 +475,13 @@ class PoolBank:
             wp = ws[:, _WP].astype(np.int64)
             cnt = np.bincount(wp, minlength=n)
             eligible = ws[:, _WA] < t_end
-            all_elig = bool(eligible.all())
             res = ws[:, _WR]
-            used = np.bincount(self._rp[:nr], self._r[:nr, _RR], minlength=n)
-            free = self.kv_cap - used
-            room = self._max_seqs - n_run
+            free = self.kv_cap - self._used
+            room = self._max_seqs - n_old
             if (
-                all_elig
-                and bool(np.all(np.bincount(wp, res, minlength=n) <= free + 1e-6))
-                and bool(np.all(cnt <= room))
+                bool(eligible.all())
+                and bool((np.bincount(wp, res, minlength=n) <= free + 1e-6).all())
+                and bool((cnt <= room).all())
             ):
                 adm = None  # everything waiting fits: admit all
                 k = nw
@@ -500,7 +510,11 @@ class PoolBank:
                 n_adm = np.bincount(ap, minlength=n)
                 pf_busy = np.bincount(ap, own, minlength=n) + fixed * np.ceil(c_pool / self._mbt)
                 tokens = c_pool + n_adm
-                n_run = n_run + n_adm
+                n_run = n_old + n_adm
+                tot = c + a[:, _WG]
+                new_gen_left = a[:, _WG] - 1.0
+                self._sum_tot = self._sum_tot + np.bincount(ap, tot, minlength=n)
+                self._used = self._used + np.bincount(ap, a[:, _WR], minlength=n)
                 need = nr + k
                 if need > self._r.shape[0]:
                     grow = max(need, 2 * self._r.shape[0])
@@ -511,12 +525,10 @@ class PoolBank:
                     self._r, self._rp = r_new, rp_new
                 blk = self._r[nr:need]
                 blk[:, :3] = a[:, :3]
-                blk[:, _RT] = c + a[:, _WG]
+                blk[:, _RT] = tot
                 blk[:, _RR] = a[:, _WR]
-                blk[:, _RL] = a[:, _WG] - 1.0
                 blk[:, _RF] = t_first
                 self._rp[nr:need] = ap
-                nr = self._nr = need
                 if adm is None:
                     self._nw = 0
                     waiting = np.zeros(n, dtype=np.int64)
@@ -533,75 +545,104 @@ class PoolBank:
         if pf_busy is None:
             pf_busy = np.zeros(n)
             tokens = np.zeros(n)
-
-        if nr == 0:
-            self.busy_until = np.where(pf_busy > 0, t0 + pf_busy, self.busy_until)
-            busy = np.minimum(np.maximum(self.busy_until, now_s), t_end) - np.minimum(t0, t_end)
+        nr_all = nr + k
+        if nr_all == 0:
             e = self._empty_f
             return StepResult(
-                self._empty_i, self._empty_i, e, e, e, busy / dt_s,
+                self._empty_i, self._empty_i, e, e, e, np.zeros(n),
                 np.zeros(n, dtype=np.int64), waiting, tokens,
             )  # fmt: skip
 
         # Decode for the rest of the interval: the interval's prefill work comes first (running
-        # decodes stall meanwhile); a new job decodes from its first token on.
-        r = self._r[:nr]
-        rp = self._rp[:nr]
-        left = r[:, _RL]
-        kv = np.bincount(rp, r[:, _RT] - left, minlength=n)
+        # decodes stall meanwhile); a new job decodes from its first token on. Tokens in the KV
+        # cache: sum(ctx + gen) - tokens still to generate.
+        s_prev = self._s
+        left_old = self._sum_s - n_old * s_prev
+        kv = self._sum_tot - left_old
+        if new_gen_left is not None:
+            kv = kv - np.bincount(ap, new_gen_left, minlength=n)
         step = fixed + n_run * (self._per_seq + self._flop_tok / flops) + kv * self._kv_s
         pf_end = t0 + pf_busy
-        step_j = step[rp]
-        first_tok = r[:, _RF]
-        # a job with no token left after its prefill is done at its first token
-        start = np.where(left > 0, np.maximum(pf_end[rp], first_tok), first_tok)
-        can = np.maximum(0.0, t_end - start) / step_j
-        done = (left <= can) & (start <= t_end)
-        prog = np.minimum(left, can)
-        tokens = tokens + np.bincount(rp, prog, minlength=n)
-        n_done = int(np.count_nonzero(done))
+        n_steps = np.maximum(0.0, t_end - pf_end) / step
+        s_new = s_prev + n_steps
+        dec_tok = n_steps * n_run
+        if k:
+            # finish step of the new jobs; one with nothing left ends at its first token
+            pe, st = pf_end[ap], step[ap]
+            start = np.where(new_gen_left > 0, np.maximum(pe, t_first), t_first)
+            off = (start - pe) / st
+            target = s_prev[ap] + off + new_gen_left
+            self._r[nr:nr_all, _RS] = target
+            self._sum_s = self._sum_s + np.bincount(ap, target, minlength=n)
+            dec_tok = dec_tok - np.bincount(
+                ap, np.minimum(np.maximum(off, 0.0), n_steps[ap]), minlength=n
+            )
+            nr = self._nr = nr_all
+        r = self._r[:nr]
+        rp = self._rp[:nr]
+        cand = r[:, _RS] <= s_new[rp] + 1e-9
+        n_cand = int(np.count_nonzero(cand))
+        done_cnt = None
+        if n_cand:
+            ic = np.flatnonzero(cand)
+            cp = rp[ic]
+            tg = r[ic, _RS]
+            fin = pf_end[cp] + (tg - s_prev[cp]) * step[cp]
+            fin = np.maximum(fin, r[ic, _RF])
+            ok = fin <= t_end + 1e-9
+            if not ok.all():
+                ic, cp, tg, fin = ic[ok], cp[ok], tg[ok], fin[ok]
+            n_done = ic.size
+        else:
+            n_done = 0
         if n_done:
-            idx_done = np.flatnonzero(done)
-            d = r.take(idx_done, axis=0)
-            dp = rp[idx_done]
-            fin = start[idx_done] + d[:, _RL] * step_j[idx_done]
+            d = r.take(ic, axis=0)
             last = np.zeros(n)
-            np.maximum.at(last, dp, fin)
-            done_cnt = np.bincount(dp, minlength=n)
+            np.maximum.at(last, cp, fin)
+            done_cnt = np.bincount(cp, minlength=n)
             self._n_in = (np.array(self._n_in) - done_cnt).tolist()
+            self._used = self._used - np.bincount(cp, d[:, _RR], minlength=n)
+            self._sum_tot = self._sum_tot - np.bincount(cp, d[:, _RT], minlength=n)
+            self._sum_s = self._sum_s - np.bincount(cp, tg, minlength=n)
+            dec_tok = dec_tok - np.bincount(cp, np.maximum(0.0, s_new[cp] - tg), minlength=n)
             remaining = n_run - done_cnt
             jid = d[:, _RJ].astype(np.int64)
             arr = d[:, _RA]
             ttft = d[:, _RF] - arr
-            keep = np.flatnonzero(~done)
-            r[:, _RL] = left - prog
-            m = nr - n_done
-            self._r[:m] = r.take(keep, axis=0)
-            self._rp[:m] = rp[keep]
+            keep = np.ones(nr, dtype=bool)
+            keep[ic] = False
+            keep_i = np.flatnonzero(keep)
+            m = keep_i.size
+            self._r[:m] = r.take(keep_i, axis=0)
+            self._rp[:m] = rp[keep_i]
             self._nr = m
         else:
-            r[:, _RL] = left - prog
-            dp = jid = self._empty_i
+            cp = jid = self._empty_i
             fin = arr = ttft = self._empty_f
             last = np.zeros(n)
             remaining = n_run
+        self._n_run = remaining
+        # Restart idle pools' step counters (keeps S small); their sums are zero then.
+        self._s = s_new
+        idle = remaining == 0
+        if idle.any():
+            for arr_ in (self._s, self._sum_s, self._sum_tot, self._used):
+                arr_[idle] = 0.0
         self.busy_until = np.where(
             remaining > 0,
             np.maximum(t_end, pf_end),
             np.where(n_run > 0, np.maximum(last, pf_end), self.busy_until),
         )
-        busy = np.where(
-            n_run > 0, np.clip(np.minimum(self.busy_until, t_end) - np.minimum(t0, t_end), 0, None),
-            0.0,
-        )  # fmt: skip
+        busy = np.maximum(np.minimum(self.busy_until, t_end) - np.minimum(t0, t_end), 0.0)
+        busy[n_run == 0] = 0.0
         return StepResult(
             job_ids=jid,
-            pool_idx=dp,
+            pool_idx=cp,
             latency_s=fin - arr,
             ttft_s=ttft,
             finish_s=fin,
             utilization=np.minimum(1.0, busy / dt_s),
             running=remaining.astype(np.int64),
             waiting=waiting,
-            tokens=tokens,
+            tokens=tokens + np.maximum(0.0, dec_tok),
         )
