@@ -273,3 +273,40 @@ def test_job_finishes_inside_the_step_that_reports_it(model):
             seen[int(j)] = fin
     assert set(seen) == {1, 2}
     assert seen[2] > seen[1] > 0.5
+
+
+def test_tokens_are_conserved_and_a_drained_pool_starts_fresh(model):
+    rng = np.random.default_rng(11)
+    bank = PoolBank(model, 3)
+    for i, tp in enumerate((2, 4, 8)):
+        bank.set_pool(i, tp, True)
+    jobs = [
+        (float(rng.uniform(0, 60)), int(rng.integers(0, 3)), int(rng.integers(1, 3000)),
+         int(rng.integers(1, 400)))
+        for _ in range(400)
+    ]  # fmt: skip
+    jobs.sort()
+    total = 0.0
+    k = 0
+    for s in range(2000):
+        while k < len(jobs) and jobs[k][0] < s + 1:
+            ta, pool, ctx, gen = jobs[k]
+            bank.admit(pool, k, ta, ctx, gen)
+            k += 1
+        total += float(bank.advance(float(s), 1.0, np.full(3, 1312.0)).tokens.sum())
+        if k == len(jobs) and all(bank.in_flight(i) == 0 for i in range(3)):
+            break
+    expected = sum(c + g for _t, _p, c, g in jobs)
+    assert total == pytest.approx(expected, rel=0.02)
+    # After draining, the same job takes the same time as in a fresh bank.
+    fresh = PoolBank(model, 3)
+    fresh.set_pool(1, 4, True)
+    lat = {}
+    for b, t0 in ((bank, 5000.0), (fresh, 0.0)):
+        b.admit(1, 99999, t0 + 0.5, 1200, 100)
+        for s in range(30):
+            r = b.advance(t0 + s, 1.0, np.full(3, 1312.0))
+            if r.job_ids.size:
+                lat[id(b)] = float(r.latency_s[0])
+                break
+    assert lat[id(bank)] == pytest.approx(lat[id(fresh)], rel=1e-9)
