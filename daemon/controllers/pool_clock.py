@@ -68,9 +68,10 @@ class PoolClockArbiter:
         if job_id in self._jobs:
             raise ValueError(f"job {job_id!r} already in flight in this pool")
         c = int(clock_mhz)
+        was_empty = not self._count
         self._jobs[job_id] = c
         self._count[c] = self._count.get(c, 0) + 1
-        if len(self._jobs) == 1 or c > self._demand_mhz:
+        if was_empty or c > self._demand_mhz:
             self._demand_mhz = c
         return self._update(now_s)
 
@@ -93,9 +94,10 @@ class PoolClockArbiter:
         c = int(clock_mhz)
         if c != old:
             self._remove_level(old)
+            was_empty = not self._count
             self._jobs[job_id] = c
             self._count[c] = self._count.get(c, 0) + 1
-            if c > self._demand_mhz or len(self._jobs) == 1:
+            if was_empty or c > self._demand_mhz:
                 self._demand_mhz = c
         return self._update(now_s)
 
