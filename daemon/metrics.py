@@ -20,7 +20,13 @@ import os
 from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Histogram,
+    disable_created_metrics,
+    generate_latest,
+)
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
@@ -41,6 +47,7 @@ class Metrics:
     """The registry of one daemon process, with the event-driven series."""
 
     def __init__(self, registry: CollectorRegistry | None = None) -> None:
+        disable_created_metrics()  # no *_created series: dashboards use rate() of the totals
         self.registry = registry or CollectorRegistry(auto_describe=True)
         r = self.registry
         self.requests = Counter(
@@ -69,12 +76,9 @@ class Metrics:
             buckets=DECISION_BUCKETS_S,
             registry=r,
         )
-        self.telemetry_errors = Counter(
-            "coolserve_telemetry_errors",
-            "Adapter reads that failed during a scrape",
-            ["source"],
-            registry=r,
-        )
+        # adapter reads that failed during a scrape, by source; exposed by the collector after
+        # its reads, so a scrape already counts its own failures
+        self.telemetry_errors: dict[str, int] = {}
         self._collector: DaemonCollector | None = None
 
     def attach(self, daemon: Daemon) -> None:
@@ -136,6 +140,14 @@ class DaemonCollector(Collector):
         yield from self._gpus()
         yield from self._cooling()
         yield from self._daemon()
+        errors = CounterMetricFamily(
+            PREFIX + "telemetry_errors",
+            "Adapter reads that failed during a scrape",
+            labels=["source"],
+        )
+        for source in ("gpu", "cooling"):
+            errors.add_metric([source], float(self.metrics.telemetry_errors.get(source, 0)))
+        yield errors
 
     def _gpus(self) -> Iterator[Metric]:
         d = self.daemon
@@ -249,5 +261,6 @@ class DaemonCollector(Collector):
         yield dec
 
     def _error(self, source: str, e: Exception) -> None:
-        self.metrics.telemetry_errors.labels(source).inc()
+        errs = self.metrics.telemetry_errors
+        errs[source] = errs.get(source, 0) + 1
         log.warning("metrics: %s read failed: %s", source, e)

@@ -255,3 +255,52 @@ def test_coolserve_run_dry_run_smoke(tmp_path):
     assert summary["stopped"] and summary["errors"] == []
     assert summary["gpu_clocks_after_reset_mhz"] == {"1312": 16}  # every clock back at default
     assert "SIGTERM: stopping" in err
+
+
+def test_live_proxy_routes_through_the_daemon(tmp_path):
+    """Not a dry run: HTTP sim pools, the proxy on proxy.port, requests counted per class/pool."""
+    cfg = config_from_mapping({**CFG, "proxy": {"port": _free_port()}})
+    comp = compose(cfg)
+    assert comp.names["serving"] == "sim"
+    rt = LiveRuntime(comp.cfg, policy_by_name("coolserve"), comp, forecast=_forecast)
+    with TestClient(create_api(rt)) as c:
+        assert rt.proxy_url == f"http://127.0.0.1:{cfg.proxy.port}"
+        pool = c.get("/status").json()["pools"][0]
+        assert pool["base_url"].startswith("http://127.0.0.1:")
+        r = httpx.post(
+            rt.proxy_url + "/v1/chat/completions",
+            json={
+                "model": cfg.serving.served_model_name,
+                "messages": [{"role": "user", "content": "hello"}],
+                "max_tokens": 4,
+            },
+            timeout=30,
+        )
+        assert r.status_code == 200, r.text
+        assert c.get("/status").json()["jobs"] == {"admitted": 1, "finished": 1}
+        text = c.get("/metrics").text
+        assert f'coolserve_requests_total{{class="S",pool="{pool["pool_id"]}"}} 1.0' in text
+        assert 'coolserve_request_latency_seconds_count{class="S"} 1.0' in text
+    assert rt.stop_summary["errors"] == []
+
+
+def test_no_pool_ready_is_a_startup_error_and_restores(monkeypatch):
+    """A crashed backend (every pool start fails): start-up fails with the backend's reason."""
+    from adapters.serving.base import ServingError
+    from daemon.compose import StartupError
+
+    comp = compose(config_from_mapping(CFG))
+    serving = comp.adapters.serving
+
+    async def crash(pool_id: str, timeout_s: float):
+        raise ServingError(f"pool {pool_id} failed: vLLM exited with code 1; log runs/x.log")
+
+    monkeypatch.setattr(serving, "wait_ready", crash)
+    rt = LiveRuntime(comp.cfg, policy_by_name("coolserve"), comp, forecast=_forecast)
+    want = r"^serving.backend sim: no serving pool became ready: pool \S+ failed: vLLM exited"
+    with pytest.raises(StartupError, match=want), TestClient(create_api(rt)):
+        pass
+    assert rt.stopped and rt.start_error is not None
+    gpus = comp.adapters.gpu.gpus()
+    assert all(g.read().graphics_clock_mhz == g.default_clock_mhz() for g in gpus)
+    assert comp.closed

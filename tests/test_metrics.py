@@ -1,0 +1,151 @@
+"""Prometheus metrics: names, base units, values read from the adapters, and the docs table."""
+
+from __future__ import annotations
+
+import asyncio
+import re
+from pathlib import Path
+
+import pytest
+from prometheus_client.parser import text_string_to_metric_families
+
+from daemon.compose import compose
+from daemon.config import config_from_mapping
+from daemon.core.decision_log import Decision
+from daemon.core.policy import policy_by_name
+from daemon.live import LiveRuntime
+from daemon.metrics import Metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE_UNIT = re.compile(
+    r"_(watts|celsius|hertz|joules|cubic_meters_per_second|seconds|ratio|total)$"
+)
+
+
+@pytest.fixture(scope="module")
+def rt():
+    comp = compose(config_from_mapping({"plant": {"rack": {"n_servers": 2}}}), dry_run=True)
+    runtime = LiveRuntime(
+        comp.cfg,
+        policy_by_name("coolserve"),
+        comp,
+        dry_run=True,
+        forecast=lambda now_s, h: (1000.0 * h, "test"),
+    )
+    yield runtime
+    asyncio.run(comp.aclose())
+
+
+def _samples(metrics: Metrics) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for fam in text_string_to_metric_families(metrics.render().decode()):
+        for s in fam.samples:
+            out.setdefault(s.name, []).append(s)
+    return out
+
+
+def _value(samples: dict, name: str, **labels) -> float:
+    for s in samples[name]:
+        if all(s.labels.get(k) == v for k, v in labels.items()):
+            return s.value
+    raise KeyError((name, labels))
+
+
+def test_gpu_and_cooling_series_read_the_adapters(rt):
+    world = rt.composition.world
+    world.step(1.0)
+    gpu3 = rt.composition.adapters.gpu.gpus()[3]
+    gpu3.set_locked_clocks_mhz(997, 997)
+    world.step(1.0)
+    s = _samples(rt.metrics)
+    assert len(s["coolserve_gpu_power_watts"]) == 16
+    assert _value(s, "coolserve_gpu_clock_hertz", gpu="3") == 997e6
+    assert _value(s, "coolserve_gpu_power_watts", gpu="3") == pytest.approx(world.gpu_power_w[3])
+    assert _value(s, "coolserve_gpu_temperature_celsius", gpu="3") == pytest.approx(
+        world.gpu_temps_c()[3]
+    )
+    assert _value(s, "coolserve_gpu_energy_joules_total", gpu="3") == pytest.approx(
+        world.gpu_energy_j[3]
+    )
+    assert _value(s, "coolserve_cooling_supply_celsius") == world.supply_c
+    assert _value(s, "coolserve_cooling_return_celsius") == pytest.approx(world.zones.return_c)
+    assert _value(s, "coolserve_cooling_airflow_cubic_meters_per_second") == world.airflow_m3s
+    assert _value(s, "coolserve_cooling_power_watts") == pytest.approx(world.cooling_power_w)
+    assert _value(s, "coolserve_safe_mode") == 0.0
+    assert _value(s, "coolserve_daemon_started") == 0.0  # constructed, not started
+    assert {x.labels["tp"] for x in s["coolserve_pools"]} == {"2", "4", "8"}
+    gpu3.reset_locked_clocks()
+
+
+def test_every_series_has_prefix_and_base_unit(rt):
+    rt.metrics.observe_request("M", "p0", 1.5)
+    for fam in text_string_to_metric_families(rt.metrics.render().decode()):
+        assert fam.name.startswith("coolserve_"), fam.name
+        if fam.type in ("counter", "histogram"):
+            continue  # *_total, *_seconds
+        unitless = {
+            "coolserve_active_servers",
+            "coolserve_pools",
+            "coolserve_pool_jobs_in_flight",
+            "coolserve_safe_mode",
+            "coolserve_daemon_started",
+            "coolserve_gpu_throttled",
+            "coolserve_override_active",
+        }
+        assert fam.name in unitless or BASE_UNIT.search(fam.name), fam.name
+    assert not any(n.endswith("_created") for n in _samples(rt.metrics))
+
+
+def test_requests_and_latency_histogram():
+    m = Metrics()
+    m.observe_request("S", "tp2-a", 0.3)
+    m.observe_request("S", "tp2-a", 3.0)
+    m.observe_request("L", "tp8-b", 30.0)
+    m.observe_request("S", "tp2-a", None, ok=False)
+    s = _samples(m)
+    assert _value(s, "coolserve_requests_total", **{"class": "S", "pool": "tp2-a"}) == 2.0
+    assert _value(s, "coolserve_request_failures_total", pool="tp2-a") == 1.0
+    assert _value(s, "coolserve_request_latency_seconds_count", **{"class": "S"}) == 2.0
+    assert _value(s, "coolserve_request_latency_seconds_sum", **{"class": "S"}) == 3.3
+    assert _value(s, "coolserve_request_latency_seconds_bucket", **{"class": "S", "le": "0.5"}) == 1
+
+
+def test_decisions_feed_count_and_solver_time(rt):
+    log = rt.decisions
+    n0 = log.counts.get("cooling", 0)
+    log.record(Decision(t_s=1.0, layer="cooling", output={}, solve_ms=25.0))
+    log.record(Decision(t_s=2.0, layer="cooling", output={}))  # no solve time: counted only
+    s = _samples(rt.metrics)
+    assert _value(s, "coolserve_decisions_total", layer="cooling") == n0 + 2
+    assert _value(s, "coolserve_decision_seconds_count", layer="cooling") >= 1
+    assert _value(s, "coolserve_decision_seconds_bucket", layer="cooling", le="0.05") >= 1
+
+
+def test_failed_gpu_read_drops_series_and_counts_error(rt, monkeypatch):
+    from adapters.gpu.base import GpuLostError
+
+    g = rt.composition.adapters.gpu.gpus()[7]
+
+    def lost():
+        raise GpuLostError("GPU 7 fell off the bus")
+
+    monkeypatch.setattr(g, "read", lost)
+    s = _samples(rt.metrics)
+    assert len(s["coolserve_gpu_power_watts"]) == 15
+    assert "7" not in {x.labels["gpu"] for x in s["coolserve_gpu_power_watts"]}
+    assert _value(s, "coolserve_telemetry_errors_total", source="gpu") >= 1
+
+
+def test_docs_list_every_metric_family(rt):
+    doc = ROOT / "docs" / "operations.md"
+    if not doc.exists():
+        pytest.skip("docs/operations.md not written")
+    text = doc.read_text()
+    rt.metrics.observe_request("S", "p", 1.0)
+    names = {f.name for f in text_string_to_metric_families(rt.metrics.render().decode())}
+    for fam in text_string_to_metric_families(rt.metrics.render().decode()):
+        if fam.type == "counter":
+            names.discard(fam.name)
+            names.add(fam.name + "_total")
+    missing = sorted(n for n in names if f"`{n}" not in text)
+    assert not missing, f"docs/operations.md does not list {missing}"
