@@ -125,7 +125,10 @@ def test_load_profile_file_errors(tmp_path):
 def test_shipped_profile_is_the_build_output():
     from daemon.profiles.build_v100 import build_profile, render
 
-    assert DEFAULT_PROFILE_PATH.read_text() == render(build_profile())
+    assert DEFAULT_PROFILE_PATH.read_text() == render(build_profile()), (
+        "the shipped profile is stale (model defaults changed); rebuild it with "
+        "python -m daemon.profiles.build_v100"
+    )
 
 
 def test_shipped_profile_follows_table_i_shape():

@@ -310,3 +310,25 @@ def test_tokens_are_conserved_and_a_drained_pool_starts_fresh(model):
                 lat[id(b)] = float(r.latency_s[0])
                 break
     assert lat[id(bank)] == pytest.approx(lat[id(fresh)], rel=1e-9)
+
+
+@pytest.mark.parametrize("tp", [4, 8])
+def test_poolbank_saturates_at_the_profiled_capacity(model, tp):
+    # The capacity the controllers are told (profile) is what the simulated pool delivers.
+    p = model.p
+    mix = (int(p.ref_ctx_tokens), int(p.ref_gen_tokens))
+    cap = model.capacity_requests_per_s(tp, 1312, *mix)
+    rng = np.random.default_rng(tp)
+    horizon = 240
+    arrivals = np.cumsum(rng.exponential(1 / (1.3 * cap), size=int(1.3 * cap * horizon)))
+    bank = PoolBank(model, 1)
+    bank.set_pool(0, tp, True)
+    k, done = 0, 0
+    for s in range(horizon):
+        while k < arrivals.size and arrivals[k] < s + 1:
+            bank.admit(0, k, float(arrivals[k]), *mix)
+            k += 1
+        r = bank.advance(float(s), 1.0, np.array([1312.0]))
+        if s >= 60:
+            done += r.job_ids.size
+    assert done / (horizon - 60) == pytest.approx(cap, rel=0.06)
