@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import socket
+from pathlib import Path
 from typing import ClassVar
 
 import pynvml
@@ -21,6 +22,7 @@ from daemon.compose import (
 )
 from daemon.config import config_from_mapping
 
+ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"plant": {"rack": {"n_servers": 2}}, "sizing": {"min_servers": 1}}
 
 
@@ -232,3 +234,13 @@ def test_run_with_busy_api_port_exits_2(capsys):
     finally:
         s.close()
     assert "api: cannot listen on 127.0.0.1" in capsys.readouterr().err
+
+
+def test_example_deploy_config_is_valid():
+    from daemon.config import load_config
+
+    cfg = load_config(ROOT / "deploy" / "coolserve.yaml", environ={})
+    assert cfg.gpu.adapter == "nvml" and cfg.cooling_unit.adapter == "modbus"
+    assert cfg.serving.backend == "vllm"
+    n = cfg.plant.rack.n_servers * cfg.plant.rack.gpus_per_server
+    assert n == 8

@@ -149,3 +149,45 @@ def test_docs_list_every_metric_family(rt):
             names.add(fam.name + "_total")
     missing = sorted(n for n in names if f"`{n}" not in text)
     assert not missing, f"docs/operations.md does not list {missing}"
+
+
+def test_grafana_dashboard_queries_only_exposed_series(rt):
+    import json
+
+    dash = json.loads((ROOT / "deploy" / "grafana" / "coolserve.json").read_text())
+    rt.metrics.observe_request("S", "p", 1.0)
+    rt.decisions.record(Decision(t_s=0.0, layer="tp_window", output={}, solve_ms=3.0))
+    exposed: set[str] = set()
+    for fam in text_string_to_metric_families(rt.metrics.render().decode()):
+        suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_count", "_sum")}
+        exposed |= {fam.name + s for s in suffixes.get(fam.type, ("",))}
+    exprs = " ".join(t["expr"] for p in dash["panels"] for t in p.get("targets", []))
+    used = set(re.findall(r"\bcoolserve_[a-z_]+", exprs))
+    assert used and used <= exposed, sorted(used - exposed)
+    brief = {
+        "coolserve_gpu_power_watts",
+        "coolserve_gpu_temperature_celsius",
+        "coolserve_gpu_clock_hertz",
+        "coolserve_gpu_energy_joules_total",
+        "coolserve_cooling_supply_celsius",
+        "coolserve_cooling_return_celsius",
+        "coolserve_cooling_airflow_cubic_meters_per_second",
+        "coolserve_cooling_power_watts",
+        "coolserve_active_servers",
+        "coolserve_pools",
+        "coolserve_decisions_total",
+        "coolserve_decision_seconds_bucket",
+        "coolserve_requests_total",
+        "coolserve_request_latency_seconds_bucket",
+        "coolserve_safe_mode",
+    }
+    assert brief <= used, sorted(brief - used)
+    # panels do not overlap on the 24-column grid
+    cells: set[tuple[int, int]] = set()
+    for p in dash["panels"]:
+        g = p["gridPos"]
+        mine = {
+            (x, y) for x in range(g["x"], g["x"] + g["w"]) for y in range(g["y"], g["y"] + g["h"])
+        }
+        assert g["x"] + g["w"] <= 24 and not mine & cells, p["title"]
+        cells |= mine
