@@ -478,10 +478,11 @@ class PoolBank:
             res = ws[:, _WR]
             free = self.kv_cap - self._used
             room = self._max_seqs - n_old
+            seqs_fit = bool((cnt <= room).all())
             if (
-                bool(eligible.all())
+                seqs_fit
+                and bool(eligible.all())
                 and bool((np.bincount(wp, res, minlength=n) <= free + 1e-6).all())
-                and bool((cnt <= room).all())
             ):
                 adm = None  # everything waiting fits: admit all
                 k = nw
@@ -490,9 +491,9 @@ class PoolBank:
                 first[0] = True
                 np.not_equal(wp[1:], wp[:-1], out=first[1:])
                 r_el = np.where(eligible, res, 1e30)
-                adm = (_seg_cumsum(r_el, first) <= free[wp] + 1e-6) & (
-                    _seg_cumsum(np.ones(nw), first) <= room[wp]
-                )
+                adm = _seg_cumsum(r_el, first) <= free[wp] + 1e-6
+                if not seqs_fit:
+                    adm &= _seg_cumsum(np.ones(nw), first) <= room[wp]
                 k = int(np.count_nonzero(adm))
             if k:
                 idx_adm = None if adm is None else np.flatnonzero(adm)

@@ -332,3 +332,25 @@ def test_poolbank_saturates_at_the_profiled_capacity(model, tp):
         if s >= 60:
             done += r.job_ids.size
     assert done / (horizon - 60) == pytest.approx(cap, rel=0.06)
+
+
+def test_max_num_seqs_and_kv_cache_limit_the_batch():
+    m = ServingModel(ServingParams(max_num_seqs=2))
+    bank = PoolBank(m, 1)
+    bank.set_pool(0, 8, True)
+    for j in range(5):
+        bank.admit(0, j, 0.0, 100, 200)
+    seen = []
+    for s in range(60):
+        r = bank.advance(float(s), 1.0, np.array([1312.0]))
+        assert int(r.running[0]) <= 2
+        seen += r.job_ids.tolist()
+    assert sorted(seen) == list(range(5))
+    # KV: TP2 holds ~27k tokens; three 12k-token requests cannot all run at once.
+    m2 = ServingModel()
+    bank = PoolBank(m2, 1)
+    bank.set_pool(0, 2, True)
+    for j in range(3):
+        bank.admit(0, j, 0.0, 11_000, 1000)
+    r = bank.advance(0.0, 1.0, np.array([1312.0]))
+    assert int(r.running[0]) == 2 and int(r.waiting[0]) == 1
