@@ -6,7 +6,8 @@ concrete adapter. ``sim`` GPUs and cooling share one :class:`simplant.world.SimW
 dry run, ``daemon/sim/run.py``).
 
 Composition fails fast and leaves nothing half-started: every adapter is probed once (NVML
-starts and lists the GPUs, the cooling unit answers a read), the GPU count must match
+starts and lists the GPUs, every GPU's locked clocks are reset to the driver default, which also
+proves the permission to write them; the cooling unit answers a read), the GPU count must match
 ``plant.rack``, and on any failure whatever was already opened is closed again before a one-line
 :class:`StartupError` is raised.
 """
@@ -202,6 +203,13 @@ def _check_gpus(cfg: CoolserveConfig, gpu: GpuBackend) -> None:
             f"{have} GPUs found but plant.rack is {r.n_servers} servers x "
             f"{r.gpus_per_server} GPUs = {want}; set plant.rack (or gpu.device_indices) to match",
         )
+    try:  # start from the driver's default clocks; also proves we may write (root for NVML)
+        for g in gpus:
+            g.reset_locked_clocks()
+    except GpuError as e:
+        raise StartupError(
+            f"gpu.adapter {cfg.gpu.adapter}", f"{type(e).__name__}: {_one_line(e)}"
+        ) from e
 
 
 def _cooling_unit(cfg: CoolserveConfig, world: SimWorld | None) -> CoolingUnit:

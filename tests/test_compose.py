@@ -146,7 +146,7 @@ def test_unreachable_modbus_unit_closes_gpus_first(fake_nvml):
     assert "cannot connect" in msg and "\n" not in msg
     backend = fake_nvml.instances[-1]
     assert backend.closed, "the GPU backend opened before the cooling unit must be closed again"
-    assert all(g.resets == 0 and g.locked is None for g in backend._gpus)  # nothing written
+    assert all(g.locked is None for g in backend._gpus)  # nothing locked
 
 
 def test_nvml_writes_go_through_the_restoring_session(fake_nvml):
@@ -157,7 +157,7 @@ def test_nvml_writes_go_through_the_restoring_session(fake_nvml):
     inner = fake_nvml.instances[-1]._gpus[5]
     assert inner.locked == (1312, 1312)
     asyncio.run(comp.aclose())
-    assert inner.locked is None and inner.resets == 1  # restored to the driver default
+    assert inner.locked is None and inner.resets == 2  # start-up reset, then the restore
     assert fake_nvml.instances[-1].closed
 
 
@@ -244,3 +244,20 @@ def test_example_deploy_config_is_valid():
     assert cfg.serving.backend == "vllm"
     n = cfg.plant.rack.n_servers * cfg.plant.rack.gpus_per_server
     assert n == 8
+
+
+def test_nvml_without_permission_fails_at_start(fake_nvml, monkeypatch):
+    from adapters.gpu.base import GpuPermissionError
+
+    def denied(self):
+        raise GpuPermissionError(
+            f"GPU {self.index}: resetting locked clocks needs root (NVML_ERROR_NO_PERMISSION)"
+        )
+
+    monkeypatch.setattr(FakeGpu, "reset_locked_clocks", denied)
+    with pytest.raises(StartupError) as e:
+        compose(_cfg(gpu={"adapter": "nvml"}))
+    assert str(e.value).startswith(
+        "gpu.adapter nvml: GpuPermissionError: GPU 0: resetting locked clocks needs root"
+    )
+    assert fake_nvml.instances[-1].closed
