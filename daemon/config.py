@@ -136,8 +136,11 @@ class PidConfig(_Section):
     return_setpoint_c: float = Field(32.0, ge=15.0, le=80.0)
     sample_s: float = Field(30.0, ge=1.0, le=600.0)
     fixed_airflow_m3s: float = Field(2.5, gt=0.0, le=20.0)
-    # Supply setpoint at zero error and zero integral; None: the middle of the supply limits.
+    # Supply setpoint at zero error and zero integral; None: the middle of the output range.
     bias_supply_c: float | None = Field(None, ge=5.0, le=35.0)
+    # The output never exceeds limits.cold_max_c minus this (K): the cold zones run warmer than
+    # the supply by the recirculated share (0.2-0.7 K in the default rack at 2.5 m^3/s).
+    inlet_margin_c: float = Field(0.5, ge=0.0, le=10.0)
 
 
 class ServingConfig(_Section):

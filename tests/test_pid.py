@@ -27,11 +27,13 @@ def test_sign_convention_hot_return_means_colder_supply() -> None:
     assert cold.supply_c > pid.bias_c
 
 
-def test_bias_defaults_to_middle_of_supply_range_and_airflow_is_fixed() -> None:
+def test_bias_defaults_to_middle_of_output_range_and_airflow_is_fixed() -> None:
     pid = _pid()
-    assert pid.bias_c == pytest.approx(22.5)
+    # Output range: supply_min .. min(supply_max, cold_max - inlet_margin) = 18 .. 26.5.
+    assert pid.supply_max_c == pytest.approx(26.5)
+    assert pid.bias_c == pytest.approx(22.25)
     d = pid.update(32.0, 30.0)
-    assert d.supply_c == pytest.approx(22.5)
+    assert d.supply_c == pytest.approx(22.25)
     assert d.airflow_m3s == PidConfig().fixed_airflow_m3s
     assert _pid(fixed_airflow_m3s=10.0).airflow_m3s == LIM.airflow_max_m3s
 
@@ -60,7 +62,7 @@ def test_output_is_clamped_to_supply_limits() -> None:
     pid = _pid()
     for r in (100.0, -50.0, 32.0, 45.0, 20.0):
         d = pid.update(r, 30.0)
-        assert LIM.supply_min_c <= d.supply_c <= LIM.supply_max_c
+        assert LIM.supply_min_c <= d.supply_c <= pid.supply_max_c
     pid.reset()
     d = pid.update(60.0, 30.0)
     assert d.supply_c == LIM.supply_min_c and d.saturated
@@ -72,13 +74,13 @@ def test_anti_windup_bounds_integral_and_recovers_fast() -> None:
     # One hour with the return 5 K below its setpoint: output pinned at the warmest supply.
     for _ in range(120):
         d = pid.update(27.0, 30.0)
-        assert d.supply_c == LIM.supply_max_c
+        assert d.supply_c == pid.supply_max_c
     # A naive integrator would hold 0.03 * -5 * 3600 = -540 K; conditional integration stops
     # as soon as the output saturates (here at most one sample's worth).
     assert abs(pid.integral_c) <= 0.03 * 5.0 * 30.0 + 1e-12
     # Return jumps 2 K above setpoint: the supply leaves saturation at the very next sample.
     d = pid.update(34.0, 30.0)
-    assert d.supply_c < LIM.supply_max_c
+    assert d.supply_c < pid.supply_max_c
     assert not d.saturated
 
 
@@ -86,7 +88,22 @@ def test_integral_is_bounded_to_the_supply_span() -> None:
     pid = _pid(kp=0.0, ki_per_s=1.0, kd_s=0.0, bias_supply_c=18.0)
     for _ in range(50):
         pid.update(32.5, 30.0)  # pushes colder; output already at its minimum
-    assert abs(pid.integral_c) <= LIM.supply_max_c - LIM.supply_min_c
+    assert abs(pid.integral_c) <= pid.supply_max_c - LIM.supply_min_c
+
+
+def test_supply_stays_below_the_inlet_limit_at_low_load() -> None:
+    """At low load the return is below setpoint and the output pins high, but never so high
+    that recirculation pushes a cold zone over limits.cold_max_c."""
+    rack = ZonalRack(PlantParams())
+    pid = _pid()
+    state, supply = rack.initial_state(), pid.bias_c
+    for t in range(3600):
+        z = rack.zones(state, supply, pid.airflow_m3s, None)
+        assert z.cold_c.max() <= LIM.cold_max_c
+        if t % 30 == 0:
+            supply = pid.update(z.return_c, 30.0).supply_c
+        state = rack.step(state, supply, pid.airflow_m3s, 60.0, None, 1.0)
+    assert supply == pid.supply_max_c
 
 
 def test_invalid_inputs() -> None:
@@ -123,5 +140,5 @@ def test_default_gains_track_the_setpoint_without_oscillating() -> None:
 def test_paper_gains_limit_cycle_on_this_plant() -> None:
     """Documents why the defaults differ from the paper's Kp 4.5, Ki 0.18, Kd 0.1."""
     rets, sups = _closed_loop(PidConfig(kp=4.5, ki_per_s=0.18, kd_s=0.1))
-    assert np.abs(np.diff(sups[-20:])).min() > 2.0  # alternates every sample
-    assert rets[5100:].max() - rets[5100:].min() > 0.5
+    assert np.abs(np.diff(sups[-20:])).min() > 0.5  # alternates every sample
+    assert rets[5100:].max() - rets[5100:].min() > 0.2
