@@ -109,7 +109,7 @@ def run_proxy(args: argparse.Namespace) -> int:
     models = args.model or [cfg.serving.served_model_name]
     if not args.upstream and not args.start:
         raise CommandError("give at least one --upstream ID=URL or --start TP:GPUS")
-    router = DispatchRouter()
+    router = DispatchRouter(exclude_for_s=cfg.proxy.exclude_for_s)
     for text in args.upstream:
         pid, url, tp, cap = parse_upstream(text)
         router.add_pool(PoolRoute(pid, url, tp, cap if cap is not None else float(tp)))

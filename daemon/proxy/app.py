@@ -270,7 +270,7 @@ class ProxyApp:
             return  # client went away while sending its body
         req = parse_request(raw, endpoint)
         if req.model not in self._model_set:
-            raise not_found(f"The model `{req.model}` does not exist.")
+            raise not_found(f"The model `{req.model}` does not exist.", param="model")
         task = asyncio.current_task()
         st: _State | None = None
         watcher = asyncio.ensure_future(self._watch(receive, task, lambda: st))
@@ -582,4 +582,6 @@ def create_app(
         for name in ("connect_timeout_s", "progress_every"):
             if hasattr(config, name):
                 kwargs.setdefault(name, getattr(config, name))
+        if classifier is None and hasattr(config, "expected_gen_tokens"):
+            classifier = LengthClassifier(expected_gen_tokens=config.expected_gen_tokens)
     return ProxyApp(router, models, classifier=classifier, recorder=recorder, **kwargs)

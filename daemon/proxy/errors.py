@@ -48,8 +48,8 @@ def bad_request(message: str, param: str | None = None) -> ProxyError:
     return ProxyError(400, message, "BadRequestError", param=param)
 
 
-def not_found(message: str) -> ProxyError:
-    return ProxyError(404, message, "NotFoundError")
+def not_found(message: str, param: str | None = None) -> ProxyError:
+    return ProxyError(404, message, "NotFoundError", param=param)
 
 
 def too_large(limit_bytes: int) -> ProxyError:

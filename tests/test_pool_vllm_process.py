@@ -1,0 +1,162 @@
+"""VllmProcessBackend supervision, driven by a stand-in server (``coolserve sim-pool``)."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import sys
+
+import aiohttp
+import pytest
+
+from adapters.serving.base import PoolSpec, PoolState, ServingError
+from adapters.serving.pool_manager import PoolManager
+from adapters.serving.vllm_process import VllmProcessBackend, _Pool
+from daemon.proxy import DispatchRouter
+
+SIM = (sys.executable, "-m", "daemon", "sim-pool", "--host", "{host}", "--port", "{port}")
+SIM_ARGS = ("--timing", "fixed", "--token-ms", "0", "--model", "{served_model_name}")
+
+
+def backend(tmp_path, command=SIM, **kw) -> VllmProcessBackend:
+    args = dict(
+        model="m",
+        served_model_name="tiny",
+        launch_command=command,
+        extra_args=SIM_ARGS if command is SIM else (),
+        append_standard_args=False,
+        base_port=_base_port(),
+        log_dir=tmp_path / "logs",
+        health_timeout_s=30.0,
+        health_interval_s=0.2,
+        restart_backoff_s=0.05,
+        max_restarts=2,
+        stop_timeout_s=5.0,
+    )
+    args.update(kw)
+    return VllmProcessBackend(**args)
+
+
+def _base_port() -> int:
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p if p < 64000 else 20000 + p % 1000
+
+
+def test_command_env_and_placeholders(tmp_path):
+    be = VllmProcessBackend(
+        model="/models/llama",
+        served_model_name="llama",
+        launch_command=("docker", "run", "--gpus", "device={gpus}", "-p", "{port}:{port}", "img"),
+        extra_args=("--seed", "0"),
+        env={"A": "1"},
+        env_by_tp={2: {"VLLM_CPU_OMP_THREADS_BIND": "0|1", "POOL": "{pool_id}"}},
+        base_port=9000,
+        log_dir=tmp_path,
+    )
+    p = _Pool(PoolSpec("p1", 2, (4, 5)), 9003, 3, None, tmp_path / "p1.log")  # type: ignore[arg-type]
+    cmd = be.command_for(p)
+    assert cmd[:7] == ["docker", "run", "--gpus", "device=4,5", "-p", "9003:9003", "img"]
+    assert cmd[7:] == [
+        "--model", "/models/llama", "--served-model-name", "llama", "--host", "127.0.0.1",
+        "--port", "9003", "--tensor-parallel-size", "2", "--seed", "0",
+    ]  # fmt: skip
+    env = be.env_for(p)
+    assert env["CUDA_VISIBLE_DEVICES"] == "4,5" and env["A"] == "1"
+    assert env["VLLM_CPU_OMP_THREADS_BIND"] == "0|1" and env["POOL"] == "p1"
+    bad = VllmProcessBackend(
+        model="m", served_model_name="n", launch_command=("x", "{nope}"), log_dir=tmp_path
+    )
+    with pytest.raises(ServingError, match="placeholder"):
+        bad.command_for(p)
+
+
+async def test_start_serve_kill_restart_and_stop(tmp_path):
+    be = backend(tmp_path)
+    states: list[tuple[str, str]] = []
+    be.listeners.append(lambda st: states.append((st.spec.pool_id, st.state.value)))
+    await be.start_pool(PoolSpec("a", 1, (0,)))
+    st = await be.wait_ready("a", 30)
+    assert st.state is PoolState.READY
+    async with aiohttp.ClientSession() as s:
+        body = {"model": "tiny", "prompt": "x", "max_tokens": 3}
+        async with s.post(st.base_url + "/v1/completions", json=body) as r:
+            assert r.status == 200
+    stats = await be.scrape("a")
+    assert stats.generation_tokens_total == 3
+    pid = be.pid_of("a")
+    os.kill(pid, signal.SIGKILL)
+    for _ in range(300):
+        await asyncio.sleep(0.1)
+        if st.state is PoolState.READY and st.restarts == 1:
+            break
+    assert st.state is PoolState.READY and st.restarts == 1
+    assert be.pid_of("a") not in (None, pid)
+    assert "exited with status -9" in (st.last_error or "")
+    log = be.log_path("a").read_text()
+    assert "launch 1" in log and "launch 2" in log
+    await be.drain_and_stop("a", 5)
+    assert be.pools() == []
+    assert states[:2] == [("a", "ready"), ("a", "failed")]
+    assert states[-2:] == [("a", "draining"), ("a", "stopped")]
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
+    await be.close()
+
+
+async def test_crash_loop_gives_up_after_max_restarts(tmp_path):
+    cmd = (sys.executable, "-c", "print('boom'); raise SystemExit(3)")
+    be = backend(tmp_path, cmd, max_restarts=2)
+    await be.start_pool(PoolSpec("a", 1, (0,)))
+    with pytest.raises(ServingError, match="exited with status 3"):
+        await be.wait_ready("a", 10)
+    st = be.pools()[0]
+    for _ in range(100):
+        if st.restarts == 2 and st.state is PoolState.FAILED:
+            break
+        await asyncio.sleep(0.05)
+    await asyncio.sleep(0.3)
+    assert st.state is PoolState.FAILED and st.restarts == 2  # bounded
+    assert "boom" in (st.last_error or "")
+    await be.close()
+
+
+async def test_health_timeout_and_bad_executable(tmp_path):
+    be = backend(
+        tmp_path, (sys.executable, "-c", "import time; time.sleep(60)"), health_timeout_s=0.5
+    )
+    await be.start_pool(PoolSpec("a", 1, ()))
+    with pytest.raises(ServingError, match="not healthy within"):
+        await be.wait_ready("a", 10)
+    await be.close()
+    be2 = backend(tmp_path, ("/nonexistent/python",))
+    await be2.start_pool(PoolSpec("b", 1, ()))
+    with pytest.raises(ServingError, match="cannot launch"):
+        await be2.wait_ready("b", 5)
+    await be2.close()
+
+
+async def test_pool_manager_follows_a_restart(tmp_path):
+    be = backend(tmp_path)
+    router = DispatchRouter()
+    mgr = PoolManager(be, router, health_timeout_s=30, drain_timeout_s=5)
+    await mgr.start_pools([PoolSpec("a", 1, (0,)), PoolSpec("b", 1, (1,))])
+    assert sorted(router.accepting()) == ["a", "b"]
+    os.kill(be.pid_of("a"), signal.SIGKILL)
+    for _ in range(100):
+        await asyncio.sleep(0.05)
+        if router.accepting() == ["b"]:
+            break
+    assert router.accepting() == ["b"]
+    for _ in range(300):
+        await asyncio.sleep(0.1)
+        if sorted(router.accepting()) == ["a", "b"]:
+            break
+    assert sorted(router.accepting()) == ["a", "b"]
+    await mgr.close()
+    assert be.pools() == [] and router.routes() == []
