@@ -339,3 +339,22 @@ def test_predictor_fast_paths_match_step_and_zones() -> None:
     np.testing.assert_allclose(
         h.gpu_end_c - h0.gpu_end_c, np.broadcast_to(offset * (1 - a**3), h.gpu_end_c.shape)
     )
+
+
+@pytest.mark.parametrize(("dt", "tol"), [(1.0, 1e-4), (30.0, 2e-3)])
+def test_energy_is_conserved_through_transients(dt: float, tol: float) -> None:
+    """Heat generated = heat the RCU removed + heat stored in the server masses."""
+    c = RACK.params.rack.server_heat_capacity_j_k
+    state = RACK.initial_state()
+    start = state.server_c.copy()
+    gen_j = removed_j = 0.0
+    q_prev = RACK.q_load_w(RACK.zones(state, 22.0, 2.0), 22.0, 2.0)
+    for k in range(round(1200.0 / dt)):
+        power = 220.0 if k * dt < 600.0 else 70.0
+        state = RACK.step(state, 22.0, 2.0, power, None, dt)
+        q = RACK.q_load_w(RACK.zones(state, 22.0, 2.0), 22.0, 2.0)
+        gen_j += N * (G * power + RACK.params.rack.server_base_power_w) * dt
+        removed_j += 0.5 * (q_prev + q) * dt
+        q_prev = q
+    stored_j = c * float((state.server_c - start).sum())
+    assert abs(gen_j - removed_j - stored_j) <= tol * gen_j
