@@ -304,3 +304,22 @@ def test_no_pool_ready_is_a_startup_error_and_restores(monkeypatch):
     gpus = comp.adapters.gpu.gpus()
     assert all(g.read().graphics_clock_mhz == g.default_clock_mhz() for g in gpus)
     assert comp.closed
+
+
+def test_busy_proxy_port_is_a_startup_error():
+    from daemon.compose import StartupError
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen(1)
+    try:
+        cfg = config_from_mapping({**CFG, "proxy": {"port": s.getsockname()[1]}})
+        comp = compose(cfg)
+        rt = LiveRuntime(comp.cfg, policy_by_name("coolserve"), comp, forecast=_forecast)
+        want = r"^proxy: cannot listen on 127.0.0.1:\d+"
+        with pytest.raises(StartupError, match=want), TestClient(create_api(rt)):
+            pass
+    finally:
+        s.close()
+    assert rt.stopped and comp.closed
+    assert all(g.read().graphics_clock_mhz == 1312 for g in comp.adapters.gpu.gpus())
