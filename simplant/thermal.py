@@ -448,14 +448,14 @@ class ZonalRack:
         (K, N, G). Identical to K times ``zones`` + ``step`` + ``zones`` per candidate, plus
         (``steady``) the steady state at each candidate's last input and last power.
         ``gpu_offset_c`` (N, G) is added to every GPU's steady target (a model-error estimate).
+        ``server_on``: (N,) for the whole horizon, or (K, N) per sample.
         """
-        on = self._server_on(server_on)
-        key = on.tobytes()
         sup = np.asarray(supply_c, dtype=float)
         air = np.asarray(airflow_m3s, dtype=float)
         b_n, k_n = sup.shape
         n = self.n_servers
         power = np.asarray(gpu_power_w, dtype=float)
+        masks = self._horizon_masks(server_on, k_n)
         xs = np.broadcast_to(state.server_c, (b_n, n))
         xg = np.broadcast_to(state.gpu_c, (b_n, *state.gpu_c.shape))
         cold0 = np.empty((b_n, k_n, n))
@@ -464,7 +464,10 @@ class ZonalRack:
         ret1 = np.empty((b_n, k_n))
         gpu_max = np.empty((b_n, k_n, n))
         ops: list[_Operator] = []
+        on = masks[0]
         for k in range(k_n):
+            on = masks[k]
+            key = on.tobytes()
             ops = [self._operator(a, on, key) for a in air[:, k]]
             ks = np.stack([op.k_supply for op in ops])  # (B, 2N)
             km = np.stack([op.k_server for op in ops])  # (B, 2N, N)
@@ -506,6 +509,14 @@ class ZonalRack:
             steady_return_c=ss_ret,
             steady_gpu_c=ss_gpu,
         )
+
+    def _horizon_masks(self, server_on: ArrayLike | None, k_n: int) -> list[np.ndarray]:
+        if server_on is not None and np.ndim(server_on) == 2:
+            rows = np.asarray(server_on, dtype=bool)
+            if rows.shape[0] != k_n:
+                raise ValueError(f"server_on has {rows.shape[0]} rows for a {k_n}-sample horizon")
+            return [self._server_on(r) for r in rows]
+        return [self._server_on(server_on)] * k_n
 
     def steady_temps(
         self,

@@ -234,3 +234,18 @@ def test_measured_return_alone_shifts_the_return_prediction() -> None:
     mpc.reset()
     hot = mpc.decide(state, 150.0, None, u, measured_return_c=LIM.return_max_c + 5.0)
     assert hot.safe_mode and "return" in hot.reason
+
+
+def test_server_mask_may_change_over_the_horizon() -> None:
+    """Servers 5-9 switch off after the first sample: their forecast power no longer counts."""
+    mpc = _mpc()
+    state = _settled(mpc.model, 22.0, 2.0, 100.0)
+    fc = np.full((2, N, G), 100.0)
+    fc[1, 5:] = 400.0
+    on = np.ones((2, N), dtype=bool)
+    assert mpc.decide(state, fc, on, None).safe_mode  # 400 W GPUs cannot stay below 55 C
+    on[1, 5:] = False
+    mpc.reset()
+    assert mpc.decide(state, fc, on, None).feasible
+    with pytest.raises(ValueError, match="server_on"):
+        mpc.decide(state, fc, np.ones((2, N + 1), dtype=bool), None)

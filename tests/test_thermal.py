@@ -358,3 +358,17 @@ def test_energy_is_conserved_through_transients(dt: float, tol: float) -> None:
         q_prev = q
     stored_j = c * float((state.server_c - start).sum())
     assert abs(gen_j - removed_j - stored_j) <= tol * gen_j
+
+
+def test_predict_horizon_with_a_mask_per_sample() -> None:
+    masks = np.ones((2, N), dtype=bool)
+    masks[1, 6:] = False
+    state = RACK.initial_state()
+    sup, air = np.array([[22.0, 23.0]]), np.array([[2.0, 1.5]])
+    h = RACK.predict_horizon(state, sup, air, np.full((2, N, G), 150.0), masks, 30.0)
+    x = RACK.step(state, 22.0, 2.0, 150.0, masks[0], 30.0)
+    x = RACK.step(x, 23.0, 1.5, 150.0, masks[1], 30.0)
+    np.testing.assert_allclose(h.gpu_end_c[0], x.gpu_c)
+    np.testing.assert_allclose(h.cold_end_c[0, 1], RACK.zones(x, 23.0, 1.5, masks[1]).cold_c)
+    ss = RACK.steady_state(23.0, 1.5, 150.0, masks[1])
+    np.testing.assert_allclose(h.steady_gpu_c[0], ss.gpu_c)

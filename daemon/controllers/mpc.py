@@ -129,6 +129,20 @@ class CoolingMpc:
             f"gpu_power_forecast_w must be scalar, ({n},{g}) or (Np,{n},{g}); got {p.shape}"
         )
 
+    def _masks(self, server_on: ArrayLike | None) -> np.ndarray:
+        """server_on as (Np, N): None (all on), (N,) held, or (K, N) per sample (extended)."""
+        n, np_ = self.model.n_servers, self.cfg.horizon_steps
+        if server_on is None:
+            return np.ones((np_, n), dtype=bool)
+        on = np.asarray(server_on, dtype=bool)
+        if on.shape == (n,):
+            return np.broadcast_to(on, (np_, n))
+        if on.ndim == 2 and on.shape[1] == n and on.shape[0] >= 1:
+            if on.shape[0] >= np_:
+                return on[:np_]
+            return np.concatenate([on, np.repeat(on[-1:], np_ - on.shape[0], axis=0)])
+        raise ValueError(f"server_on must have shape ({n},) or (Np, {n}); got {on.shape}")
+
     def _predict_batch(
         self,
         zb: np.ndarray,
@@ -171,23 +185,24 @@ class CoolingMpc:
         cold_lim = lim.cold_max_c - margin
         ret_lim = lim.return_max_c - margin
         gpu_lim = lim.gpu_max_c - margin
-        gpu = h.gpu_max_end_c[:, :, on]  # (B, Np, N_on)
+        # GPUs of powered-on servers, per sample (on: (Np, N)).
+        gpu = np.concatenate([h.gpu_max_end_c[:, k, on[k]] for k in range(on.shape[0])], axis=1)
         parts = [
             (cold_lim - c0).reshape(b_n, -1),
             (cold_lim - c1).reshape(b_n, -1),
             ret_lim - r0,
             ret_lim - r1,
-            (gpu_lim - gpu).reshape(b_n, -1),
+            gpu_lim - gpu,
         ]
         diag = {
             "cold_max_c": np.maximum(c0.max(axis=(1, 2)), c1.max(axis=(1, 2))),
             "return_max_c": np.maximum(r0.max(axis=1), r1.max(axis=1)),
-            "gpu_max_c": gpu.max(axis=(1, 2)) if gpu.size else np.full(b_n, -np.inf),
+            "gpu_max_c": gpu.max(axis=1) if gpu.size else np.full(b_n, -np.inf),
         }
         if cfg.terminal_steady_state:
             ss_cold = h.steady_cold_c + bias_cold
             ss_ret = h.steady_return_c + bias_ret
-            ss_gpu = h.steady_gpu_c[:, on].max(axis=2)  # (B, N_on)
+            ss_gpu = h.steady_gpu_c[:, on[-1]].max(axis=2)  # (B, N_on)
             parts += [cold_lim - ss_cold, (ret_lim - ss_ret)[:, None], gpu_lim - ss_gpu]
             diag["terminal"] = (
                 sup[:, -1],
@@ -274,7 +289,8 @@ class CoolingMpc:
 
         ``state``: measured/estimated server and GPU temperatures; ``gpu_power_forecast_w``:
         predicted GPU powers, scalar, (N, G) held over the horizon, or (Np, N, G);
-        ``server_on``: (N,) bool; ``previous_u``: the applied (supply_c, airflow_m3s), the
+        ``server_on``: (N,) bool held over the horizon, or (Np, N) per sample;
+        ``previous_u``: the applied (supply_c, airflow_m3s), the
         origin of the slew limits; ``measured``: measured zone temperatures at ``previous_u``,
         used to correct the model's cold/return bias (``measured_return_c`` alone: the return
         bias only, when the cold zones are not measured); ``elapsed_s``: time since the previous
@@ -284,7 +300,8 @@ class CoolingMpc:
         cfg, m = self.cfg, self.model
         np_ = cfg.horizon_steps
         power = self._forecast(gpu_power_forecast_w)
-        on = np.ones(m.n_servers, dtype=bool) if server_on is None else np.asarray(server_on, bool)
+        on_h = self._masks(server_on)  # (Np, N)
+        on = on_h[0]
         bias_cold = np.zeros(m.n_servers)
         bias_ret = 0.0
         z_prev = None
@@ -301,7 +318,7 @@ class CoolingMpc:
                 ap = None if applied_power_w is None else self._forecast(applied_power_w)[0]
                 self._update_gpu_bias(state, previous_u, elapsed_s, ap)
         self._last_obs = (state.copy(), power[0].copy(), on.copy())
-        args = (state, power, on, bias_cold, bias_ret, self.gpu_bias_c)
+        args = (state, power, on_h, bias_cold, bias_ret, self.gpu_bias_c)
 
         # 1. Is the problem feasible at all? Maximum cooling is the most feasible input.
         safe_pred = self._predict(self._z_safe, *args)
