@@ -18,13 +18,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from adapters.gpu.sim import v100_graphics_clocks_mhz  # noqa: E402
-from daemon.config import load_config  # noqa: E402
-from daemon.controllers.clock_map import build_clock_map  # noqa: E402
-from daemon.controllers.dvfs import decide_clock_milp  # noqa: E402
-from daemon.controllers.tp_select import modes_from_profile, select_tp  # noqa: E402
-from daemon.job_classes import CLASSES  # noqa: E402
-from daemon.profile import load_default_profile  # noqa: E402
+from adapters.gpu.sim import v100_graphics_clocks_mhz
+from daemon.config import load_config
+from daemon.controllers.clock_map import build_clock_map
+from daemon.controllers.dvfs import decide_clock_milp
+from daemon.controllers.tp_select import modes_from_profile, select_tp
+from daemon.job_classes import CLASSES
+from daemon.profile import load_default_profile
 
 
 def _pct(xs: list[float], q: float) -> float:

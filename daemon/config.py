@@ -71,6 +71,9 @@ class DvfsConfig(_Section):
     milp_solver: Literal["auto", "highs", "cbc"] = "auto"
     # Shift the profile's temperatures by (measured - profiled at the current clock).
     live_temperature_offset: bool = True
+    # Eq. 10's per-class latency bound: at most this much slower than the class's profiled
+    # latency at the fastest applied clock (and never above the profile's SLO bound).
+    max_slowdown_frac: float = Field(0.05, ge=0.0, le=10.0)
 
 
 class TpConfig(_Section):
@@ -80,7 +83,7 @@ class TpConfig(_Section):
     # Time a pool needs to start (vLLM server restart), charged against a switch's saving.
     reconfig_cost_s: float = Field(60.0, ge=0.0, le=3600.0)
     # Target utilisation of a pool's profiled capacity when covering forecast demand.
-    capacity_headroom_frac: float = Field(0.15, ge=0.0, le=0.9)
+    capacity_headroom_frac: float = Field(0.5, ge=0.0, le=0.9)
     # Objective counts GPUs of active servers that hold no pool at their idle power.
     count_idle_gpus: bool = True
     # Fewest pools to run whenever the GPU budget allows (somewhere to send requests).
@@ -94,8 +97,12 @@ class TpConfig(_Section):
 
 class SizingConfig(_Section):
     period_s: float = Field(1800.0, ge=60.0, le=86400.0)
-    headroom_frac: float = Field(0.15, ge=0.0, le=2.0)
+    # N = ceil((1 + headroom) * L30 / C8): 1.0 plans servers at <= 50 % of TP8 saturation
+    # throughput, where the serving model's latency tail stays bounded (docs/evaluation.md).
+    headroom_frac: float = Field(1.0, ge=0.0, le=4.0)
     min_servers: int = Field(1, ge=0, le=64)
+    # Queue guard: this many waiting jobs per pool on two telemetry ticks re-plans at once.
+    queue_guard_waiting_per_pool: float = Field(8.0, gt=0.0, le=10_000.0)
     # Scale down only if the forecast still fits with this extra fraction (0 disables).
     scale_down_hysteresis_frac: float = Field(0.05, ge=0.0, le=1.0)
 
@@ -207,9 +214,21 @@ class ForecasterConfig(_Section):
 
 
 class ClassifierConfig(_Section):
+    """Job classifier (docs/predictors.md). ``default``: TF-IDF + LR (``model_path`` a .npz/.json,
+    None = the shipped model); ``transformer``: a fine-tuned model directory or hub id (offline);
+    ``length``: the prompt-length rule."""
+
     kind: Literal["default", "transformer", "length"] = "default"
     model_path: str | None = None
     client_history: bool = True
+    max_length_tokens: int = Field(256, ge=8, le=4096)  # transformer input truncation
+    torch_threads: int = Field(0, ge=0, le=256)  # 0: leave torch's default
+    batch_window_ms: float = Field(1.0, ge=0.0, le=50.0)  # micro-batch collection window
+    max_batch: int = Field(32, ge=1, le=1024)
+    history_k_half: float = Field(4.0, gt=0.0, le=1e6)  # responses for half weight on history
+    history_decay: float = Field(0.98, gt=0.0, le=1.0)  # per-observation forgetting factor
+    history_max_clients: int = Field(10_000, ge=1, le=10_000_000)
+    fallback_on_error: bool = True  # use the length rule when the model fails on a request
 
 
 class GpuAdapterConfig(_Section):

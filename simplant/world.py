@@ -97,6 +97,8 @@ class SimWorld:
         self.slot_util = np.zeros(max_pools)
         self.running = 0
         self.waiting = 0
+        self.slot_running = np.zeros(max_pools, dtype=np.int64)
+        self.slot_waiting = np.zeros(max_pools, dtype=np.int64)
         self.zones = self.rack.zones(self.state, self.supply_c, self.airflow_m3s, self.server_on)
         self.compute_power_w = 0.0
         self.cooling_power_w = 0.0
@@ -172,6 +174,8 @@ class SimWorld:
         self.cooling_energy_j += float(total) * dt_s
         self.fan_energy_j += float(fan) * dt_s
         self.gpu_energy_j += p * dt_s
+        self.slot_running = res.running
+        self.slot_waiting = res.waiting
         self.running = int(np.sum(res.running))
         self.waiting = int(np.sum(res.waiting))
         return res

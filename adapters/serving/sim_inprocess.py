@@ -8,6 +8,7 @@ the dry run's driver plays the proxy's part.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from typing import TYPE_CHECKING
 
 from adapters.serving.base import (
@@ -107,8 +108,12 @@ class SimServingBackend(ServingBackend):
         return [s for s in self._status.values() if s.state != PoolState.STOPPED]
 
     async def scrape(self, pool_id: str) -> PoolStats:
-        st = self._status[pool_id]
-        return PoolStats(running=float(st.in_flight))
+        self._status[pool_id]
+        slot = self._slot.get(pool_id)
+        w = self._world
+        if slot is None:
+            return PoolStats()
+        return PoolStats(running=float(w.slot_running[slot]), waiting=float(w.slot_waiting[slot]))
 
     # --- the dry run's request path -------------------------------------------------------
     def submit(self, pool_id: str, job_id: int, now_s: float, ctx: int, gen: int) -> None:
@@ -118,6 +123,29 @@ class SimServingBackend(ServingBackend):
         st.in_flight += 1
         self._world.bank.admit(self._slot[pool_id], job_id, now_s, ctx, gen)
 
+    def submit_batch(
+        self,
+        pool_id: str,
+        job_ids: list[int],
+        arrival_s: list[float],
+        ctx: list[int],
+        gen: list[int],
+    ) -> None:
+        """:meth:`submit` for many jobs of one pool; each is eligible from its arrival time."""
+        st = self._status[pool_id]
+        if st.state not in (PoolState.READY, PoolState.DRAINING):
+            raise ServingError(f"pool {pool_id} is {st.state.value}, cannot take jobs")
+        st.in_flight += len(job_ids)
+        slot = self._slot[pool_id]
+        admit = self._world.bank.admit
+        for j, a, c, g in zip(job_ids, arrival_s, ctx, gen, strict=True):
+            admit(slot, j, a, c, g)
+
+    def jobs_done(self, pool_id: str, n: int) -> None:
+        st = self._status.get(pool_id)
+        if st is not None:
+            st.in_flight -= n
+
     def job_done(self, pool_id: str) -> None:
         st = self._status.get(pool_id)
         if st is not None:
@@ -125,7 +153,5 @@ class SimServingBackend(ServingBackend):
 
     async def close(self) -> None:
         for pid in list(self._slot):
-            try:
+            with contextlib.suppress(ServingError):
                 await self.drain_and_stop(pid, timeout_s=0.0)
-            except ServingError:
-                pass

@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--peak-frac",
         type=float,
-        default=0.85,
+        default=0.6,
         help="synthetic day: peak demand as a share of the rack's TP8 capacity",
     )
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: cores)")

@@ -58,7 +58,8 @@ class PoolClockArbiter:
 
     @property
     def n_jobs(self) -> int:
-        return len(self._jobs)
+        """Jobs in flight, named and anonymous (batch path)."""
+        return sum(self._count.values())
 
     def job_clock_mhz(self, job_id: Hashable) -> int | None:
         return self._jobs.get(job_id)
@@ -110,6 +111,36 @@ class PoolClockArbiter:
         if self._below_since_s is None or not self._drop_large_enough():
             return None
         return self._below_since_s + self.min_hold_s
+
+    def jobs_started(self, level_counts: dict[int, int], now_s: float) -> int | None:
+        """``n`` anonymous jobs per clock level started at ``now_s`` (the dry run's batch path).
+
+        Same resulting clock as ``n`` :meth:`job_started` calls at the same time.
+        """
+        added = {int(c): int(n) for c, n in level_counts.items() if n > 0}
+        if not added:
+            return self._update(now_s)
+        was_empty = not self._count
+        for c, n in added.items():
+            self._count[c] = self._count.get(c, 0) + n
+        top = max(added)
+        if was_empty or top > self._demand_mhz:
+            self._demand_mhz = top
+        return self._update(now_s)
+
+    def jobs_finished(self, level_counts: dict[int, int], now_s: float) -> int | None:
+        """Anonymous jobs per level left the pool; same result as the :meth:`job_finished` calls."""
+        for c, n in level_counts.items():
+            left = self._count.get(int(c), 0) - int(n)
+            if left < 0:
+                raise ValueError(f"more jobs finished at {c} MHz than were in flight")
+            if left:
+                self._count[int(c)] = left
+            else:
+                self._count.pop(int(c), None)
+        if self._demand_mhz not in self._count:
+            self._demand_mhz = max(self._count) if self._count else self.idle_clock_mhz
+        return self._update(now_s)
 
     def _remove_level(self, c: int) -> None:
         n = self._count[c] - 1

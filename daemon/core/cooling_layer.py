@@ -78,7 +78,14 @@ class MpcLayer:
         st.gpu_c = np.array(obs.gpu_c, dtype=float, copy=True)
         self.state = st
         prev = self.prev or (obs.supply_c, obs.airflow_m3s)
-        d = self.mpc.decide(st, obs.gpu_power_w, obs.server_on, prev)
+        d = self.mpc.decide(
+            st,
+            obs.gpu_power_w,
+            obs.server_on,
+            prev,
+            elapsed_s=dt_s,
+            applied_power_w=obs.gpu_power_w,
+        )
         self.prev = (d.supply_c, d.airflow_m3s)
         return CoolingChoice(d.supply_c, d.airflow_m3s, d.feasible, d.reason)
 

@@ -20,6 +20,7 @@ class DvfsRuntime:
         temp_max_c: float,
         solver: str = "enumerate",
         offset_step_k: float = 0.5,
+        max_slowdown_frac: float | None = None,
     ) -> None:
         self.profile = profile
         self.clock_map = clock_map
@@ -31,7 +32,15 @@ class DvfsRuntime:
             for c in CLASSES:
                 t = profile.dvfs_table(tp, c)
                 self.tables[(tp, c)] = clock_map.dvfs_table(t.latency_s, t.power_w, t.temp_c)
+        # eq. 10's bound: the profile's SLO bound, tightened to a slowdown tolerance over the
+        # class's fastest profiled latency (on TP-independent terms: the fastest over all TPs)
         self.bounds = dict(profile.latency_bound_s)
+        self.tp_bounds: dict[tuple[int, JobClass], float] = {}
+        for (tp, c), t in self.tables.items():
+            b = self.bounds[c]
+            if max_slowdown_frac is not None:
+                b = min(b, (1.0 + max_slowdown_frac) * min(t.latency_s))
+            self.tp_bounds[(tp, c)] = b
         self._cache: dict[tuple[int, JobClass, int], int] = {}
         self.decisions = 0
         self.infeasible = 0
@@ -45,7 +54,7 @@ class DvfsRuntime:
             return c
         table = self.tables[(tp, job_class)]
         off = q * self.offset_step_k
-        bound = self.bounds[job_class]
+        bound = self.tp_bounds[(tp, job_class)]
         if self.solver == "milp":
             d = decide_clock_milp(
                 table.clocks_mhz,

@@ -1,41 +1,38 @@
 """The daemon's forecast callable over the observed demand history.
 
-Wraps the configured forecaster (``daemon.forecast``: the LSTM with its documented fallbacks)
-and converts between its step and the layers' horizons (30 min for sizing, 5 min for the TP
-window): the forecast rate of the next step, times the horizon.
+Feeds each completed bucket of the :class:`~daemon.core.demand.DemandHistory` to the configured
+forecaster (``daemon.forecast.forecaster.Forecaster``: the LSTM with its documented fallback
+chain ridge -> persistence -> prior) and asks it for the tokens of the next ``horizon_s``
+(30 min for sizing, 5 min for the TP window).
 """
 
 from __future__ import annotations
 
 from daemon.config import CoolserveConfig
 from daemon.core.demand import DemandHistory
+from daemon.forecast.forecaster import Forecaster
 
 
 class HistoryForecaster:
     """``forecast(now_s, horizon_s) -> (tokens, source)`` from a :class:`DemandHistory`."""
 
     def __init__(self, cfg: CoolserveConfig, history: DemandHistory) -> None:
-        self.cfg = cfg
         self.history = history
+        self.impl = Forecaster.from_config(cfg.forecaster)
+        self._fed_until_s = -float("inf")
         self.source = "none"
-        self._impl = None
-        try:
-            from daemon.forecast.forecaster import Forecaster
+        self.reason = ""
 
-            self._impl = Forecaster.from_config(cfg.forecaster, step_s=history.step_s)
-        except (ImportError, AttributeError):
-            self._impl = None
-
-    def __call__(self, now_s: float, horizon_s: float) -> tuple[float, str]:
+    def _feed(self, now_s: float) -> None:
         t, c, g = self.history.complete_steps(now_s)
         step = self.history.step_s
-        if self._impl is not None:
-            f = self._impl.forecast_from_history(t, c, g, now_s, horizon_s)
-            self.source = f.source
-            return float(f.total_tokens), f.source
-        if t.size == 0:
-            self.source = "none"
-            return float("inf"), "none (no history: size for everything)"
-        rate = float(c[-1] + g[-1]) / step
-        self.source = "persistence"
-        return rate * horizon_s, "persistence"
+        for ti, ci, gi in zip(t, c, g, strict=True):
+            if ti >= self._fed_until_s:
+                self.impl.observe(float(ti), float(ci), float(gi), duration_s=step)
+                self._fed_until_s = float(ti) + step
+
+    def __call__(self, now_s: float, horizon_s: float) -> tuple[float, str]:
+        self._feed(now_s)
+        f = self.impl.forecast_tokens(horizon_s, now_s=now_s)
+        self.source, self.reason = f.source, f.reason
+        return float(f.total_tokens), f.source

@@ -9,9 +9,23 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from daemon.controllers.dispatch import NoEligiblePoolError, OnlineDispatcher
 from daemon.controllers.pool_clock import PoolClockArbiter
+from daemon.job_classes import CLASSES as _CLASSES
 from daemon.job_classes import JobClass
+
+
+def _round_sig(x: float, digits: int = 3) -> float:
+    """Capacities to 3 significant figures: profiled numbers are no more exact than that, and
+    small integer weights keep Algorithm 1's exact schedule cheap."""
+    if x <= 0:
+        return 0.0
+    import math
+
+    q = 10 ** (math.floor(math.log10(x)) - digits + 1)
+    return round(x / q) * q
 
 
 class NoPoolAvailable(Exception):
@@ -30,6 +44,7 @@ class PoolEntry:
     in_flight: int = 0
     clock_mhz: int = 0
     temp_offset_k: float = 0.0
+    index: int = -1  # dense integer id (batch path)
 
 
 @dataclass(slots=True)
@@ -67,6 +82,10 @@ class JobPath:
     _dispatcher: OnlineDispatcher | None = None
     admitted: int = 0
     finished: int = 0
+    by_index: list[PoolEntry | None] = field(default_factory=list)
+    # batch path (dense integer job ids): pool index and clock of each job in flight
+    _b_pool: np.ndarray = field(default_factory=lambda: np.full(0, -1, dtype=np.int32))
+    _b_clock: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
 
     # --- pools -----------------------------------------------------------------------------
     def add_pool(
@@ -77,7 +96,9 @@ class JobPath:
             hysteresis_mhz=self.hysteresis_mhz,
             idle_clock_mhz=self.idle_clock_mhz,
         )
-        self.pools[pool_id] = PoolEntry(pool_id, tp, gpu_indices, capacity, arb)
+        entry = PoolEntry(pool_id, tp, gpu_indices, capacity, arb, index=len(self.by_index))
+        self.pools[pool_id] = entry
+        self.by_index.append(entry)
 
     def set_ready(self, pool_id: str, now_s: float) -> None:
         p = self.pools[pool_id]
@@ -93,7 +114,9 @@ class JobPath:
             self._rebuild()
 
     def remove_pool(self, pool_id: str) -> None:
-        if self.pools.pop(pool_id, None) is not None:
+        p = self.pools.pop(pool_id, None)
+        if p is not None:
+            self.by_index[p.index] = None
             self._rebuild()
 
     def routable(self) -> list[PoolEntry]:
@@ -102,7 +125,7 @@ class JobPath:
     def _rebuild(self) -> None:
         self._order = sorted(p.pool_id for p in self.pools.values() if p.ready and not p.draining)
         ready = sorted(p.pool_id for p in self.pools.values() if p.ready)
-        caps = {i: self.pools[i].capacity_tokens_per_s for i in ready}
+        caps = {i: _round_sig(self.pools[i].capacity_tokens_per_s) for i in ready}
         draining = [i for i in ready if self.pools[i].draining]
         if self._dispatcher is None:
             self._dispatcher = OnlineDispatcher(caps, draining=draining)
@@ -165,6 +188,80 @@ class JobPath:
         """Let each pool's arbiter lower its clock once the hold time has passed."""
         for p in self.pools.values():
             self._apply(p, p.arbiter.tick(now_s))
+
+    # --- batch path (the dry run: dense integer job ids, many jobs per step) -------------------
+    def admit_batch(self, job_ids: np.ndarray, classes: np.ndarray, now_s: float) -> np.ndarray:
+        """:meth:`admit` for many jobs at once; returns each job's pool index (-1: no pool).
+
+        Same decisions as calling :meth:`admit` job by job at ``now_s``: Algorithm 1 in arrival
+        order, the DVFS clock of each job, and the pool clocks from the arbiters' batch calls.
+        """
+        k = len(job_ids)
+        out = np.full(k, -1, dtype=np.int32)
+        if k == 0 or self._dispatcher is None:
+            return out
+        try:
+            assign = self._dispatcher.assign
+            pools = self.pools
+            out[:] = [pools[assign()].index for _ in range(k)]
+        except NoEligiblePoolError:
+            return out
+        need = int(np.max(job_ids)) + 1
+        if need > self._b_pool.size:
+            grow = max(need, 2 * self._b_pool.size)
+            self._b_pool = np.concatenate(
+                [self._b_pool, np.full(grow - self._b_pool.size, -1, np.int32)]
+            )
+            self._b_clock = np.concatenate(
+                [self._b_clock, np.zeros(grow - self._b_clock.size, np.int32)]
+            )
+        n_idx = len(self.by_index)
+        touched = np.flatnonzero(np.bincount(out, minlength=n_idx))
+        table = np.zeros((n_idx, len(_CLASSES)), dtype=np.int32)
+        for pi in touched.tolist():
+            p = self.by_index[pi]
+            table[pi] = [self.decide_clock(p.tp, c, p.temp_offset_k) for c in _CLASSES]
+        cls = np.asarray(classes, dtype=np.int64)
+        clocks = table[out, cls]
+        # jobs per (pool, class) -> clock levels per pool
+        per = np.bincount(out * len(_CLASSES) + cls, minlength=n_idx * len(_CLASSES))
+        per = per.reshape(n_idx, len(_CLASSES))
+        for pi in touched.tolist():
+            p = self.by_index[pi]
+            levels: dict[int, int] = {}
+            for ci, cnt in enumerate(per[pi].tolist()):
+                if cnt:
+                    c = int(table[pi, ci])
+                    levels[c] = levels.get(c, 0) + cnt
+            p.in_flight += int(per[pi].sum())
+            self._apply(p, p.arbiter.jobs_started(levels, now_s))
+        self._b_pool[job_ids] = out
+        self._b_clock[job_ids] = clocks
+        self.admitted += k
+        return out
+
+    def finish_batch(self, job_ids: np.ndarray, now_s: float) -> None:
+        """:meth:`finish` for many jobs admitted through :meth:`admit_batch`."""
+        if len(job_ids) == 0:
+            return
+        pidx = self._b_pool[job_ids]
+        clk = self._b_clock[job_ids]
+        self._b_pool[job_ids] = -1
+        self.finished += len(job_ids)
+        order = np.lexsort((clk, pidx))
+        ps, cs = pidx[order], clk[order]
+        brk = np.flatnonzero((np.diff(ps) != 0) | (np.diff(cs) != 0)) + 1
+        starts = np.concatenate([[0], brk])
+        counts = np.diff(np.concatenate([starts, [ps.size]]))
+        groups: dict[int, dict[int, int]] = {}
+        for st, cnt in zip(starts.tolist(), counts.tolist(), strict=True):
+            groups.setdefault(int(ps[st]), {})[int(cs[st])] = cnt
+        for pi, levels in groups.items():
+            p = self.by_index[pi] if pi >= 0 else None
+            if p is None:
+                continue
+            p.in_flight -= sum(levels.values())
+            self._apply(p, p.arbiter.jobs_finished(levels, now_s))
 
     def job_pool(self, job_id: int) -> str | None:
         j = self._jobs.get(job_id)

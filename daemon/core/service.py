@@ -100,6 +100,9 @@ class Daemon:
         self.status = DaemonStatus()
         self.history = history
         self._recent: deque[tuple[float, float]] = deque()
+        self._pressure_until_s = -math.inf
+        self._pressure_ticks = 0
+        self.pressure_boost_frac = 0.5
         r = cfg.plant.rack
         self.n_servers = r.n_servers
         self.gpus_per_server = r.gpus_per_server
@@ -114,7 +117,13 @@ class Daemon:
         self.idle_clock_mhz = idle
         fixed = policy.fixed_clock_mhz or self.default_clock_mhz
         self.fixed_clock_mhz = self.snap(fixed)
-        self.dvfs = DvfsRuntime(profile, self.clock_map, cfg.limits.gpu_max_c, cfg.dvfs.solver)
+        self.dvfs = DvfsRuntime(
+            profile,
+            self.clock_map,
+            cfg.limits.gpu_max_c,
+            cfg.dvfs.solver,
+            max_slowdown_frac=cfg.dvfs.max_slowdown_frac,
+        )
         self.jobs = JobPath(
             decide_clock=self._decide_clock,
             set_pool_clock=self._set_pool_clock,
@@ -135,11 +144,24 @@ class Daemon:
         self._stopping = asyncio.Event()
 
     # --- demand the front end reports -------------------------------------------------------
+    def observe_arrivals(self, t_s: float, context_tokens: float) -> None:
+        """Context tokens of jobs that arrived (known at once), for the demand guard."""
+        self._recent.append((t_s, context_tokens))
+
     def observe_finished(self, t_s: float, context_tokens: float, generated_tokens: float) -> None:
-        """A finished job's (or a batch's) tokens, for the forecaster and the window guard."""
-        self._recent.append((t_s, context_tokens + generated_tokens))
+        """A finished job's (or a batch's) tokens, for the forecaster and the demand guard."""
+        self._recent.append((t_s, generated_tokens))
         if self.history is not None:
             self.history.observe(t_s, context_tokens, generated_tokens)
+
+    def demand_tokens(self, now_s: float, horizon_s: float, forecast_tokens: float) -> float:
+        """Demand a layer plans for: the forecast, never below the observed recent rate, raised
+        while the queue guard is active."""
+        rate = self.recent_tokens(now_s, self.cfg.tp.window_s) / self.cfg.tp.window_s
+        demand = max(forecast_tokens, rate * horizon_s)
+        if now_s < self._pressure_until_s:
+            demand *= 1.0 + self.pressure_boost_frac
+        return demand
 
     def recent_tokens(self, now_s: float, span_s: float) -> float:
         """Tokens of jobs finished in the last ``span_s`` seconds."""
@@ -299,12 +321,16 @@ class Daemon:
                 * period
             )
         )
+        planned = self.demand_tokens(now, period, tokens)
         d = size_cluster(
-            forecast_tokens_30min=tokens,
+            forecast_tokens_30min=planned,
             c8_tokens_per_30min=c8,
             n_available=self.n_servers,
             headroom_frac=self.cfg.sizing.headroom_frac,
             min_servers=max(1, self.cfg.sizing.min_servers),
+            gpus_per_server=self.gpus_per_server,
+            current_servers=sum(self.active_servers) if not initial else None,
+            hysteresis_frac=self.cfg.sizing.scale_down_hysteresis_frac,
         )
         n = d.n_servers
         if self.overrides.servers is not None:
@@ -392,13 +418,16 @@ class Daemon:
                     self.status.switching = False
             # servers that lost all pools go to standby
             for i in range(self.n_servers):
-                if self.active_servers[i] and not self._target_servers[i]:
-                    if not any(
+                if (
+                    self.active_servers[i]
+                    and not self._target_servers[i]
+                    and not any(
                         p.gpu_indices[0] // self.gpus_per_server == i
                         for p in self.jobs.pools.values()
-                    ):
-                        self._server_standby(i, True)
-                        self.active_servers[i] = False
+                    )
+                ):
+                    self._server_standby(i, True)
+                    self.active_servers[i] = False
             self.status.active_servers = sum(self.active_servers)
             self.status.pools = [
                 {
@@ -469,7 +498,7 @@ class Daemon:
         lim = self.cfg.limits
         now = self.clock.now_s() if self._has_loop() else 0.0
         if now < self._safe_until_s:
-            supply_c, airflow_m3s, reason = lim.supply_min_c, lim.airflow_max_m3s, "safe mode"
+            supply_c, airflow_m3s, _reason = lim.supply_min_c, lim.airflow_max_m3s, "safe mode"
         else:
             if self.overrides.supply_c is not None:
                 supply_c = self.overrides.supply_c
@@ -574,10 +603,52 @@ class Daemon:
             for p in self.jobs.pools.values():
                 t_max = float(temps[list(p.gpu_indices)].max())
                 p.temp_offset_k = self.dvfs.temp_offset_k(p.tp, p.clock_mhz, t_max)
+            await self._queue_guard(now)
             on = np.repeat(np.array(self.active_servers, dtype=bool), self.gpus_per_server)
             hot = float(temps[on].max()) if on.any() else -math.inf
             if hot > lim.gpu_hard_max_c:
                 self._enter_safe_mode(now, f"GPU at {hot:.1f} C > hard limit {lim.gpu_hard_max_c}")
+
+    async def _queue_guard(self, now: float) -> None:
+        """Jobs piling up in the pools mean the plan is short of capacity: re-plan at once."""
+        if self.policy.sizing != "forecast" and self.policy.tp != "milp":
+            return
+        pools = [p for p in self.jobs.pools.values() if p.ready and not p.draining]
+        if not pools:
+            return
+        waiting = 0.0
+        for p in pools:
+            try:
+                waiting += (await self.a.serving.scrape(p.pool_id)).waiting
+            except ServingError:
+                continue
+        limit = self.cfg.sizing.queue_guard_waiting_per_pool * len(pools)
+        self._pressure_ticks = self._pressure_ticks + 1 if waiting > limit else 0
+        if self._pressure_ticks < 2 or self._switch_lock.locked():
+            return
+        self._pressure_ticks = 0
+        first = now >= self._pressure_until_s
+        self._pressure_until_s = now + self.cfg.tp.window_s
+        self._record(
+            "queue_guard",
+            {"waiting": waiting, "limit": limit, "pools": len(pools)},
+            {"boost_frac": self.pressure_boost_frac, "until_s": self._pressure_until_s},
+            reason="jobs queueing beyond the guard: re-planning with boosted demand",
+        )
+        if not first:
+            return
+        if self.policy.sizing == "forecast":
+            n = self._size()
+            if n > sum(self.active_servers):
+                self._set_active_servers(n)
+                self._tasks.append(asyncio.create_task(self._wake_then_window()))
+                return
+        if self.policy.tp == "milp":
+            self._tasks.append(asyncio.create_task(self._window()))
+
+    async def _wake_then_window(self) -> None:
+        await self.clock.sleep(self.server_wake_s)
+        await self._window()
 
     def _enter_safe_mode(self, now: float, reason: str) -> None:
         first = now >= self._safe_until_s

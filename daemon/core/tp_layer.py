@@ -68,11 +68,8 @@ def decide_window(
     else:
         window = d.cfg.tp.window_s
         tokens, source = d.forecast(now_s, window)
-        observed = d.recent_tokens(now_s, window)
-        demand = max(tokens, observed)
-        if not math.isfinite(demand):
-            demand = float("inf")
-        inputs.update(forecast_tokens=tokens, observed_tokens=observed, source=source)
+        demand = d.demand_tokens(now_s, window, tokens)
+        inputs.update(forecast_tokens=tokens, planned_tokens=demand, source=source)
         modes = _thermal_modes(d, servers)
         inputs["u_max"] = {m.tp: round(m.u_max, 4) for m in modes}
         budget = len(servers) * d.gpus_per_server

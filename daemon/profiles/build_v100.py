@@ -34,10 +34,12 @@ from simplant.params import GpuPowerParams, GpuThermalParams, ServingParams
 from simplant.serving_model import ServingModel
 
 DEFAULT_CLOCK_MHZ = 1312  # V100-SXM2 default application clock (baseline policy)
-# End-to-end SLO per class: about the 90-95th percentile of each class's latency when one TP8
-# pool serves the Azure 2023 conv+code mix at 85 % of capacity at the default clock (PoolBank);
-# every Table II row meets them, so DVFS may pick low clocks when a pool is not congested.
-LATENCY_BOUND_S = {JobClass.S: 5.0, JobClass.M: 12.0, JobClass.L: 30.0}
+# End-to-end SLO per class: what the operator's static deployment (10 TP8 pools at the default
+# clock, Algorithm 1) delivers at its design peak (60 % of nominal saturation throughput, the
+# dry run's default peak): per-class p99.5 measured in PoolBank on the Azure 2023 mix, 1 h flat
+# load, seeds 1 / 2: S 50.4 / 15.0 s, M 54.0 / 21.2 s, L 70.9 / 42.8 s; bounds set between
+# the two. eq. 10's per-job bound is the tighter slowdown tolerance (dvfs.max_slowdown_frac).
+LATENCY_BOUND_S = {JobClass.S: 30.0, JobClass.M: 40.0, JobClass.L: 60.0}
 REFERENCE_COLD_C = 22.0  # cold-aisle temperature for pool temperatures (plant reference point)
 
 
@@ -139,8 +141,8 @@ def build_profile(
             f"GPU thermal model steady state {REFERENCE_COLD_C} C + R*P_busy + {tp_.offset_k} K"
         ),
         "latency_bound_s": (
-            "SLO choice (the paper gives none): ~p90-p95 per class at 85% load on TP8, "
-            "default clock"
+            "SLO choice (the paper gives none): per-class p99.5 of the static 10xTP8 rack at "
+            "its design peak (60% of saturation, default clock), see build_v100.py"
         ),
         "default_clock_mhz": "V100-SXM2-16GB default application clock",
         "clocks_mhz": (

@@ -35,7 +35,7 @@ class Workload:
 
 
 def default_workload(
-    cfg: CoolserveConfig, profile: Profile, hours: float, seed: int, peak_frac: float = 0.85
+    cfg: CoolserveConfig, profile: Profile, hours: float, seed: int, peak_frac: float = 0.6
 ) -> Workload:
     """The built-in synthetic day: peak 30-min demand at ``peak_frac`` of the rack's TP8 capacity.
 

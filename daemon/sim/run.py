@@ -24,7 +24,6 @@ from daemon.config import CoolserveConfig
 from daemon.core.clock import Clock, run_virtual
 from daemon.core.decision_log import DecisionLog
 from daemon.core.demand import DemandHistory, OracleDemand
-from daemon.core.job_path import NoPoolAvailable
 from daemon.core.policy import Policy
 from daemon.core.service import Adapters, Daemon
 from daemon.job_classes import JobClass
@@ -35,7 +34,7 @@ from simplant.world import SimWorld, WorldSample
 
 @dataclass
 class SimOptions:
-    dt_s: float = 1.0
+    dt_s: float = 5.0  # jobs still start at their own arrival time inside a step
     sample_s: float = 30.0
     drain_grace_s: float = 900.0
     seed: int = 0
@@ -80,6 +79,20 @@ def _gen_classes(gen: np.ndarray, cfg: CoolserveConfig) -> np.ndarray:
     out[gen < t.m_generated_tokens] = int(JobClass.M)
     out[gen < t.s_generated_tokens] = int(JobClass.S)
     return out
+
+
+class _PoolIds:
+    """pool index -> pool id, surviving pool removal (finished jobs may outlive their pool)."""
+
+    def __init__(self, jobs) -> None:
+        self._jobs = jobs
+        self._ids: list[str] = []
+
+    def __getitem__(self, i: int) -> str:
+        while len(self._ids) <= i:
+            e = self._jobs.by_index[len(self._ids)]
+            self._ids.append(e.pool_id if e is not None else "")
+        return self._ids[i]
 
 
 def make_forecast(cfg: CoolserveConfig, history: DemandHistory, oracle: OracleDemand | None):
@@ -130,8 +143,8 @@ async def _run(
     gpu = SimGpuBackend(world, default_mhz=V100_DEFAULT_MHZ)
     history = DemandHistory(step_s=600.0)
     if opts.history is not None and len(opts.history):
-        h = opts.history
-        shift = h.arrival_s[-1] + 1.0
+        h = opts.history  # the previous day: ends where this one starts
+        shift = 24 * 3600.0 * max(1, int(-(-h.span_s // 86400.0)))
         b = np.floor((h.arrival_s - shift) / history.step_s).astype(np.int64)
         tot_c = np.bincount(b - b.min(), weights=h.context_tokens)
         tot_g = np.bincount(b - b.min(), weights=h.generated_tokens)
@@ -160,7 +173,8 @@ async def _run(
     bounds = np.array([profile.latency_bound_s[JobClass(c)] for c in range(3)])
     finish_s = np.full(n, np.nan)
     admit_s = np.full(n, np.nan)
-    job_pool: dict[int, str] = {}
+    job_pidx = np.full(n, -1, dtype=np.int32)
+    in_flight = 0
 
     samples: list[WorldSample] = []
     span = float(arr[-1]) + opts.dt_s if n else 0.0
@@ -171,35 +185,53 @@ async def _run(
     i_next = 0
     pending: deque[int] = deque()
     jobs = daemon.jobs
-    classes = (JobClass.S, JobClass.M, JobClass.L)
+    pool_ids = _PoolIds(jobs)
     t = 0.0
     end_t = horizon + opts.drain_grace_s
     energy_wh: tuple[float, float, float] | None = None  # billed over the day only
     while t < end_t:
         # arrivals in [t, t + dt): through the daemon's job path, as the proxy would
         i_end = int(np.searchsorted(arr, t + dt, side="left")) if t < horizon else i_next
-        todo = list(pending)
-        pending.clear()
-        todo.extend(range(i_next, i_end))
+        i_new = i_next
+        if pending:
+            todo = np.concatenate(
+                [np.asarray(pending, dtype=np.int64), np.arange(i_next, i_end, dtype=np.int64)]
+            )
+            pending.clear()
+        else:
+            todo = np.arange(i_next, i_end, dtype=np.int64)
         i_next = i_end
-        for j in todo:
-            try:
-                adm = jobs.admit(j, classes[job_cls[j]], t)
-            except NoPoolAvailable:
-                pending.append(j)
-                continue
-            serving.submit(adm.pool_id, j, t, int(ctx_all[j]), int(gen_all[j]))
-            job_pool[j] = adm.pool_id
-            admit_s[j] = t
+        if i_end > i_new:
+            daemon.observe_arrivals(t, float(ctx_all[i_new:i_end].sum()))
+        if todo.size:
+            pidx = jobs.admit_batch(todo, job_cls[todo], t)
+            held = pidx < 0
+            if held.any():  # no pool ready: the client retries (the proxy answers 503)
+                pending.extend(todo[held].tolist())
+                todo, pidx = todo[~held], pidx[~held]
+            admit_s[todo] = t
+            job_pidx[todo] = pidx
+            in_flight += todo.size
+            for pi in np.unique(pidx).tolist():
+                sel = todo[pidx == pi]
+                pid = jobs.by_index[pi].pool_id
+                serving.submit_batch(
+                    pid,
+                    sel.tolist(),
+                    np.maximum(arr[sel], t).tolist(),
+                    ctx_all[sel].tolist(),
+                    gen_all[sel].tolist(),
+                )
         res = world.step(dt)
         t_after = t + dt
-        fin = np.asarray(res.finished_job_ids, dtype=np.int64)
+        fin = res.job_ids.astype(np.int64)
         if fin.size:
-            lat = np.asarray(res.latency_s, dtype=float)
-            finish_s[fin] = admit_s[fin] + lat
-            for j in fin.tolist():
-                serving.job_done(job_pool.pop(j))
-                jobs.finish(j, t_after)
+            finish_s[fin] = res.finish_s
+            fp = job_pidx[fin]
+            jobs.finish_batch(fin, t_after)
+            for pi, cnt in zip(*np.unique(fp, return_counts=True), strict=True):
+                serving.jobs_done(pool_ids[pi], int(cnt))
+            in_flight -= fin.size
             daemon.observe_finished(t_after, float(ctx_all[fin].sum()), float(gen_all[fin].sum()))
         if t_after >= next_sample and t_after <= horizon + 1e-9:
             samples.append(world.sample())
@@ -215,7 +247,7 @@ async def _run(
                 world.fan_energy_j / 3600.0,
             )
         await asyncio.sleep(dt)
-        if t >= horizon and not job_pool and not pending:
+        if t >= horizon and in_flight == 0 and not pending:
             break
     await daemon.stop()
     log.close()

@@ -1,0 +1,114 @@
+"""The dry run's report: written from a short simulated run, rendered in headless Chromium."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        p = shutil.which(name)
+        if p:
+            return p
+    return None
+
+
+@pytest.fixture(scope="module")
+def report_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("report")
+    cmd = [
+        sys.executable,
+        "-m",
+        "daemon",
+        "simulate",
+        "--hours",
+        "0.25",
+        "--policies",
+        "baseline,coolserve",
+        "--report",
+        str(out),
+        "--json",
+        "--quiet",
+        "--workers",
+        "1",
+        "--peak-frac",
+        "0.3",
+    ]
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["report"] == str(out)
+    return out
+
+
+@pytest.mark.slow
+def test_report_files_and_content(report_dir: Path):
+    html = (report_dir / "report.html").read_text()
+    for name in (
+        "fig3_day.png",
+        "fig4_rise.png",
+        "fig4_fall.png",
+        "fig_exhaust.png",
+        "timeseries.csv",
+        "decisions-coolserve.jsonl",
+    ):
+        assert (report_dir / name).stat().st_size > 0, name
+    for needle in (
+        "Table VI",
+        "Table V",
+        "Fig. 3",
+        "Fig. 4",
+        "Spatial exhaust",
+        "baseline",
+        "coolserve",
+        "data:image/png;base64,",
+    ):
+        assert needle in html, needle
+    header = (report_dir / "timeseries.csv").read_text().splitlines()[0]
+    assert header.startswith("policy,t_s,") and "exhaust_c_0" in header
+
+
+@pytest.mark.slow
+def test_report_renders_in_headless_chromium(report_dir: Path, tmp_path: Path):
+    chrome = _chromium()
+    if chrome is None:
+        pytest.fail("headless Chromium is not installed (tests/run.sh installs it)")
+    shot = tmp_path / "shot.png"
+    log = tmp_path / "chrome.log"
+    cmd = [
+        chrome,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--enable-logging=stderr",
+        "--v=0",
+        f"--screenshot={shot}",
+        "--window-size=1200,2400",
+        (report_dir / "report.html").as_uri(),
+    ]
+    with log.open("w") as fh:
+        r = subprocess.run(
+            cmd,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            timeout=120,
+            env={**os.environ, "HOME": str(tmp_path)},
+        )
+    text = log.read_text()
+    assert r.returncode == 0, text[-2000:]
+    assert shot.exists() and shot.stat().st_size > 20_000
+    console_errors = [ln for ln in text.splitlines() if "CONSOLE" in ln and "ERROR" in ln.upper()]
+    assert not console_errors, console_errors
