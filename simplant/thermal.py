@@ -16,6 +16,9 @@ network (docs/plant.md) is mass-consistent per zone:
 * net aisle through-flows (the paper's Phi^OC, Phi^OH) from the per-zone balance, upwinded, plus
   a mass-neutral mixing exchange between neighbouring zones.
 
+Signed flows are split into their two directions with a softplus of width
+``flow_smoothing_m3s`` (forward - backward = net exactly), so the model is smooth in Phi_RCU.
+
 The zone air (residence 0.1-1 s) is solved as a quasi-steady linear balance each step; the
 operator depends only on (Phi_RCU, server_on) and is cached. Server and GPU states advance with
 an exact exponential update holding the step's cold zone and power constant, which is
@@ -67,8 +70,8 @@ class Flows:
     supply_m3s: np.ndarray  # RCU -> cold_i
     server_m3s: np.ndarray  # cold_i -> server_i -> hot_i
     recirculation_m3s: np.ndarray  # hot_i -> cold_i
-    bypass_m3s: np.ndarray  # cold_i -> hot_i (leakage when Phi_L > 0)
-    backflow_m3s: np.ndarray  # hot_i -> cold_i (leakage when Phi_L < 0)
+    bypass_m3s: np.ndarray  # cold_i -> hot_i (leakage, mostly when Phi_L > 0)
+    backflow_m3s: np.ndarray  # hot_i -> cold_i (leakage, mostly when Phi_L < 0); difference = Phi_L
     return_m3s: np.ndarray  # hot_i -> RCU
     cold_through_m3s: np.ndarray  # (N-1,) cold_i -> cold_{i+1}, signed (negative: towards RCU)
     hot_through_m3s: np.ndarray  # (N-1,) hot_i -> hot_{i+1}, signed
