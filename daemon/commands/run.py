@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     from daemon.core.policy import NAMED
 
     p = sub.add_parser("run", help="run the live daemon (REST API, metrics, proxy)")
-    p.add_argument("--policy", default="coolserve", choices=sorted(NAMED))
+    live = sorted(n for n, pol in NAMED.items() if not pol.oracle)  # the oracle needs a trace
+    p.add_argument("--policy", default="coolserve", choices=live)
     p.add_argument(
         "--dry-run",
         action="store_true",
