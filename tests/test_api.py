@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -323,3 +324,36 @@ def test_busy_proxy_port_is_a_startup_error():
         s.close()
     assert rt.stopped and comp.closed
     assert all(g.read().graphics_clock_mhz == 1312 for g in comp.adapters.gpu.gpus())
+
+
+def test_run_exits_2_when_the_backend_crashes_at_start(monkeypatch, tmp_path, capsys):
+    """``coolserve run`` (API first, daemon starting in the background): a backend whose every
+    pool crashes while starting shuts the server down and exits 2 with the backend's reason."""
+    import daemon.compose as compose_mod
+    from adapters.serving.base import ServingError
+    from adapters.serving.sim_server import SimServerBackend
+    from daemon.cli import main
+
+    class CrashingBackend(SimServerBackend):
+        async def wait_ready(self, pool_id: str, timeout_s: float):
+            raise ServingError(f"pool {pool_id} failed: vLLM exited with code 1 (CUDA OOM)")
+
+    real = compose_mod._load
+    monkeypatch.setattr(
+        compose_mod,
+        "_load",
+        lambda spec: CrashingBackend if spec == compose_mod.SERVING_BACKENDS["sim"] else real(spec),
+    )
+    monkeypatch.setattr("daemon.live.LiveRuntime._default_forecast", lambda self: _forecast)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"plant: {{rack: {{n_servers: 2}}}}\nproxy: {{port: {_free_port()}}}\n")
+    rc = main(["--config", str(cfg), "run", "--port", str(_free_port()), "--log-level", "error"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = [x for x in err.splitlines() if x.startswith("coolserve: error:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert re.fullmatch(
+        r"coolserve: error: serving.backend sim: no serving pool became ready: pool \S+ "
+        r"failed: vLLM exited with code 1 \(CUDA OOM\)",
+        lines[0],
+    )

@@ -12,6 +12,8 @@ Routes (JSON unless noted): ``GET /status``, ``GET /decisions?layer=&n=``,
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
 import math
 from collections.abc import AsyncIterator, Callable
@@ -107,17 +109,43 @@ def create_api(
     runtime: LiveRuntime,
     *,
     manage_lifecycle: bool = True,
+    background_start: bool = False,
     on_started: Callable[[], None] | None = None,
+    on_start_failed: Callable[[BaseException], None] | None = None,
 ) -> FastAPI:
-    @asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        if manage_lifecycle:
-            await runtime.start()
+    """The API app. ``background_start``: the lifespan returns at once and the runtime starts
+    in a task (``/healthz`` answers 503 "starting" meanwhile, e.g. while vLLM loads weights);
+    a failed start calls ``on_start_failed`` (the command then shuts the server down)."""
+
+    def _done(task: asyncio.Task) -> None:
+        if task.cancelled():
+            return
+        exc = task.exception()
+        if exc is None:
             if on_started is not None:
                 on_started()
+        elif on_start_failed is not None:
+            on_start_failed(exc)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        task: asyncio.Task | None = None
+        if manage_lifecycle:
+            if background_start:
+                task = asyncio.create_task(runtime.start(), name="coolserve-start")
+                task.add_done_callback(_done)
+            else:
+                await runtime.start()
+                if on_started is not None:
+                    on_started()
         try:
             yield
         finally:
+            if task is not None and not task.done():
+                task.cancel()
+            if task is not None:
+                with contextlib.suppress(BaseException):
+                    await task
             if manage_lifecycle:
                 await runtime.stop()
 

@@ -130,7 +130,12 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
             f"API on http://{host}:{port}{where}\n"
         )
 
-    app = create_api(runtime, on_started=started)
+    def start_failed(e: BaseException) -> None:
+        server.should_exit = True  # the error is raised after the server has shut down
+
+    app = create_api(
+        runtime, background_start=True, on_started=started, on_start_failed=start_failed
+    )
     logging.getLogger("uvicorn.error").addFilter(_DropStartupTraceback())
     server = uvicorn.Server(
         uvicorn.Config(
@@ -162,7 +167,9 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
         summary = await runtime.stop()  # no-op when the lifespan already stopped it
-    if runtime.start_error is not None:
+    if runtime.start_error is not None and not isinstance(
+        runtime.start_error, asyncio.CancelledError
+    ):
         raise runtime.start_error
     sys.stderr.write("coolserve: stopped; GPU clocks reset, cooling at its safe setpoint\n")
     return summary
