@@ -243,6 +243,7 @@ class LiveRuntime:
         stepper_dt_s: float = 1.0,
         metrics: Metrics | None = None,
         forecast: ForecastFn | None = None,
+        classifier: Any = None,
     ) -> None:
         self.cfg = composition.cfg
         self.policy = policy
@@ -272,6 +273,7 @@ class LiveRuntime:
                 dt_s=stepper_dt_s,
             )
         self.run_proxy = run_proxy and not dry_run
+        self.classifier = classifier  # the proxy's RequestClassifier; None: its length rule
         self.proxy_url: str | None = None
         self._proxy_app: Any = None
         self._proxy_server: Any = None
@@ -334,6 +336,7 @@ class LiveRuntime:
         self._proxy_app = create_app(
             DaemonJobRouter(self.daemon),
             [self.cfg.serving.served_model_name],
+            classifier=self.classifier,
             recorder=recorder,
             config=p,
         )
