@@ -317,10 +317,10 @@ class LiveRuntime:
             f"{s.spec.pool_id} {s.state.value}"
             + (f" ({s.last_error.splitlines()[0]})" if s.last_error else "")
             for s in self.composition.adapters.serving.pools()
-            if s.state is not PoolState.READY
+            if s.state is PoolState.FAILED
         ]
         if not failed and not states:
-            return  # no pool planned (e.g. sizing chose zero servers): not a start-up fault
+            return  # nothing failed (none planned, or still starting): not a start-up fault
         why = failed[-1].splitlines()[0] if failed else "; ".join(states)
         raise StartupError(
             f"serving.backend {self.composition.names['serving']}",
