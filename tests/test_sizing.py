@@ -72,7 +72,7 @@ def test_bad_parameters_raise():
 
 
 def test_from_config_uses_the_period_and_knobs():
-    cfg = SizingConfig()
+    cfg = SizingConfig(headroom_frac=0.15)  # the knob this case was computed with
     d = size_cluster_from_config(2.5 * C8, 6000.0, 10, 8, cfg)
     assert d.n_servers == 3 and d.gpu_budget == 24
     fast = SizingConfig(period_s=900.0, headroom_frac=0.0)

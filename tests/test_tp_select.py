@@ -311,7 +311,7 @@ def test_pools_of_a_mode_outside_the_profile_are_replaced():
 def test_solver_choice_and_config_entry_point():
     assert resolve_solver("auto") == AUTO_SOLVER
     assert resolve_solver("cbc") == "cbc"
-    cfg = TpConfig()
+    cfg = TpConfig(capacity_headroom_frac=0.15)  # the knob this case was computed with
     w = decide_tp_window_from_config(0.6e6, V100, 8, {8: 1}, cfg, IDLE_GPU_W)
     assert w.switch and w.counts == {2: 0, 4: 1, 8: 0}
     assert w.target.solver == resolve_solver(cfg.solver)
