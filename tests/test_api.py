@@ -357,3 +357,21 @@ def test_run_exits_2_when_the_backend_crashes_at_start(monkeypatch, tmp_path, ca
         r"failed: vLLM exited with code 1 \(CUDA OOM\)",
         lines[0],
     )
+
+
+def test_a_failed_restore_is_reported_and_the_rest_still_restored():
+    from adapters.cooling.base import CoolingUnitUnreachable
+
+    comp = compose(config_from_mapping(CFG), dry_run=True)
+    rt = LiveRuntime(comp.cfg, policy_by_name("coolserve"), comp, dry_run=True, forecast=_forecast)
+    gpus = comp.adapters.gpu.gpus()
+
+    def unreachable(supply_c: float, airflow_m3s: float) -> None:
+        raise CoolingUnitUnreachable("cooling unit 10.0.0.20:502 (unit id 1): no response")
+
+    with TestClient(create_api(rt)):
+        comp.adapters.cooling.write_setpoints = unreachable  # the unit goes away while running
+    errors = rt.stop_summary["errors"]
+    assert errors == ["cooling unit: cooling unit 10.0.0.20:502 (unit id 1): no response"]
+    assert all(g.read().graphics_clock_mhz == g.default_clock_mhz() for g in gpus)
+    assert comp.closed
