@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import shutil
@@ -39,11 +40,19 @@ def _free_port() -> int:
     return port
 
 
-def _spawn(args: list[str], core: int | None) -> subprocess.Popen:
+def _spawn(args: list[str], core: int | None, nice: int = 0) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "daemon", *args]
     if core is not None and shutil.which("taskset") and (os.cpu_count() or 1) > core:
         cmd = ["taskset", "-c", str(core), *cmd]
-    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    def boost() -> None:
+        if nice:
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, 0, nice)
+
+    return subprocess.Popen(
+        cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=boost
+    )
 
 
 async def _wait_health(url: str, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
@@ -65,7 +74,17 @@ async def _wait_health(url: str, proc: subprocess.Popen, timeout_s: float = 30.0
 
 def _proxy_args(upstream_port: int, port: int) -> list[str]:
     up = f"a=http://127.0.0.1:{upstream_port}"
-    return ["proxy", "--upstream", up, "--model", MODEL, "--port", str(port)]
+    return [
+        "proxy",
+        "--upstream",
+        up,
+        "--model",
+        MODEL,
+        "--port",
+        str(port),
+        "--classifier",
+        "length",
+    ]
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -114,30 +133,39 @@ async def _rps(session: aiohttp.ClientSession, url: str, conc: int, seconds: flo
     return done / (time.perf_counter() - t0)
 
 
-async def _bench(repeats: int, quick: bool) -> dict:
+async def _bench(repeats: int, quick: bool, nice: int, layout: str) -> dict:
     with_taskset = bool(shutil.which("taskset")) and (os.cpu_count() or 1) >= 2
     if with_taskset:
         os.sched_setaffinity(0, {0})
+    proxy_core = 1 if layout == "split" else 0
+    applied = 0
+    if nice:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+            applied = nice
+        except OSError:
+            applied = 0
     bport, zport, pport = _free_port(), _free_port(), _free_port()
     fixed = ["--timing", "fixed", "--ttft-ms", "0", "--token-ms", "2", "--model", MODEL]
-    backend = _spawn(["sim-pool", "--port", str(bport), *fixed], 0)
+    backend = _spawn(["sim-pool", "--port", str(bport), *fixed], 0, applied)
     # a zero-delay backend for the request-rate test
     zero = ["--timing", "fixed", "--token-ms", "0", "--time-scale", "0", "--model", MODEL]
-    zbackend = _spawn(["sim-pool", "--port", str(zport), *zero], 0)
+    zbackend = _spawn(["sim-pool", "--port", str(zport), *zero], 0, applied)
     procs = [backend, zbackend]
     try:
         await _wait_health(f"http://127.0.0.1:{bport}", backend)
         await _wait_health(f"http://127.0.0.1:{zport}", zbackend)
         proxy = _spawn(
             _proxy_args(bport, pport),
-            1,
+            proxy_core,
+            applied,
         )
         procs.append(proxy)
         await _wait_health(f"http://127.0.0.1:{pport}", proxy)
         direct = f"http://127.0.0.1:{bport}/v1/completions"
         via = f"http://127.0.0.1:{pport}/v1/completions"
         body = json.dumps({"model": MODEL, "prompt": "hello", "max_tokens": 16, "stream": True})
-        out: dict = {"taskset": with_taskset, "repeats": repeats}
+        out: dict = {"taskset": with_taskset, "layout": layout, "repeats": repeats, "nice": applied}
         conn = aiohttp.TCPConnector(limit=0)
         async with aiohttp.ClientSession(connector=conn) as session:
             await _stream_batch(session, direct, 8, 5, body.encode())  # warm-up
@@ -169,7 +197,8 @@ async def _bench(repeats: int, quick: bool) -> dict:
         pport2 = _free_port()
         proxy2 = _spawn(
             _proxy_args(zport, pport2),
-            1,
+            proxy_core,
+            applied,
         )
         procs.append(proxy2)
         await _wait_health(f"http://127.0.0.1:{pport2}", proxy2)
@@ -201,8 +230,20 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object (last line)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="fewer requests per batch")
+    ap.add_argument(
+        "--layout",
+        choices=["split", "shared"],
+        default="split",
+        help="split: proxy alone on core 1 (calibration layout); shared: everything on core 0",
+    )
+    ap.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        help="scheduling priority of the bench processes (e.g. -10 as root on a shared machine)",
+    )
     args = ap.parse_args()
-    res = asyncio.run(_bench(args.repeats, args.quick))
+    res = asyncio.run(_bench(args.repeats, args.quick, args.nice, args.layout))
     if args.json:
         print(json.dumps(res, separators=(",", ":")))
     else:

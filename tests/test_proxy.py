@@ -348,3 +348,48 @@ async def test_dispatch_follows_capacity_shares(stack):
     await asyncio.gather(*[_post(stack.proxy_url + "/v1/completions", body) for _ in range(40)])
     pools = [r.pool_id for r in stack.records]
     assert pools.count("a") == 10 and pools.count("b") == 30
+
+
+async def test_completed_requests_feed_the_classifier_history(stack):
+    from daemon.proxy.classifier import ClassPrediction
+
+    class Spy:
+        def __init__(self) -> None:
+            self.requests: list = []
+            self.observed: list = []
+
+        async def classify(self, req):
+            self.requests.append(req)
+            return ClassPrediction((0.0, 0.0, 1.0), JobClass.L)
+
+        def observe(self, client_id, generated_tokens):
+            self.observed.append((client_id, generated_tokens))
+
+    spy = Spy()
+    await stack.add_pool("a")
+    await stack.start_proxy(classifier=spy)
+    body = {"model": MODEL, "prompt": "hi", "max_tokens": 7, "user": "alice"}
+    st, _, _ = await _post(stack.proxy_url + "/v1/completions", body)
+    assert st == 200
+    assert spy.requests[0].client_id == "alice" and spy.requests[0].body["max_tokens"] == 7
+    assert spy.observed == [("alice", 7)]
+    assert stack.records[-1].predicted_class == JobClass.L == stack.records[-1].job_class
+
+
+async def test_sim_backend_from_config_uses_the_serving_model():
+    from adapters.serving.base import PoolSpec
+    from adapters.serving.pool_manager import backend_from_config
+    from adapters.serving.sim_server import ModelTiming
+    from daemon.config import ServingConfig
+
+    be = backend_from_config(ServingConfig(backend="sim", served_model_name=MODEL))
+    be.time_scale = 0.05
+    await be.start_pool(PoolSpec("p", 2, (0, 1)))
+    st = await be.wait_ready("p", 5)
+    assert isinstance(be.apps["p"].config.timing, ModelTiming)
+    assert be.apps["p"].config.timing.tp == 2
+    status, _, raw = await _post(
+        st.base_url + "/v1/completions", {"model": MODEL, "prompt": "x", "max_tokens": 3}
+    )
+    assert status == 200 and json.loads(raw)["usage"]["completion_tokens"] == 3
+    await be.close()

@@ -6,8 +6,8 @@ the proxy, the pool manager and the scraper can be exercised without vLLM. Each 
 generates ``max_tokens`` tokens (``default_max_tokens`` when unset).
 
 Timing: :class:`FixedTiming` (constant TTFT and inter-token delay: fast tests, the proxy bench),
-or :class:`ModelTiming` (per-token latency from the simplant serving model when it is present,
-else a documented parametric fallback), scaled by ``time_scale`` (0: no delays at all).
+or :class:`ModelTiming` (prefill and decode steps of ``simplant.serving_model``), scaled by
+``time_scale`` (0: no delays at all).
 Failure injection for tests: :meth:`SimPoolApp.inject`.
 """
 
@@ -54,51 +54,28 @@ class FixedTiming:
         return self.inter_token_s
 
 
-@dataclass(frozen=True, slots=True)
 class ModelTiming:
-    """Latency of a TP pool at a clock; uses ``simplant.serving_model`` when available.
+    """Latency of a TP pool at a clock from the simplant serving model (Llama-2-7B on V100).
 
-    Fallback (parametric, Llama-2-7B-on-V100-like magnitudes): decode
-    ``decode_s * (ref/clock) / tp**tp_exp * (1 + batch_slowdown * running)`` per token, prefill
-    ``prefill_s_per_token * prompt * (ref/clock) / tp``.
+    TTFT = the prefill step of the prompt; each further token = one decode step of a batch of
+    the requests running now, with their mean KV occupancy (prompt + ``kv_gen_tokens``).
     """
 
-    tp: int = 1
-    clock_mhz: float = 1530.0
-    ref_clock_mhz: float = 1530.0
-    decode_s: float = 0.030
-    tp_exp: float = 0.7
-    batch_slowdown: float = 0.02
-    prefill_s_per_token: float = 0.0002
+    def __init__(self, tp: int = 1, clock_mhz: float = 1530.0, kv_gen_tokens: float = 64.0) -> None:
+        from simplant.serving_model import ServingModel
 
-    def _model(self) -> Any:
-        try:
-            from simplant.serving_model import ServingModel  # type: ignore[import-not-found]
-        except ImportError:
-            return None
-        try:
-            return ServingModel()
-        except TypeError:
-            return None
+        self.tp = tp
+        self.clock_mhz = clock_mhz
+        self.kv_gen_tokens = kv_gen_tokens
+        self.model = ServingModel()
 
     def ttft_s(self, prompt_tokens: int, running: int) -> float:
-        m = self._model()
-        if m is not None:
-            return float(
-                m.request_latency_s(self.tp, self.clock_mhz, prompt_tokens, 1, running + 1)
-            )
-        ratio = self.ref_clock_mhz / self.clock_mhz
-        return self.prefill_s_per_token * prompt_tokens * ratio / self.tp
+        return float(self.model.prefill_s(self.tp, self.clock_mhz, prompt_tokens))
 
     def token_s(self, prompt_tokens: int, running: int) -> float:
-        m = self._model()
-        if m is not None:
-            b = running + 1
-            t1 = m.request_latency_s(self.tp, self.clock_mhz, prompt_tokens, 1, b)
-            t2 = m.request_latency_s(self.tp, self.clock_mhz, prompt_tokens, 101, b)
-            return max(0.0, float(t2 - t1) / 100.0)
-        ratio = self.ref_clock_mhz / self.clock_mhz
-        return self.decode_s * ratio / self.tp**self.tp_exp * (1.0 + self.batch_slowdown * running)
+        b = running + 1
+        kv = b * (prompt_tokens + self.kv_gen_tokens)
+        return float(self.model.decode_step_s(self.tp, self.clock_mhz, b, kv))
 
 
 @dataclass(slots=True)

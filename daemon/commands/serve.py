@@ -40,6 +40,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=[],
         help="served model name (repeatable; default: serving.served_model_name)",
     )
+    p.add_argument(
+        "--classifier",
+        choices=["config", "length"],
+        default="config",
+        help="config: the configured classifier (daemon.classify); length: the inline fallback",
+    )
     p.add_argument("--log-level", default="warning")
     p.set_defaults(func=run_proxy)
 
@@ -100,7 +106,13 @@ def parse_start(text: str, index: int) -> tuple[str, int, tuple[int, ...]]:
 
 def run_proxy(args: argparse.Namespace) -> int:
     from daemon.cli import CommandError
-    from daemon.proxy import DispatchRouter, PoolRoute, create_app
+    from daemon.proxy import (
+        DispatchRouter,
+        LengthClassifier,
+        PoolRoute,
+        classifier_from_config,
+        create_app,
+    )
     from daemon.proxy.server import run
 
     cfg = load_config(args.config)
@@ -113,15 +125,22 @@ def run_proxy(args: argparse.Namespace) -> int:
     for text in args.upstream:
         pid, url, tp, cap = parse_upstream(text)
         router.add_pool(PoolRoute(pid, url, tp, cap if cap is not None else float(tp)))
+    if args.classifier == "length":
+        classifier = LengthClassifier(cfg.proxy.expected_gen_tokens, cfg.classes)
+    else:
+        classifier = classifier_from_config(
+            cfg.classifier, cfg.classes, cfg.proxy.expected_gen_tokens
+        )
     if not args.start:
-        run(create_app(router, models, config=cfg.proxy), host, port, args.log_level)
+        app = create_app(router, models, classifier=classifier, config=cfg.proxy)
+        run(app, host, port, args.log_level)
         return 0
     starts = [parse_start(t, i) for i, t in enumerate(args.start)]
-    asyncio.run(_serve_with_pools(cfg, router, models, starts, host, port, args.log_level))
+    asyncio.run(_serve_with_pools(cfg, router, models, starts, host, port, classifier))
     return 0
 
 
-async def _serve_with_pools(cfg, router, models, starts, host, port, log_level) -> None:
+async def _serve_with_pools(cfg, router, models, starts, host, port, classifier) -> None:
     from adapters.serving.base import PoolSpec
     from adapters.serving.pool_manager import PoolManager, backend_from_config
     from daemon.proxy import create_app
@@ -129,7 +148,7 @@ async def _serve_with_pools(cfg, router, models, starts, host, port, log_level) 
 
     backend = backend_from_config(cfg.serving)
     manager = PoolManager(backend, router, cfg.serving)
-    app = create_app(router, models, config=cfg.proxy)
+    app = create_app(router, models, classifier=classifier, config=cfg.proxy)
     server = await ServerHandle(app, host, port).start()
     print(f"coolserve proxy on {server.url}; starting {len(starts)} pool(s)", flush=True)
     stop = asyncio.Event()

@@ -2,10 +2,12 @@
 
 from daemon.proxy.app import ProxyApp, create_app
 from daemon.proxy.classifier import (
+    AsyncClassifierAdapter,
     ClassifyRequest,
     ClassPrediction,
     LengthClassifier,
     RequestClassifier,
+    classifier_from_config,
 )
 from daemon.proxy.records import Recorder, RequestRecord
 from daemon.proxy.router import (
@@ -20,6 +22,7 @@ from daemon.proxy.router import (
 
 __all__ = [
     "Admission",
+    "AsyncClassifierAdapter",
     "ClassPrediction",
     "ClassifyRequest",
     "ClockRequester",
@@ -33,5 +36,6 @@ __all__ = [
     "Recorder",
     "RequestClassifier",
     "RequestRecord",
+    "classifier_from_config",
     "create_app",
 ]

@@ -283,6 +283,7 @@ class ProxyApp:
                     req.prompt_tokens_est,
                     req.max_tokens,
                     req.client_id,
+                    req.body,
                 )
             )
             job = JobInfo(
@@ -441,7 +442,9 @@ class ProxyApp:
                 u = _usage_from(ev, k)
                 if u is not None:
                     st.usage = u
-                    if not st.req.client_wants_usage and b'"choices":[]' in ev.replace(b" ", b""):
+                    if not st.req.client_wants_usage and (
+                        b'"choices":[]' in ev or b'"choices": []' in ev
+                    ):
                         continue
             keep.append(ev + b"\n\n")
         return b"".join(keep)
@@ -513,6 +516,13 @@ class ProxyApp:
         if st.admitted:
             st.admitted = False
             self.router.finish(st.job.job_id, self._now_s(), prompt, gen, ok)
+        if ok and st.req.client_id is not None and st.usage is not None:
+            observe = getattr(self.classifier, "observe", None)
+            if observe is not None:
+                try:
+                    observe(st.req.client_id, gen)
+                except Exception:
+                    log.exception("proxy: classifier.observe failed")
         self._record(st, ok)
 
     def _tokens(self, st: _State) -> tuple[int, int]:

@@ -8,8 +8,10 @@ pure arithmetic on the request (microseconds), so it runs inline.
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 from daemon.job_classes import (
     DEFAULT_THRESHOLDS,
@@ -30,6 +32,7 @@ class ClassifyRequest:
     prompt_tokens: int  # estimate (chars / 4, or the token-id count)
     max_tokens: int | None
     client_id: str | None = None
+    body: Mapping[str, Any] | None = None  # the decoded request body (read-only)
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,6 +43,9 @@ class ClassPrediction:
 
 @runtime_checkable
 class RequestClassifier(Protocol):
+    """Optionally also ``observe(client_id, generated_tokens)``: the proxy calls it after each
+    completed request of a client (online per-client history)."""
+
     async def classify(self, req: ClassifyRequest) -> ClassPrediction: ...
 
 
@@ -72,3 +78,67 @@ class LengthClassifier:
 
     async def classify(self, req: ClassifyRequest) -> ClassPrediction:
         return self.predict(req)
+
+
+class AsyncClassifierAdapter:
+    """:class:`RequestClassifier` over ``daemon.classify``'s ``AsyncClassifier``.
+
+    The inner classifier (``await inner.classify(RequestFeatures) -> ClassProbs``) batches
+    requests on a worker thread; its generated-length prediction is combined with the known
+    prompt length here (Table III), and completed requests feed its client history.
+    """
+
+    def __init__(self, inner: Any, thresholds: ClassThresholds = DEFAULT_THRESHOLDS) -> None:
+        from daemon.classify.features import RequestFeatures
+
+        self.inner = inner
+        self.thresholds = thresholds
+        self._features = RequestFeatures
+
+    async def classify(self, req: ClassifyRequest) -> ClassPrediction:
+        endpoint = "/v1/chat/completions" if req.endpoint == "chat" else "/v1/completions"
+        if req.body is not None:
+            feats = self._features.from_openai_body(
+                endpoint, req.body, client_id=req.client_id, prompt_tokens=req.prompt_tokens
+            )
+        else:
+            feats = self._features(
+                text=req.prompt_text,
+                prompt_tokens=req.prompt_tokens,
+                max_tokens=req.max_tokens,
+                endpoint=endpoint,
+                model=req.model,
+                client_id=req.client_id,
+            )
+        p = await self.inner.classify(feats)
+        probs = (float(p.s), float(p.m), float(p.l))
+        return ClassPrediction(
+            probs, combine_class(req.prompt_tokens, p.predicted, self.thresholds)
+        )
+
+    def observe(self, client_id: str | None, generated_tokens: int) -> None:
+        self.inner.observe(client_id, generated_tokens)
+
+    def close(self) -> None:
+        close = getattr(self.inner, "close", None)
+        if close is not None:
+            close()
+
+
+def classifier_from_config(
+    cfg: Any, thresholds: ClassThresholds = DEFAULT_THRESHOLDS, expected_gen_tokens: int = 128
+) -> RequestClassifier:
+    """The configured learned classifier (``daemon.classify``), else the length fallback.
+
+    Falls back (with a warning) when the classifier package or its model cannot be loaded, so
+    the proxy always classifies.
+    """
+    try:
+        from daemon.classify.factory import build_classifier
+
+        return AsyncClassifierAdapter(build_classifier(cfg, thresholds), thresholds)
+    except Exception as e:
+        logging.getLogger("coolserve.proxy").warning(
+            "classifier unavailable (%s: %s); using the length fallback", type(e).__name__, e
+        )
+        return LengthClassifier(expected_gen_tokens, thresholds)
