@@ -1,13 +1,14 @@
 """``coolserve run [--policy coolserve] [--dry-run]``: the live daemon.
 
-Order: load the config (invalid -> one message, nothing starts), compose the adapters (NVML,
-cooling unit and serving backend are probed; a failure closes what was opened and exits 2),
-then serve the REST API (``api.host:api.port``) with uvicorn. The API's lifespan starts the
-daemon, the simulated-rack stepper and the proxy (``proxy.host:proxy.port``), and stops them
-again. SIGINT / SIGTERM stop the server, so the lifespan runs ``Daemon.stop()``: clocks reset,
-cooling to its safe setpoint, then every saved GPU and cooling-unit control restored. A second
-signal forces the exit (the restore still runs). ``--dry-run`` runs everything on the simulated
-rack in wall-clock time, with synthetic clients (``--load-rps``) instead of the proxy.
+Order: load the config (invalid -> one message, nothing starts), bind the API port, compose the
+adapters (NVML, cooling unit and serving backend are probed; a failure closes what was opened
+and exits 2), then serve the REST API (``api.host:api.port``) with uvicorn. The API's lifespan
+starts the runtime in the background (daemon, simulated-rack stepper, proxy on
+``proxy.host:proxy.port``) and stops it again; a failed start shuts the server down (exit 2).
+SIGINT / SIGTERM / SIGHUP stop the server, so the lifespan runs ``Daemon.stop()``: clocks
+reset, cooling to its safe setpoint, then every saved GPU and cooling-unit control restored. A
+second signal forces the exit (the restore still runs). ``--dry-run`` runs everything on the
+simulated rack in wall-clock time, with synthetic clients (``--load-rps``) instead of the proxy.
 """
 
 from __future__ import annotations
@@ -45,6 +46,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--json", action="store_true", help="print the stop summary as JSON")
     p.set_defaults(func=run)
+
+
+# SIGHUP too: a closed terminal must not kill the daemon without the restore.
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class _DropStartupTraceback(logging.Filter):
@@ -159,12 +164,12 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
         if n_signals > 1:
             server.force_exit = True
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in _STOP_SIGNALS:
         loop.add_signal_handler(sig, on_signal, sig)
     try:
         await server.serve(sockets=[sock])
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in _STOP_SIGNALS:
             loop.remove_signal_handler(sig)
         summary = await runtime.stop()  # no-op when the lifespan already stopped it
     if runtime.start_error is not None and not isinstance(
