@@ -22,7 +22,7 @@ from daemon.config import config_from_mapping
 from daemon.core.policy import policy_by_name
 from daemon.job_classes import JobClass
 from daemon.live import DaemonJobRouter, LiveRuntime
-from daemon.proxy.router import JobInfo
+from daemon.proxy.router import JobInfo, JobRouter
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = {"plant": {"rack": {"n_servers": 2}}}
@@ -175,6 +175,7 @@ def test_dry_run_clients_flow_through_the_job_path(live):
 def test_daemon_job_router_admits_onto_the_daemon_pools(live):
     rt, _ = live
     router = DaemonJobRouter(rt.daemon)
+    assert isinstance(router, JobRouter)  # the proxy's protocol
     job = JobInfo("req-1", "m", "chat", False, 50, 20, JobClass.S, (1.0, 0.0, 0.0), 0.0)
     before = rt.daemon.jobs.finished
     adm = router.admit(job)
