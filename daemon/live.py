@@ -273,7 +273,8 @@ class LiveRuntime:
                 dt_s=stepper_dt_s,
             )
         self.run_proxy = run_proxy and not dry_run
-        self.classifier = classifier  # the proxy's RequestClassifier; None: its length rule
+        # the proxy's RequestClassifier; None: the configured one (cfg.classifier)
+        self.classifier = classifier
         self.proxy_url: str | None = None
         self._proxy_app: Any = None
         self._proxy_server: Any = None
@@ -333,6 +334,12 @@ class LiveRuntime:
 
         p = self.cfg.proxy
         recorder = self._record_request
+        if self.classifier is None:  # the configured one (daemon.classify), else the length rule
+            from daemon.proxy.classifier import classifier_from_config
+
+            self.classifier = classifier_from_config(
+                self.cfg.classifier, self.cfg.classes, p.expected_gen_tokens
+            )
         self._proxy_app = create_app(
             DaemonJobRouter(self.daemon),
             [self.cfg.serving.served_model_name],
@@ -362,6 +369,10 @@ class LiveRuntime:
         if self._proxy_app is not None:
             with contextlib.suppress(Exception):
                 await self._proxy_app.shutdown()
+        close = getattr(self.classifier, "close", None)
+        if close is not None:
+            with contextlib.suppress(Exception):
+                close()
         if self._stepper_task is not None:
             self._stepper_task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):

@@ -267,6 +267,7 @@ def test_live_proxy_routes_through_the_daemon(tmp_path):
     rt = LiveRuntime(comp.cfg, policy_by_name("coolserve"), comp, forecast=_forecast)
     with TestClient(create_api(rt)) as c:
         assert rt.proxy_url == f"http://127.0.0.1:{cfg.proxy.port}"
+        assert type(rt.classifier).__name__ == "AsyncClassifierAdapter"  # cfg.classifier
         pool = c.get("/status").json()["pools"][0]
         assert pool["base_url"].startswith("http://127.0.0.1:")
         r = httpx.post(

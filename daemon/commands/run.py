@@ -38,6 +38,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default=None, help="API listen address (default: api.host)")
     p.add_argument("--port", type=int, default=None, help="API listen port (default: api.port)")
     p.add_argument("--no-proxy", action="store_true", help="do not start the proxy")
+    p.add_argument(
+        "--classifier",
+        choices=["config", "length"],
+        default="config",
+        help="proxy classifier: config (classifier section, daemon.classify) or the length rule",
+    )
     p.add_argument("--decision-log", metavar="FILE", default=None, help="JSON-lines log file")
     p.add_argument(
         "--load-rps", type=float, default=2.0, help="dry run: synthetic requests per second"
@@ -112,6 +118,11 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
     from daemon.api import create_api
     from daemon.live import LiveRuntime, SyntheticLoad
 
+    classifier = None
+    if args.classifier == "length":
+        from daemon.proxy.classifier import LengthClassifier
+
+        classifier = LengthClassifier(comp.cfg.proxy.expected_gen_tokens, comp.cfg.classes)
     try:
         runtime = LiveRuntime(
             comp.cfg,
@@ -121,6 +132,7 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
             load=SyntheticLoad(rate_per_s=args.load_rps, seed=args.seed),
             run_proxy=not args.no_proxy,
             decision_log_path=args.decision_log,
+            classifier=classifier,
         )
     except BaseException:
         await comp.aclose()
