@@ -227,7 +227,12 @@ class WorldStepper:
 
 # --- the runtime ------------------------------------------------------------------------------
 class LiveRuntime:
-    """Everything one ``coolserve run`` process runs; see the module docstring."""
+    """Everything one ``coolserve run`` process runs; see the module docstring.
+
+    The daemon runs on ``composition.cfg`` (for a dry run, ``cfg`` with the adapters forced to
+    sim); ``cfg`` is kept for the signature only. ``forecast`` defaults to the configured
+    forecaster over the observed demand, ``classifier`` to ``cfg.classifier``.
+    """
 
     def __init__(
         self,
