@@ -27,9 +27,13 @@ When J_w s_p are integers, the online form assigns the same sequence as the wind
 
 from __future__ import annotations
 
+import heapq
+from collections import OrderedDict
 from collections.abc import Hashable, Iterable, Mapping, Sequence
 from fractions import Fraction
 from math import gcd, isfinite, lcm
+
+import numpy as np
 
 
 class NoEligiblePoolError(LookupError):
@@ -76,10 +80,96 @@ def balanced_counts(capacities: Sequence[float], n_jobs: int) -> list[int]:
     return base
 
 
-class _Tijdeman:
-    """Tijdeman's chairman-assignment sequence over integer weights (see module docstring)."""
+_PERIOD_MAX_STEPS = 1 << 17  # cache whole periods up to this many steps (int32: 512 KiB)
+_PERIOD_CACHE_SIZE = 32
+_period_cache: OrderedDict[tuple[int, ...], np.ndarray] = OrderedDict()
 
-    __slots__ = ("_active", "_assigned", "_step", "_total", "_two_m2", "_weights")
+
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def _period(weights: tuple[int, ...]) -> np.ndarray:
+    """One period of the Tijdeman sequence (W = sum(weights) steps; pool indices, int32).
+
+    After W steps every pool p has exactly w_p jobs, and the rule only compares differences
+    (deficits, deadlines shifted by the same k), so the sequence repeats with period W.
+    Computed as the earliest-deadline-first schedule of the unit tasks (p, a), a = 0..w_p - 1:
+    task (p, a) becomes eligible at step ceil((a*k + 1)*W / (w_p*k)) and its deadline is
+    proportional to ((a + 1)*k - 1) / w_p (ties: lower pool), which is exactly the rule of
+    :meth:`_Tijdeman.next` (a pool's later tasks always have later deadlines).
+    """
+    hit = _period_cache.get(weights)
+    if hit is not None:
+        _period_cache.move_to_end(weights)
+        return hit
+    w = np.asarray(weights, dtype=np.int64)
+    total = int(w.sum())
+    active = np.flatnonzero(w > 0)
+    k = 2 * active.size - 2
+    if k == 0:
+        out = np.full(total, active[0], dtype=np.int32)
+    else:
+        wa = w[active]
+        pool = np.repeat(active, wa)  # one row per task (p, a)
+        a = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(wa) - wa, wa)
+        wp = w[pool]
+        release = -((-(a * k + 1) * total) // (wp * k))
+        num = (a + 1) * k - 1  # deadline numerator over w_p
+        order = np.lexsort((pool, num / wp))
+        # Floats order rationals with denominators <= W exactly unless they are equal or
+        # closer than the float spacing; check each neighbouring pair in integers.
+        n0, w0, p0 = num[order[:-1]], wp[order[:-1]], pool[order[:-1]]
+        n1, w1, p1 = num[order[1:]], wp[order[1:]], pool[order[1:]]
+        lhs, rhs = n0 * w1, n1 * w0
+        if not bool(np.all((lhs < rhs) | ((lhs == rhs) & (p0 < p1)))):
+            keys = [(Fraction(int(n), int(d)), int(p)) for n, d, p in zip(num, wp, pool)]
+            order = np.array(sorted(range(total), key=keys.__getitem__), dtype=np.int64)
+        rank = np.empty(total, dtype=np.int64)
+        rank[order] = np.arange(total)
+        pool_of_rank = pool[order].tolist()
+        by_release = np.lexsort((rank, release))
+        ranks = rank[by_release].tolist()
+        released = np.bincount(release, minlength=total + 1).tolist()
+        heap: list[int] = []
+        seq = [0] * total
+        pos = 0
+        push, pop = heapq.heappush, heapq.heappop
+        for j in range(1, total + 1):
+            for _ in range(released[j]):
+                push(heap, ranks[pos])
+                pos += 1
+            if not heap:  # impossible by Tijdeman's theorem; kept as a loud guard
+                raise AssertionError("dispatch schedule found no eligible pool")
+            seq[j - 1] = pool_of_rank[pop(heap)]
+        out = np.array(seq, dtype=np.int32)
+    out.flags.writeable = False
+    _period_cache[weights] = out
+    if len(_period_cache) > _PERIOD_CACHE_SIZE:
+        _period_cache.popitem(last=False)
+    return out
+
+
+class _Tijdeman:
+    """Tijdeman's chairman-assignment sequence over integer weights (see module docstring).
+
+    Per step, a pool is eligible from its release step ``ceil((a_p*k + 1)*W / (w_p*k))`` on
+    (deficit j*s_p - a_p >= 1/k) and its deadline is ((a_p + 1)*k - 1) / w_p, both integers
+    kept per pool. :meth:`take` serves whole blocks from the cached period (W <= 2^17 steps).
+    """
+
+    __slots__ = (
+        "_active",
+        "_assigned",
+        "_deadline_num",
+        "_period",
+        "_period_list",
+        "_release",
+        "_step",
+        "_total",
+        "_two_m2",
+        "_weights",
+    )
 
     def __init__(self, weights: Sequence[int]) -> None:
         self._weights = list(weights)
@@ -87,38 +177,78 @@ class _Tijdeman:
         if self._total <= 0:
             raise NoEligiblePoolError("no eligible pool with positive capacity")
         self._active = [p for p, v in enumerate(self._weights) if v > 0]
-        self._two_m2 = 2 * len(self._active) - 2
+        k = self._two_m2 = 2 * len(self._active) - 2
         self._assigned = [0] * len(self._weights)
         self._step = 0
+        total = self._total
+        self._release = [_ceil_div(total, v * k) if v and k else 0 for v in self._weights]
+        self._deadline_num = [k - 1] * len(self._weights)
+        self._period: np.ndarray | None = None
+        self._period_list: list[int] | None = None
+        key = tuple(self._weights)
+        if key in _period_cache:
+            self._use_period(_period(key))
 
     @property
     def assigned(self) -> list[int]:
-        return list(self._assigned)
+        if self._period is None:
+            return list(self._assigned)
+        full, rem = divmod(self._step, self._total)
+        part = np.bincount(self._period[:rem], minlength=len(self._weights))
+        return [full * v + int(c) for v, c in zip(self._weights, part.tolist(), strict=True)]
 
     @property
     def step(self) -> int:
         return self._step
 
+    def _use_period(self, period: np.ndarray) -> None:
+        self._period = period
+        self._period_list = period.tolist()
+
     def next(self) -> int:
+        seq = self._period_list
+        if seq is not None:
+            p = seq[self._step % self._total]
+            self._step += 1
+            return p
         self._step += 1
-        j, w, a, total, k = self._step, self._weights, self._assigned, self._total, self._two_m2
+        j, w, k = self._step, self._weights, self._two_m2
         if k == 0:
             best = self._active[0]
         else:
+            rel, dl = self._release, self._deadline_num
             best = -1
             best_num = best_w = 0
             for p in self._active:
-                # eligible: j*s_p - a_p >= 1/k  <=>  (j*w_p - a_p*W)*k >= W
-                if (j * w[p] - a[p] * total) * k < total:
+                if j < rel[p]:  # not eligible yet: deficit j*s_p - a_p < 1/k
                     continue
-                # deadline (a_p + 1 - 1/k) / s_p is proportional to ((a_p+1)*k - 1) / w_p
-                num = (a[p] + 1) * k - 1
+                num = dl[p]
                 if best < 0 or num * best_w < best_num * w[p]:
                     best, best_num, best_w = p, num, w[p]
             if best < 0:  # impossible by Tijdeman's theorem; kept as a loud guard
                 raise AssertionError("dispatch schedule found no eligible pool")
-        a[best] += 1
+            a = self._assigned[best] + 1
+            rel[best] = _ceil_div((a * k + 1) * self._total, w[best] * k)
+            dl[best] += k
+        self._assigned[best] += 1
         return best
+
+    def take(self, n: int) -> np.ndarray:
+        """The next ``n`` steps at once (int64 pool indices), as ``n`` calls of :meth:`next`."""
+        if n <= 0:
+            return np.zeros(0, dtype=np.int64)
+        total = self._total
+        if self._period is None and total <= _PERIOD_MAX_STEPS and 8 * (self._step + n) >= total:
+            self._use_period(_period(tuple(self._weights)))
+        if self._period is None:
+            nxt = self.next
+            return np.array([nxt() for _ in range(n)], dtype=np.int64)
+        start = self._step % total
+        self._step += n
+        if start + n <= total:
+            return self._period[start : start + n].astype(np.int64)
+        idx = (start + np.arange(n, dtype=np.int64)) % total
+        return self._period.take(idx).astype(np.int64)
 
 
 def dispatch_window(capacities: Sequence[float], n_jobs: int) -> list[int]:
@@ -223,6 +353,24 @@ class OnlineDispatcher:
                 "no pool can take jobs: all are draining, excluded or without capacity"
             )
         return self._pools[self._sched.next()]
+
+    def assign_indices(self, k: int) -> np.ndarray:
+        """The next ``k`` jobs' pools as positions in :attr:`pools` (int64 array): the same
+        sequence as ``k`` calls of :meth:`assign` (``NoEligiblePoolError`` as there, k > 0)."""
+        if k < 0:
+            raise ValueError(f"k must be >= 0; got {k}")
+        if k == 0:
+            return np.zeros(0, dtype=np.int64)
+        if self._sched is None:
+            raise NoEligiblePoolError(
+                "no pool can take jobs: all are draining, excluded or without capacity"
+            )
+        return self._sched.take(k)
+
+    def assign_many(self, k: int) -> list[Hashable]:
+        """The next ``k`` jobs' pools, as ``k`` calls of :meth:`assign`."""
+        pools = self._pools
+        return [pools[i] for i in self.assign_indices(k).tolist()]
 
     def _weights(self) -> list[int]:
         w = _exact_weights(self._caps)
