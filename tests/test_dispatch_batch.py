@@ -157,3 +157,22 @@ def test_assign_indices_positions_and_errors() -> None:
     with pytest.raises(NoEligiblePoolError):
         d.assign_many(4)
     assert d.assign_many(0) == []
+
+
+def test_deadline_order_float_path_equals_exact_fractions() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        n = int(rng.integers(2, 400))
+        den = rng.integers(1, 60, n)
+        num = rng.integers(0, 200, n)
+        num[: n // 3] = 2 * num[n // 3 : 2 * (n // 3)]  # equal rationals on purpose
+        den[: n // 3] = 2 * den[n // 3 : 2 * (n // 3)]
+        pool = rng.integers(0, 9, n)
+        exact = dispatch._deadline_order(num, den, pool, exact=True)
+        keys = [(num[i] / den[i], pool[i]) for i in exact.tolist()]
+        assert keys == sorted(keys)
+        same_key = [(int(num[i]) * 10**6 // int(den[i]), int(pool[i])) for i in exact.tolist()]
+        fast = dispatch._deadline_order(num, den, pool)
+        assert [(int(num[i]) * 10**6 // int(den[i]), int(pool[i])) for i in fast.tolist()] == (
+            same_key
+        )

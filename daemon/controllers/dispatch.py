@@ -89,6 +89,28 @@ def _ceil_div(a: int, b: int) -> int:
     return -(-a // b)
 
 
+def _deadline_order(
+    num: np.ndarray, den: np.ndarray, pool: np.ndarray, exact: bool = False
+) -> np.ndarray:
+    """Indices sorting the deadlines num/den ascending, ties to the lower pool.
+
+    Floats order rationals with denominators <= W exactly unless they are equal or closer than
+    the float spacing; each neighbouring pair is checked in integers, and on any doubt (or with
+    ``exact``) the order comes from exact fractions.
+    """
+    if not exact:
+        order = np.lexsort((pool, num / den))
+        a, b = order[:-1], order[1:]
+        lhs, rhs = num[a] * den[b], num[b] * den[a]
+        if bool(np.all((lhs < rhs) | ((lhs == rhs) & (pool[a] < pool[b])))):
+            return order
+    keys = [
+        (Fraction(int(n), int(d)), int(p))
+        for n, d, p in zip(num.tolist(), den.tolist(), pool.tolist(), strict=True)
+    ]
+    return np.array(sorted(range(len(keys)), key=keys.__getitem__), dtype=np.int64)
+
+
 def _period(weights: tuple[int, ...]) -> np.ndarray:
     """One period of the Tijdeman sequence (W = sum(weights) steps; pool indices, int32).
 
@@ -116,15 +138,7 @@ def _period(weights: tuple[int, ...]) -> np.ndarray:
         wp = w[pool]
         release = -((-(a * k + 1) * total) // (wp * k))
         num = (a + 1) * k - 1  # deadline numerator over w_p
-        order = np.lexsort((pool, num / wp))
-        # Floats order rationals with denominators <= W exactly unless they are equal or
-        # closer than the float spacing; check each neighbouring pair in integers.
-        n0, w0, p0 = num[order[:-1]], wp[order[:-1]], pool[order[:-1]]
-        n1, w1, p1 = num[order[1:]], wp[order[1:]], pool[order[1:]]
-        lhs, rhs = n0 * w1, n1 * w0
-        if not bool(np.all((lhs < rhs) | ((lhs == rhs) & (p0 < p1)))):
-            keys = [(Fraction(int(n), int(d)), int(p)) for n, d, p in zip(num, wp, pool)]
-            order = np.array(sorted(range(total), key=keys.__getitem__), dtype=np.int64)
+        order = _deadline_order(num, wp, pool)
         rank = np.empty(total, dtype=np.int64)
         rank[order] = np.arange(total)
         pool_of_rank = pool[order].tolist()
