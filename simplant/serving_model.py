@@ -432,6 +432,44 @@ class PoolBank:
         self._pending.extend((i, job_id, now_s, ctx_tokens, gen_tokens))
         self._n_in[i] += 1
 
+    def admit_many(
+        self,
+        pool_idx: np.ndarray,
+        job_ids: np.ndarray,
+        arrival_s: np.ndarray,
+        ctx_tokens: np.ndarray,
+        gen_tokens: np.ndarray,
+    ) -> None:
+        """:meth:`admit` for many jobs at once, in array order (same queue as per-job calls).
+
+        All arguments are aligned 1-D arrays (or sequences); ``arrival_s`` is each job's
+        eligibility time (s). Every pool must be active; nothing is queued otherwise.
+        """
+        p = np.asarray(pool_idx)
+        k = p.size
+        cols = (job_ids, arrival_s, ctx_tokens, gen_tokens)
+        if p.ndim != 1 or any(np.shape(c) != (k,) for c in cols):
+            raise ValueError("admit_many needs aligned 1-D arrays of one length")
+        if k == 0:
+            return
+        pi = p.astype(np.int64)
+        if not np.array_equal(pi, p):
+            raise ValueError("pool indices must be integers")
+        lo, hi = int(pi.min()), int(pi.max())
+        if lo < 0 or hi >= self.n_pools or not bool(self.active[pi].all()):
+            bad = pi[(pi < 0) | (pi >= self.n_pools)]
+            if bad.size == 0:
+                bad = pi[~self.active[pi]]
+            raise ValueError(f"pool {int(bad[0])} is not an active pool")
+        block = np.empty((k, 5))
+        block[:, 0] = pi
+        for j, c in enumerate(cols, start=1):
+            block[:, j] = c
+        self._pending.frombytes(block.tobytes())
+        cnt = np.bincount(pi, minlength=self.n_pools)
+        for i in np.flatnonzero(cnt).tolist():
+            self._n_in[i] += int(cnt[i])
+
     def _take_pending(self) -> None:
         """Move the jobs admitted since the last step into the waiting queue (vectorized)."""
         new = np.frombuffer(self._pending, dtype=float).reshape(-1, 5).copy()
