@@ -40,8 +40,10 @@ def _free_port() -> int:
     return port
 
 
-def _spawn(args: list[str], core: int | None, nice: int = 0) -> subprocess.Popen:
+def _spawn(args: list[str], core: int | None, nice: int = 0, rt: bool = False) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "daemon", *args]
+    if rt and shutil.which("chrt"):
+        cmd = ["chrt", "-f", "1", *cmd]
     if core is not None and shutil.which("taskset") and (os.cpu_count() or 1) > core:
         cmd = ["taskset", "-c", str(core), *cmd]
 
@@ -133,7 +135,7 @@ async def _rps(session: aiohttp.ClientSession, url: str, conc: int, seconds: flo
     return done / (time.perf_counter() - t0)
 
 
-async def _bench(repeats: int, quick: bool, nice: int, layout: str) -> dict:
+async def _bench(repeats: int, quick: bool, nice: int, layout: str, rt: bool) -> dict:
     with_taskset = bool(shutil.which("taskset")) and (os.cpu_count() or 1) >= 2
     if with_taskset:
         os.sched_setaffinity(0, {0})
@@ -145,6 +147,12 @@ async def _bench(repeats: int, quick: bool, nice: int, layout: str) -> dict:
             applied = nice
         except OSError:
             applied = 0
+        # With autogroup scheduling, nice only ranks processes inside one session's group:
+        # give the bench its own session and raise that group's weight (best effort).
+        with contextlib.suppress(OSError):
+            if os.getsid(0) != os.getpid():
+                os.setsid()
+            Path("/proc/self/autogroup").write_text(str(nice))
     bport, zport, pport = _free_port(), _free_port(), _free_port()
     fixed = ["--timing", "fixed", "--ttft-ms", "0", "--token-ms", "2", "--model", MODEL]
     backend = _spawn(["sim-pool", "--port", str(bport), *fixed], 0, applied)
@@ -159,13 +167,20 @@ async def _bench(repeats: int, quick: bool, nice: int, layout: str) -> dict:
             _proxy_args(bport, pport),
             proxy_core,
             applied,
+            rt,
         )
         procs.append(proxy)
         await _wait_health(f"http://127.0.0.1:{pport}", proxy)
         direct = f"http://127.0.0.1:{bport}/v1/completions"
         via = f"http://127.0.0.1:{pport}/v1/completions"
         body = json.dumps({"model": MODEL, "prompt": "hello", "max_tokens": 16, "stream": True})
-        out: dict = {"taskset": with_taskset, "layout": layout, "repeats": repeats, "nice": applied}
+        out: dict = {
+            "taskset": with_taskset,
+            "layout": layout,
+            "repeats": repeats,
+            "nice": applied,
+            "proxy_sched_fifo": rt and bool(shutil.which("chrt")),
+        }
         conn = aiohttp.TCPConnector(limit=0)
         async with aiohttp.ClientSession(connector=conn) as session:
             await _stream_batch(session, direct, 8, 5, body.encode())  # warm-up
@@ -199,6 +214,7 @@ async def _bench(repeats: int, quick: bool, nice: int, layout: str) -> dict:
             _proxy_args(zport, pport2),
             proxy_core,
             applied,
+            rt,
         )
         procs.append(proxy2)
         await _wait_health(f"http://127.0.0.1:{pport2}", proxy2)
@@ -242,8 +258,13 @@ def main() -> int:
         default=0,
         help="scheduling priority of the bench processes (e.g. -10 as root on a shared machine)",
     )
+    ap.add_argument(
+        "--rt",
+        action="store_true",
+        help="run the proxy under SCHED_FIFO (chrt -f 1): no waiting behind other tenants",
+    )
     args = ap.parse_args()
-    res = asyncio.run(_bench(args.repeats, args.quick, args.nice, args.layout))
+    res = asyncio.run(_bench(args.repeats, args.quick, args.nice, args.layout, args.rt))
     if args.json:
         print(json.dumps(res, separators=(",", ":")))
     else:

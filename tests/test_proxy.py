@@ -393,3 +393,27 @@ async def test_sim_backend_from_config_uses_the_serving_model():
     )
     assert status == 200 and json.loads(raw)["usage"]["completion_tokens"] == 3
     await be.close()
+
+
+async def test_slow_reader_backpressures_the_upstream(stack):
+    a = await stack.add_pool("a")  # zero delay: generates as fast as it can send
+    a.config.max_model_len = 1_000_000
+    a.config.token_pad_bytes = 8000
+    await stack.start_proxy()
+    n = 20_000  # 160 MB of events: more than every socket and reader buffer together
+    body = {"model": MODEL, "prompt": "x", "max_tokens": n, "stream": True}
+    url = stack.proxy_url + "/v1/completions"
+    async with aiohttp.ClientSession() as s, s.post(url, json=body) as r:
+        await r.content.readany()  # the stream is on; now stop reading
+        for _ in range(200):
+            before = a.counters.stream_events_sent
+            await asyncio.sleep(0.2)
+            if a.counters.stream_events_sent == before:
+                break
+        stalled_at = a.counters.stream_events_sent
+        assert 0 < stalled_at < n  # the upstream waits for the slow client
+        tail = b""
+        async for chunk in r.content.iter_any():
+            tail = (tail + chunk)[-64:]
+    assert a.counters.stream_events_sent == n and tail.endswith(b"data: [DONE]\n\n")
+    assert stack.records[-1].ok and stack.records[-1].generated_tokens == n

@@ -87,6 +87,7 @@ class SimCounters:
     failed_total: int = 0  # injected failures
     prompt_tokens_total: int = 0
     generation_tokens_total: int = 0
+    stream_events_sent: int = 0  # SSE token events handed to the server (backpressure tests)
 
 
 @dataclass(slots=True)
@@ -97,6 +98,7 @@ class SimPoolConfig:
     default_max_tokens: int = 16
     max_model_len: int = 4096
     engine: str = "0"
+    token_pad_bytes: int = 0  # extra characters per token text (large-stream tests)
 
 
 _JSON = [(b"content-type", b"application/json")]
@@ -262,6 +264,7 @@ class SimPoolApp:
         obj = "chat.completion.chunk" if chat else "text_completion"
         head = f'data: {{"id":"{rid}","object":"{obj}","created":{created},"model":"{model}",'
         head_b = head.encode()
+        pad = b"x" * self.config.token_pad_bytes
         await send({"type": "http.response.start", "status": 200, "headers": _SSE})
         running = self.counters.running - 1
         await self._sleep(timing.ttft_s(req.prompt_tokens_est, running))
@@ -277,12 +280,13 @@ class SimPoolApp:
             if fault == "hang" and i == n_gen // 2:
                 await asyncio.sleep(3600)
             fin = b'"length"' if i == n_gen - 1 else b"null"
-            tok = f" t{i}".encode()
+            tok = f" t{i}".encode() + pad
             if chat:
                 part = b'"choices":[{"index":0,"delta":{"content":"' + tok + b'"},"logprobs":null,'
             else:
                 part = b'"choices":[{"index":0,"text":"' + tok + b'","logprobs":null,'
             await _body(send, head_b + part + b'"finish_reason":' + fin + b"}]}\n\n")
+            self.counters.stream_events_sent += 1
         tail = b""
         if req.client_wants_usage:
             usage = json.dumps(_usage(req.prompt_tokens_est, n_gen), separators=(",", ":"))

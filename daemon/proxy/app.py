@@ -169,6 +169,7 @@ class ProxyApp:
                     sock_read=self.upstream_timeout_s,
                 ),
                 auto_decompress=False,
+                cookie_jar=aiohttp.DummyCookieJar(),
                 skip_auto_headers=("User-Agent",),
                 headers={"Content-Type": "application/json"},
             )
