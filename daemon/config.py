@@ -73,7 +73,7 @@ class DvfsConfig(_Section):
     live_temperature_offset: bool = True
     # Eq. 10's per-class latency bound: at most this much slower than the class's profiled
     # latency at the fastest applied clock (and never above the profile's SLO bound).
-    max_slowdown_frac: float = Field(0.05, ge=0.0, le=10.0)
+    max_slowdown_frac: float = Field(0.15, ge=0.0, le=10.0)
 
 
 class TpConfig(_Section):
@@ -114,7 +114,7 @@ class MpcConfig(_Section):
     airflow_slew_m3s_per_step: float = Field(0.5, gt=0.0, le=20.0)
     max_iterations: int = Field(100, ge=5, le=10_000)
     # Back-off (K) from the cold, return and GPU limits inside the optimizer (model mismatch).
-    temp_margin_c: float = Field(0.3, ge=0.0, le=10.0)
+    temp_margin_c: float = Field(0.5, ge=0.0, le=10.0)
     # Also require the steady state at the last planned input and load to meet the limits
     # (a terminal constraint: a 2-step horizon cannot see a GPU creeping up over minutes).
     terminal_steady_state: bool = True
@@ -127,6 +127,9 @@ class MpcConfig(_Section):
     # (used when decide() gets elapsed_s): gain per decision (0 disables) and bound (K).
     gpu_bias_gain: float = Field(0.5, ge=0.0, le=1.0)
     gpu_bias_max_c: float = Field(5.0, ge=0.0, le=30.0)
+    # coolserve's own GPU operating target inside the MPC (deg C; None: limits.gpu_max_c). The
+    # knob that trades cooling energy for cooler GPUs (docs/cooling-control.md).
+    gpu_target_c: float | None = Field(43.0, ge=20.0, le=95.0)
 
 
 class PidConfig(_Section):
@@ -211,6 +214,10 @@ class ForecasterConfig(_Section):
     max_history_steps: int = Field(672, ge=8, le=100_000)
     # Local time of day = (t_s + tod_offset_s) mod 86400 (t_s = 0 is local midnight by default).
     tod_offset_s: float = Field(0.0, ge=-86400.0, le=86400.0)
+    # Sub-step horizons (e.g. the 5-min forecast): geometric blend of the step forecast's rate
+    # with the rate observed over the last substep_recent_s (weight 0: uniform split only).
+    substep_recent_s: float = Field(600.0, gt=0.0, le=86400.0)
+    substep_recent_weight: float = Field(0.75, ge=0.0, le=1.0)
 
 
 class ClassifierConfig(_Section):

@@ -63,7 +63,10 @@ class MpcLayer:
         self.cfg = cfg
         self.sample_s = cfg.mpc.sample_s
         self.model = ZonalRack(cfg.plant)  # the controller's own model instance
-        self.mpc = CoolingMpc(self.model, cfg.limits, cfg.mpc)
+        limits = cfg.limits
+        if cfg.mpc.gpu_target_c is not None and cfg.mpc.gpu_target_c < limits.gpu_max_c:
+            limits = limits.model_copy(update={"gpu_max_c": cfg.mpc.gpu_target_c})
+        self.mpc = CoolingMpc(self.model, limits, cfg.mpc)
         self.state = self.model.initial_state()
         self.prev: tuple[float, float] | None = None
 

@@ -142,6 +142,7 @@ class Daemon:
         self._cooling_ctl: Any = None
         self._last_tp: dict[int, int] = {}
         self._stopping = asyncio.Event()
+        self._rack_changed = asyncio.Event()
 
     # --- demand the front end reports -------------------------------------------------------
     def observe_arrivals(self, t_s: float, context_tokens: float) -> None:
@@ -172,6 +173,8 @@ class Daemon:
 
     # --- decisions that need the profile ---------------------------------------------------
     def _decide_clock(self, tp: int, job_class, temp_offset_k: float) -> int:
+        if self.status.safe_mode:  # thermal limits outrank DVFS and every override
+            return self.clock_map.applied_mhz[0]
         if self.overrides.clock_mhz is not None:
             return self.snap(self.overrides.clock_mhz)
         if self.policy.dvfs == "fixed":
@@ -363,6 +366,7 @@ class Daemon:
         fn = getattr(self.a.gpu, "set_server_standby", None)
         if fn is not None:
             fn(server, standby)
+        self._rack_changed.set()  # the cooling layer re-decides at once
         if standby:
             for g in range(server * self.gpus_per_server, (server + 1) * self.gpus_per_server):
                 with contextlib.suppress(GpuError):
@@ -493,6 +497,15 @@ class Daemon:
                 self._gpus[g].set_locked_clocks_mhz(self.min_clock_mhz, self.min_clock_mhz)
         self._record("switch", {"pool": pool_id}, {"stopped": True})
 
+    def apply_overrides_now(self) -> None:
+        """Apply changed cooling overrides at once instead of at the next cooling decision."""
+        self._apply_cooling(self._supply_c, self._airflow_m3s, "operator override")
+        self._record(
+            "override",
+            {"overrides": self.overrides.__dict__.copy()},
+            {"supply_c": self._supply_c, "airflow_m3s": self._airflow_m3s},
+        )
+
     # --- cooling (30 s) --------------------------------------------------------------------
     def _apply_cooling(self, supply_c: float, airflow_m3s: float, reason: str) -> None:
         lim = self.cfg.limits
@@ -524,12 +537,18 @@ class Daemon:
     async def _cooling_loop(self) -> None:
         ctl = self._cooling_ctl
         period = ctl.sample_s
+        last = self.clock.now_s()
         while True:
-            await self.clock.sleep(period)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._rack_changed.wait(), period)
+            self._rack_changed.clear()
+            now = self.clock.now_s()
+            elapsed = max(now - last, 1e-3)
+            last = now
             t0 = time.perf_counter()
             try:
                 obs = self._observe()
-                d = ctl.decide(obs, period)
+                d = ctl.decide(obs, elapsed)
             except (CoolingUnitError, GpuError) as e:
                 self._record("cooling", {}, {}, feasible=False, reason=f"telemetry failed: {e}")
                 self._apply_cooling(
@@ -603,6 +622,11 @@ class Daemon:
             for p in self.jobs.pools.values():
                 t_max = float(temps[list(p.gpu_indices)].max())
                 p.temp_offset_k = self.dvfs.temp_offset_k(p.tp, p.clock_mhz, t_max)
+            if self.status.safe_mode and now >= self._safe_until_s:
+                self.status.safe_mode = False
+                self._record(
+                    "safety", {}, {"safe_mode": False}, reason="temperatures back in range"
+                )
             await self._queue_guard(now)
             on = np.repeat(np.array(self.active_servers, dtype=bool), self.gpus_per_server)
             hot = float(temps[on].max()) if on.any() else -math.inf
@@ -655,6 +679,11 @@ class Daemon:
         self._safe_until_s = now + 120.0
         self.status.safe_mode = True
         self._apply_cooling(self.cfg.limits.supply_min_c, self.cfg.limits.airflow_max_m3s, reason)
+        low = self.clock_map.applied_mhz[0]
+        for p in self.jobs.pools.values():  # cap every pool at the lowest clock while hot
+            if p.clock_mhz > low:
+                p.clock_mhz = low
+                self._set_pool_clock(p, low)
         if first:
             self._record(
                 "safety", {}, {"safe_mode": True, "until_s": self._safe_until_s}, reason=reason
