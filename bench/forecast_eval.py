@@ -21,6 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from daemon.forecast.baselines import persistence_predict
 from daemon.forecast.evaluate import chronological_split, evaluate
 from daemon.forecast.lstm import LstmHyper, TrainConfig, level_logs, train_lstm
 from daemon.forecast.metrics import score
@@ -36,16 +37,42 @@ def _select(series, args) -> dict:
     block = round(end * 0.125)
     fold_ends = [end - 3 * block, end - 2 * block, end - block]
     grid = []
-    for target, loss, tod in itertools.product(("level", "ratio"), ("mse", "l1", "huber"), (0, 1)):
-        feats = ("log_ctx", "log_gen") + (("tod_sin", "tod_cos") if tod else ())
-        norm = "zscore" if target == "level" else "relative"
-        grid.append((LstmHyper(args.step_s, args.lookback, feats, norm, target=target), loss))
+    if args.variants:
+        for v in json.loads(args.variants):
+            h = {k: tuple(x) if isinstance(x, list) else x for k, x in v.get("hyper", {}).items()}
+            h.setdefault("step_s", args.step_s)
+            h.setdefault("lookback_steps", args.lookback)
+            grid.append((LstmHyper(**h), v.get("cfg", {}), tuple(v.get("pool", ()))))
+    else:
+        for target, loss, tod in itertools.product(
+            ("level", "ratio"), ("mse", "l1", "huber"), (0, 1)
+        ):
+            feats = ("log_ctx", "log_gen") + (("tod_sin", "tod_cos") if tod else ())
+            norm = "zscore" if target == "level" else "relative"
+            h = LstmHyper(args.step_s, args.lookback, feats, norm, target=target)
+            grid.append((h, {"loss": loss}, ()))
     rows = []
-    for hyper, loss in grid:
-        cfg = TrainConfig(seeds=tuple(range(args.n_seeds)), loss=loss, threads=args.threads)
+    pm, pr = [], []
+    for fe in fold_ends:
+        tg = np.arange(fe, fe + block)
+        sc = score(
+            series.total_tokens[tg],
+            persistence_predict(series.total_tokens, series.gap, tg),
+            ~series.gap[tg],
+        )
+        pm.append(sc["mape_pct"])
+        pr.append(sc["nrmse_pct"])
+    base = {
+        "persistence_val_mape_pct": float(np.mean(pm)),
+        "persistence_val_nrmse_pct": float(np.mean(pr)),
+    }
+    print(json.dumps(base), flush=True)
+    for hyper, extra, pool in grid:
+        extra_s = [load_series(CSV, args.step_s, name) for name in pool]
+        cfg = TrainConfig(seeds=tuple(range(args.n_seeds)), threads=args.threads, **extra)
         ms, rs = [], []
         for fe in fold_ends:
-            m = train_lstm(series, hyper, cfg, train_end=fe)
+            m = train_lstm(series, hyper, cfg, train_end=fe, extra_series=extra_s)
             tg = np.arange(fe, fe + block)
             p = m.predict_totals(level_logs(series), series.gap, series.t0_s, tg)
             sc = score(series.total_tokens[tg], p, ~series.gap[tg])
@@ -54,8 +81,9 @@ def _select(series, args) -> dict:
         row = {
             "target": hyper.target,
             "normalization": hyper.normalization,
-            "loss": loss,
             "tod": hyper.use_tod,
+            "cfg": extra,
+            "pool": list(pool),
             "val_mape_pct": float(np.mean(ms)),
             "val_nrmse_pct": float(np.mean(rs)),
         }
@@ -63,6 +91,7 @@ def _select(series, args) -> dict:
         print(json.dumps(row), flush=True)
     best = min(rows, key=lambda r: r["val_mape_pct"] + r["val_nrmse_pct"])
     return {
+        **base,
         "mode": "select",
         "fold_ends": fold_ends,
         "block_steps": block,
@@ -79,9 +108,10 @@ def _seeds(series, args) -> dict:
     runs = []
     for r in range(args.repeats):
         seeds = tuple(range(r * args.n_seeds, (r + 1) * args.n_seeds))
-        cfg = TrainConfig(seeds=seeds, loss=args.loss, threads=args.threads)
+        cfg = TrainConfig(seeds=seeds, loss=args.loss, threads=args.threads, refit_full=args.refit)
         t0 = time.monotonic()
-        m = train_lstm(series, hyper, cfg, train_end=split.train_end)
+        extra_s = [load_series(CSV, args.step_s, name) for name in args.pool]
+        m = train_lstm(series, hyper, cfg, train_end=split.train_end, extra_series=extra_s)
         wall = time.monotonic() - t0
         ev = evaluate(series, m, split)
         runs.append(
@@ -97,6 +127,7 @@ def _seeds(series, args) -> dict:
         "mode": "seeds",
         "hyper": hyper.__dict__,
         "loss": args.loss,
+        "pool": args.pool,
         "runs": runs,
         "lstm_mean": mean,
         "persistence": runs[0]["persistence"],
@@ -105,19 +136,102 @@ def _seeds(series, args) -> dict:
     }
 
 
+def _substep(args) -> dict:
+    """Sub-step horizon through the runtime Forecaster, scored at the data's 10-min resolution.
+
+    Observes the 10-min series one window at a time; at every 10-min boundary of the test tail
+    asks ``forecast_tokens(600)`` (the runtime's uniform split of the 30-min step forecast) and
+    compares with 10-min persistence. Also asks ``forecast_tokens(1800)`` at 30-min boundaries,
+    which must reproduce the offline LSTM test score.
+    """
+    from daemon.config import ForecasterConfig
+    from daemon.forecast.forecaster import Forecaster
+    from daemon.forecast.model_file import load_model
+    from daemon.forecast.series import aggregate, read_servegen_csv
+
+    s10 = aggregate(read_servegen_csv(CSV, args.model_name), 600.0)
+    s30 = aggregate(s10, args.step_s)
+    split = chronological_split(len(s30))
+    fcfg = ForecasterConfig(
+        model_path=args.model,
+        step_s=args.step_s,
+        lookback_steps=args.lookback,
+        features=tuple(args.features),
+        observation_s=600.0,
+        substep_recent_weight=0.0,
+    )
+    if args.model:
+        model, _ = load_model(args.model, args.step_s, args.lookback, tuple(args.features))
+    else:
+        hyper = LstmHyper(
+            args.step_s,
+            args.lookback,
+            tuple(args.features),
+            args.normalization,
+            target=args.target,
+        )
+        cfg = TrainConfig(seeds=tuple(range(args.n_seeds)), loss=args.loss, threads=args.threads)
+        model = train_lstm(s30, hyper, cfg, train_end=split.train_end)
+    fc = Forecaster(fcfg, model, "bench")
+    k = round(args.step_s / 600.0)
+    val10_start, test10_start = split.val_start * k, split.train_end * k
+    y10, p10, pers10, m10 = [], [], [], []
+    y30, p30, m30 = [], [], []
+    last_valid = None
+    for i in range(len(s10)):
+        t = s10.t0_s + i * 600.0
+        if i >= val10_start:
+            f = fc.forecast_tokens(600.0, now_s=t)
+            y10.append(s10.total_tokens[i])
+            p10.append(f.total_tokens)
+            pers10.append(last_valid if last_valid is not None else np.nan)
+            m10.append(not s10.gap[i] and last_valid is not None)
+        if i >= test10_start and i % k == 0:
+            f30 = fc.forecast_tokens(args.step_s, now_s=t)
+            j = i // k
+            y30.append(s30.total_tokens[j])
+            p30.append(f30.total_tokens)
+            m30.append(not s30.gap[j])
+        if not s10.gap[i]:
+            fc.observe(t, s10.context_tokens[i], s10.generated_tokens[i], 600.0)
+            last_valid = s10.total_tokens[i]
+        else:
+            last_valid = None  # the recent-rate window is not covered: no blend, no persistence
+    y10, p10, pers10, m10 = np.array(y10), np.array(p10), np.array(pers10), np.array(m10)
+    is_val = np.arange(len(y10)) < (test10_start - val10_start)
+    out = {
+        "mode": "substep",
+        "runtime_30min_test": score(np.array(y30), np.array(p30), np.array(m30)),
+    }
+    for w in (0.0, 0.25, 0.5, 0.75, 1.0):
+        blend = np.exp(w * np.log(np.maximum(pers10, 1e-9)) + (1 - w) * np.log(p10))
+        out[f"10min_weight_{w:g}"] = {
+            "val": score(y10, blend, m10 & is_val),
+            "test": score(y10, blend, m10 & ~is_val),
+        }
+    out["n_val_10min"] = int((m10 & is_val).sum())
+    out["n_test_10min"] = int((m10 & ~is_val).sum())
+    out["note"] = "weight 0 = uniform split of the 30-min forecast, 1 = 10-min persistence"
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--mode", choices=["seeds", "select"], default="seeds")
+    ap.add_argument("--mode", choices=["seeds", "select", "substep"], default="seeds")
     ap.add_argument("--model-name", default="m-small")
     ap.add_argument("--step-s", type=float, default=1800.0)
     ap.add_argument("--lookback", type=int, default=48)
     ap.add_argument("--features", nargs="+", default=["log_ctx", "log_gen"])
-    ap.add_argument("--normalization", default="zscore")
-    ap.add_argument("--target", default="level")
-    ap.add_argument("--loss", default="huber")
+    ap.add_argument("--normalization", default="window_mean")
+    ap.add_argument("--target", default="ratio")
+    ap.add_argument("--loss", default="l1")
     ap.add_argument("--n-seeds", type=int, default=3, help="ensemble size per run")
     ap.add_argument("--repeats", type=int, default=3, help="independent runs (seed sets)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--model", default=None, help="substep mode: model file (else train)")
+    ap.add_argument("--pool", nargs="*", default=[], help="extra ServeGen models to train on")
+    ap.add_argument("--refit", action="store_true", help="refit on train + val (seeds mode)")
+    ap.add_argument("--variants", default=None, help='select mode: JSON [{"hyper":{},"cfg":{}}]')
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     if not CSV.exists():
@@ -125,7 +239,12 @@ def main() -> int:
         return 0
     series = load_series(CSV, args.step_s, args.model_name)
     t0 = time.monotonic()
-    out = _select(series, args) if args.mode == "select" else _seeds(series, args)
+    if args.mode == "select":
+        out = _select(series, args)
+    elif args.mode == "substep":
+        out = _substep(args)
+    else:
+        out = _seeds(series, args)
     out["wall_s"] = time.monotonic() - t0
     out["model_name"] = args.model_name
     print(json.dumps(out))

@@ -138,3 +138,38 @@ def test_observe_rejects_bad_input() -> None:
         fc.observe(0.0, float("nan"), 0.0)
     with pytest.raises(ValueError):
         fc.forecast_tokens(0.0)
+
+
+def test_runtime_forecast_equals_the_offline_prediction(tmp_path: Path) -> None:
+    from daemon.forecast.lstm import level_logs
+    from tests.test_forecast_model import synthetic_series
+
+    s = synthetic_series(gap_at=(100,))
+    cfg = ForecasterConfig(model_path=str(_saved(tmp_path)), lookback_steps=8)
+    fc = Forecaster.from_config(cfg)
+    assert fc.model is not None
+    offline = fc.model.predict_totals(level_logs(s), s.gap, s.t0_s, [110, 130])
+    for i in range(130):
+        if not s.gap[i]:
+            fc.observe(i * STEP_S, s.context_tokens[i], s.generated_tokens[i], STEP_S)
+        if i + 1 in (110, 130):
+            f = fc.forecast_tokens(STEP_S, now_s=(i + 1) * STEP_S)
+            assert f.source == "lstm"
+            assert f.total_tokens == pytest.approx(offline[0 if i + 1 == 110 else 1], rel=1e-5)
+
+
+def test_sub_step_forecast_blends_in_the_recent_rate() -> None:
+    cfg = ForecasterConfig(use_default_model=False, fallback="persistence")
+    fc = Forecaster.from_config(cfg)
+    feed(fc, [1800.0] * 4)  # 1 token/s
+    fc.observe(4 * STEP_S, 2400.0, 0.0, duration_s=600.0)  # last 10 min at 4 tokens/s
+    f = fc.forecast_tokens(300.0)
+    w = cfg.substep_recent_weight
+    assert f.total_tokens == pytest.approx(300.0 * 4.0**w)
+    assert "blended with the last 600 s rate" in f.reason
+    # Whole-step horizons are never blended; weight 0 gives the uniform split.
+    assert fc.forecast_tokens(1800.0, now_s=5 * STEP_S).total_tokens == pytest.approx(1800.0)
+    fc0 = Forecaster(ForecasterConfig(use_default_model=False, substep_recent_weight=0.0))
+    feed(fc0, [1800.0] * 4)
+    fc0.observe(4 * STEP_S, 2400.0, 0.0, duration_s=600.0)
+    assert fc0.forecast_tokens(300.0).total_tokens == pytest.approx(300.0)

@@ -40,7 +40,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         q.add_argument("--patience", type=int, default=25)
         q.add_argument("--seed", type=int, default=0, help="first seed of the ensemble")
         q.add_argument("--n-seeds", type=int, default=3, help="ensemble size")
-        q.add_argument("--loss", choices=["mse", "l1", "huber"], default="huber")
+        q.add_argument("--loss", choices=["mse", "l1", "huber"], default="l1")
+        q.add_argument(
+            "--normalization",
+            choices=["window_mean", "relative", "zscore"],
+            default="window_mean",
+            help="input reference (zscore = absolute levels, target the level)",
+        )
         q.add_argument("--threads", type=int, default=1, help="torch CPU threads")
         q.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -80,7 +86,13 @@ def _train(args, series, step_s, lookback, features, train_end):
     from daemon.forecast.lstm import LstmHyper, TrainConfig, train_lstm
 
     try:
-        hyper = LstmHyper(step_s=step_s, lookback_steps=lookback, features=features)
+        hyper = LstmHyper(
+            step_s=step_s,
+            lookback_steps=lookback,
+            features=features,
+            normalization=args.normalization,
+            target="level" if args.normalization == "zscore" else "ratio",
+        )
         cfg = TrainConfig(
             epochs=args.epochs,
             patience=args.patience,
@@ -109,6 +121,10 @@ def run_train(args: argparse.Namespace) -> int:
         "train_end_s": series.t0_s + train_end * series.step_s,
         "held_out_test": not args.all,
         "loss": args.loss,
+        "args": {
+            k: getattr(args, k)
+            for k in ("series", "model_name", "epochs", "patience", "seed", "n_seeds", "all")
+        },
     }
     metrics = {} if args.all else evaluate(series, model, split)
     out = save_model(args.model_out, model, training, metrics)

@@ -4,7 +4,9 @@ Observations (tokens that arrived in a window) are summed into model steps of ``
 (default 30 min) aligned to multiples of ``step_s``. A step is *complete* once ``now_s`` (the
 end of the latest observation, or the time passed to :meth:`Forecaster.forecast_tokens`) has
 passed its end; a complete step with no observation, or with observations covering less than
-half of it, is a gap and is filled causally, never read as a lull.
+99 % of it, is a gap and is filled causally, never read as a lull (the same rule the offline
+aggregation uses: a step with any missing sub-window is a gap). Callers report every window,
+zero-token windows included, so a real lull is an observation, not a gap.
 
 Fallback chain, re-evaluated at every forecast (:meth:`Forecaster.status` says which is active
 and why):
@@ -21,7 +23,11 @@ and why):
 Sub-step horizons (the 5-minute forecast): the model forecasts whole steps; a window covering
 part of a step gets that step's forecast × the covered fraction (uniform within the step — the
 ServeGen data is 10-minute resolution, so no within-step profile below that is learnable).
-Horizons past the next step roll the forecaster forward on its own predictions.
+For horizons shorter than a step, that rate is blended (geometric mean, weight
+``substep_recent_weight``) with the rate observed over the last ``substep_recent_s``: at
+10-minute resolution, short-horizon persistence beats the uniform split of the 30-minute
+forecast (docs/predictors.md). Horizons past the next step roll the forecaster forward on its
+own predictions.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ from daemon.forecast.series import DAY_S, interpolate_gaps
 Source = Literal["lstm", "ridge", "persistence", "prior"]
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "servegen_m_small_30min.json"
-MIN_COVERAGE_FRAC = 0.5
+MIN_COVERAGE_FRAC = 0.99
 
 
 @dataclass(frozen=True)
@@ -82,6 +88,7 @@ class Forecaster:
         self._ridge: RidgeAR | None = None
         self._ridge_key: tuple[int, int] | None = None
         self._last: tuple[Source, str] | None = None
+        self._recent: list[tuple[float, float, float]] = []  # (t_start_s, duration_s, tokens)
 
     # ----------------------------------------------------------------------- construction
 
@@ -137,6 +144,9 @@ class Forecaster:
             b[2] += seg_end - t
             t = seg_end
         self._now_s = end if self._now_s is None else max(self._now_s, end)
+        self._recent.append((float(t_start_s), d, float(context_tokens + generated_tokens)))
+        horizon = self._now_s - self.cfg.substep_recent_s - d
+        self._recent = [r for r in self._recent if r[0] + r[1] > horizon][-10_000:]
         self._trim()
 
     def _trim(self) -> None:
@@ -196,8 +206,27 @@ class Forecaster:
             a, b = max(now, k * step), min(now + horizon_s, (k + 1) * step)
             if b > a:
                 total += per_step[j] * (b - a) / step
+        w = self.cfg.substep_recent_weight
+        recent = self._recent_rate(now) if horizon_s < step and w > 0 else None
+        if recent is not None and total > 0:
+            rate = math.exp(w * math.log(max(recent, 1e-9)) + (1 - w) * math.log(total / horizon_s))
+            total = rate * horizon_s
+            why += f"; blended with the last {self.cfg.substep_recent_s:g} s rate (weight {w:g})"
         self._last = (src, why)
         return Forecast(float(total), src, why, now, float(horizon_s))
+
+    def _recent_rate(self, now: float) -> float | None:
+        """Tokens/s over ``[now - substep_recent_s, now)`` if observations cover >= 99 % of it."""
+        a = now - self.cfg.substep_recent_s
+        tok = cov = 0.0
+        for t0, d, v in self._recent:
+            ov = min(now, t0 + d) - max(a, t0)
+            if ov > 0:
+                tok += v * ov / d
+                cov += ov
+        if cov < MIN_COVERAGE_FRAC * self.cfg.substep_recent_s:
+            return None
+        return tok / cov
 
     def _step_forecasts(
         self, k0: int, ctx: np.ndarray, gen: np.ndarray, gap: np.ndarray, n_ahead: int, now: float

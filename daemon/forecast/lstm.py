@@ -21,7 +21,7 @@ trailing gap held at the last valid value) and gap targets are left out of the l
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,12 +46,15 @@ class LstmHyper:
 
     step_s: float = 1800.0
     lookback_steps: int = 48
-    features: tuple[str, ...] = KNOWN_FEATURES
-    normalization: str = "relative"  # "relative" | "zscore"
+    features: tuple[str, ...] = LEVEL_FEATURES
+    # Reference each input window is taken relative to: "relative" (its last step),
+    # "window_mean" (its mean), "zscore" (none: absolute log levels).
+    normalization: str = "window_mean"
     hidden: int = 64
     layers: int = 1
     horizon_steps: int = 1
-    target: str = "ratio"  # "ratio": log-ratio to the last step; "level": absolute log1p
+    # "ratio": log-ratio of the next step to the window reference; "level": absolute log1p.
+    target: str = "ratio"
 
     def __post_init__(self) -> None:
         if tuple(self.features[:2]) != LEVEL_FEATURES or any(
@@ -61,9 +64,15 @@ class LstmHyper:
                 f"features must start with {list(LEVEL_FEATURES)} and use only "
                 f"{list(KNOWN_FEATURES)}, got {list(self.features)}"
             )
-        if self.normalization not in ("relative", "zscore"):
+        if self.normalization not in ("relative", "window_mean", "zscore"):
             raise ValueError(
-                f"normalization must be 'relative' or 'zscore', not {self.normalization!r}"
+                "normalization must be 'relative', 'window_mean' or 'zscore', "
+                f"not {self.normalization!r}"
+            )
+        if (self.target == "level") != (self.normalization == "zscore"):
+            raise ValueError(
+                "target 'level' goes with normalization 'zscore' (absolute inputs), target "
+                "'ratio' with 'relative' or 'window_mean'"
             )
         if self.lookback_steps < 2 or self.horizon_steps < 1:
             raise ValueError("lookback_steps must be >= 2 and horizon_steps >= 1")
@@ -139,8 +148,13 @@ def raw_windows(
     xs, dts, lasts = [], [], []
     for t in origins:
         w = origin_window(logs, gap, int(t), H)  # (H, 2)
-        last = w[-1].copy()
-        lev = w - last if hyper.normalization == "relative" else w
+        if hyper.normalization == "relative":
+            last = w[-1].copy()
+        elif hyper.normalization == "window_mean":
+            last = w.mean(axis=0)
+        else:
+            last = np.zeros(2)
+        lev = w - last
         parts = [lev]
         if hyper.use_tod:
             k = np.arange(int(t) - H, int(t) + K)
@@ -181,8 +195,10 @@ class TrainConfig:
     seeds: tuple[int, ...] = (0, 1, 2)
     val_frac: float = 0.15
     threads: int = 1
-    loss: str = "mse"  # "mse" | "l1" | "huber" on the z-scored log-ratios
+    loss: str = "l1"  # "mse" | "l1" | "huber" on the z-scored log-ratios
     channel_weights: tuple[float, float] = (1.0, 1.0)
+    # After early stopping, retrain each seed on train + validation for its best epoch count.
+    refit_full: bool = False
 
 
 @dataclass
@@ -235,11 +251,15 @@ def train_lstm(
     cfg: TrainConfig,
     train_end: int | None = None,
     log: bool = False,
+    extra_series: Sequence[TokenSeries] = (),
 ) -> TrainedLstm:
     """Train on origins ``[1, train_end)`` (default all); early stopping on the last ``val_frac``.
 
     The validation tail is the chronologically last part of the training range; the model of
     the epoch with the lowest validation MAPE on total tokens is kept, per seed.
+    ``extra_series`` (same step, same time axis, e.g. other models' traces) add training
+    windows from the same time range before the validation tail only; they need a
+    scale-free normalization (not ``zscore``).
     """
     if series.step_s != hyper.step_s:
         raise ValueError(f"series step {series.step_s:g} s != model step {hyper.step_s:g} s")
@@ -257,58 +277,58 @@ def train_lstm(
     va_o = all_o[all_o >= n - n_val]
     x_tr, dt_tr, last_tr = raw_windows(hyper, logs, series.gap, series.t0_s, tr_o)
     y_tr, m_tr = _targets(hyper, logs, series.gap[:n], tr_o, last_tr)
+    n_extra = 0
+    for es in extra_series:
+        if es.step_s != hyper.step_s or hyper.normalization == "zscore":
+            raise ValueError("extra_series need the model step and a scale-free normalization")
+        el = level_logs(es)
+        eo = np.array([o for o in range(1, min(len(es), n - n_val)) if not es.gap[o]], dtype=int)
+        xe, de, le = raw_windows(hyper, el, es.gap, es.t0_s, eo)
+        ye, me = _targets(hyper, el, es.gap[: n - n_val], eo, le)
+        x_tr, dt_tr = np.concatenate([x_tr, xe]), np.concatenate([dt_tr, de])
+        y_tr, m_tr = np.concatenate([y_tr, ye]), np.concatenate([m_tr, me])
+        n_extra += len(eo)
     x_va, dt_va, last_va = raw_windows(hyper, logs, series.gap, series.t0_s, va_o)
     scaler = fit_scaler(hyper, x_tr, y_tr, m_tr)
-    xs = (x_tr - np.array(scaler.x_mean)) / np.array(scaler.x_std)
-    ys = (y_tr - np.array(scaler.y_mean)) / np.array(scaler.y_std)
-    X = torch.tensor(xs, dtype=torch.float32)
-    DT = torch.tensor(dt_tr, dtype=torch.float32) if hyper.use_tod else None
-    Y = torch.tensor(ys, dtype=torch.float32)
-    M = torch.tensor(m_tr, dtype=torch.float32)
+    y_va, m_va = _targets(hyper, logs, series.gap[:n], va_o, last_va)
+
+    def tensors(x, dt, y, m):
+        return (
+            torch.tensor(
+                (x - np.array(scaler.x_mean)) / np.array(scaler.x_std), dtype=torch.float32
+            ),
+            torch.tensor(dt, dtype=torch.float32) if hyper.use_tod else None,
+            torch.tensor(
+                (y - np.array(scaler.y_mean)) / np.array(scaler.y_std), dtype=torch.float32
+            ),
+            torch.tensor(m, dtype=torch.float32),
+        )
+
+    data_tr = tensors(x_tr, dt_tr, y_tr, m_tr)
     y_va_tot = series.total_tokens[va_o]
-    CW = torch.tensor(cfg.channel_weights, dtype=torch.float32)
+
+    def val_mape(model: Seq2SeqLstm) -> float:
+        r = TrainedLstm(hyper, scaler, [model]).predict_log_ratio(x_va, dt_va, 1)[:, 0, :]
+        pred = np.expm1(last_va + r).sum(axis=-1)
+        return float(100.0 * np.mean(np.abs(pred - y_va_tot) / y_va_tot))
+
     models, per_seed = [], []
     for seed in cfg.seeds:
-        torch.manual_seed(seed)
-        rng = np.random.default_rng(seed)
-        model = Seq2SeqLstm(hyper)
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        best = (float("inf"), -1, None)
-        for epoch in range(cfg.epochs):
-            model.train()
-            perm = rng.permutation(len(X))
-            for b in range(0, len(perm), cfg.batch):
-                idx = torch.as_tensor(perm[b : b + cfg.batch])
-                out = model(X[idx], None if DT is None else DT[idx], hyper.horizon_steps)
-                d = out - Y[idx]
-                if cfg.loss == "l1":
-                    e = d.abs()
-                elif cfg.loss == "huber":
-                    e = nn.functional.huber_loss(out, Y[idx], reduction="none", delta=1.0)
-                else:
-                    e = d**2
-                err = (e * CW).sum(dim=-1) * M[idx]
-                loss = err.sum() / M[idx].sum().clamp(min=1.0)
-                opt.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-                opt.step()
-            model.eval()
-            tmp = TrainedLstm(hyper, scaler, [model])
-            r = tmp.predict_log_ratio(x_va, dt_va, 1)[:, 0, :]
-            pred = np.expm1(last_va + r).sum(axis=-1)
-            v = float(100.0 * np.mean(np.abs(pred - y_va_tot) / y_va_tot))
-            if v < best[0]:
-                best = (v, epoch, {k: t.clone() for k, t in model.state_dict().items()})
-            elif epoch - best[1] >= cfg.patience:
-                break
-        assert best[2] is not None
-        model.load_state_dict(best[2])
-        model.eval()
+        model, best_epoch, best_v = _fit_one(hyper, cfg, data_tr, seed, cfg.epochs, val_mape)
+        rec = {"seed": seed, "best_epoch": best_epoch, "val_mape_pct": best_v}
+        if cfg.refit_full:
+            full = tensors(
+                np.concatenate([x_tr, x_va]),
+                np.concatenate([dt_tr, dt_va]),
+                np.concatenate([y_tr, y_va]),
+                np.concatenate([m_tr, m_va]),
+            )
+            model, _, _ = _fit_one(hyper, cfg, full, seed, best_epoch + 1, None)
+            rec["refit_epochs"] = best_epoch + 1
         models.append(model)
-        per_seed.append({"seed": seed, "best_epoch": best[1], "val_mape_pct": best[0]})
+        per_seed.append(rec)
         if log:
-            print(f"seed {seed}: best epoch {best[1]} val MAPE {best[0]:.2f} %")
+            print(f"seed {seed}: best epoch {best_epoch} val MAPE {best_v:.2f} %")
     out = TrainedLstm(hyper, scaler, models)
     r = out.predict_log_ratio(x_va, dt_va, 1)[:, 0, :]
     ens_val = float(
@@ -316,6 +336,8 @@ def train_lstm(
     )
     out.info = {
         "train_origins": len(tr_o),
+        "extra_train_origins": n_extra,
+        "extra_sources": [es.source for es in extra_series],
         "val_origins": len(va_o),
         "seeds": per_seed,
         "ensemble_val_mape_pct": ens_val,
@@ -328,6 +350,56 @@ def train_lstm(
             "weight_decay": cfg.weight_decay,
             "seeds": list(cfg.seeds),
             "val_frac": cfg.val_frac,
+            "loss": cfg.loss,
+            "refit_full": cfg.refit_full,
         },
     }
     return out
+
+
+def _fit_one(
+    hyper: LstmHyper,
+    cfg: TrainConfig,
+    data: tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor],
+    seed: int,
+    epochs: int,
+    val_mape: Callable[[Seq2SeqLstm], float] | None,
+) -> tuple[Seq2SeqLstm, int, float]:
+    """Train one seed; with ``val_mape``, keep the best epoch and stop after ``patience``."""
+    X, DT, Y, M = data
+    CW = torch.tensor(cfg.channel_weights, dtype=torch.float32)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = Seq2SeqLstm(hyper)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    best: tuple[float, int, dict[str, torch.Tensor] | None] = (float("inf"), epochs - 1, None)
+    for epoch in range(epochs):
+        model.train()
+        perm = rng.permutation(len(X))
+        for b in range(0, len(perm), cfg.batch):
+            idx = torch.as_tensor(perm[b : b + cfg.batch])
+            out = model(X[idx], None if DT is None else DT[idx], hyper.horizon_steps)
+            if cfg.loss == "l1":
+                e = (out - Y[idx]).abs()
+            elif cfg.loss == "huber":
+                e = nn.functional.huber_loss(out, Y[idx], reduction="none", delta=1.0)
+            else:
+                e = (out - Y[idx]) ** 2
+            err = (e * CW).sum(dim=-1) * M[idx]
+            loss = err.sum() / M[idx].sum().clamp(min=1.0)
+            opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+        if val_mape is None:
+            continue
+        model.eval()
+        v = val_mape(model)
+        if v < best[0]:
+            best = (v, epoch, {k: t.clone() for k, t in model.state_dict().items()})
+        elif epoch - best[1] >= cfg.patience:
+            break
+    if best[2] is not None:
+        model.load_state_dict(best[2])
+    model.eval()
+    return model, best[1], best[0]
