@@ -129,7 +129,7 @@ class MpcConfig(_Section):
     gpu_bias_max_c: float = Field(5.0, ge=0.0, le=30.0)
     # coolserve's own GPU operating target inside the MPC (deg C; None: limits.gpu_max_c). The
     # knob that trades cooling energy for cooler GPUs (docs/cooling-control.md).
-    gpu_target_c: float | None = Field(43.0, ge=20.0, le=95.0)
+    gpu_target_c: float | None = Field(44.0, ge=20.0, le=95.0)
 
 
 class PidConfig(_Section):

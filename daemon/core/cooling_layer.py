@@ -63,10 +63,14 @@ class MpcLayer:
         self.cfg = cfg
         self.sample_s = cfg.mpc.sample_s
         self.model = ZonalRack(cfg.plant)  # the controller's own model instance
-        limits = cfg.limits
-        if cfg.mpc.gpu_target_c is not None and cfg.mpc.gpu_target_c < limits.gpu_max_c:
-            limits = limits.model_copy(update={"gpu_max_c": cfg.mpc.gpu_target_c})
-        self.mpc = CoolingMpc(self.model, limits, cfg.mpc)
+        # two levels: prefer the GPU operating target; when that is infeasible (e.g. GPUs at
+        # full clock), fall back to the hard limits rather than to the safe setpoint
+        self.mpc = CoolingMpc(self.model, cfg.limits, cfg.mpc)
+        self.mpc_target = None
+        t = cfg.mpc.gpu_target_c
+        if t is not None and t < cfg.limits.gpu_max_c:
+            lim = cfg.limits.model_copy(update={"gpu_max_c": t})
+            self.mpc_target = CoolingMpc(self.model, lim, cfg.mpc)
         self.state = self.model.initial_state()
         self.prev: tuple[float, float] | None = None
 

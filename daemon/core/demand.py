@@ -54,7 +54,12 @@ class OracleDemand:
     def __call__(self, now_s: float, horizon_s: float) -> tuple[float, str]:
         i0 = int(np.searchsorted(self._t, now_s, side="left"))
         i1 = int(np.searchsorted(self._t, now_s + horizon_s, side="left"))
-        return float(self._cum[i1] - self._cum[i0]), "oracle"
+        tokens = float(self._cum[i1] - self._cum[i0])
+        # a horizon running past the end of the trace: the rate over the part it covers
+        covered = min(horizon_s, float(self._t[-1]) - now_s) if self._t.size else 0.0
+        if 0.0 < covered < horizon_s:
+            tokens *= horizon_s / covered
+        return tokens, "oracle"
 
 
 def peak_rate_forecast(

@@ -6,6 +6,8 @@ offset rounded to ``offset_step_k``; the cache is what makes per-job DVFS cost a
 
 from __future__ import annotations
 
+import numpy as np
+
 from daemon.controllers.clock_map import ClockMap
 from daemon.controllers.dvfs import DvfsTable, decide_clock_milp, temperature_offset_c
 from daemon.job_classes import CLASSES, JobClass
@@ -72,6 +74,22 @@ class DvfsRuntime:
             self.infeasible += 1
         self._cache[key] = d.clock_mhz
         return d.clock_mhz
+
+    def planning_clock_mhz(self, tp: int) -> int:
+        """The clock a TP-``tp`` pool runs at when it serves every class (the max they need)."""
+        return max(self.clock_for(tp, c, 0.0) for c in CLASSES)
+
+    def capacity_ratio(self, tp: int, clock_mhz: float) -> float:
+        """Throughput at ``clock_mhz`` relative to the profile's pool reference clock.
+
+        Estimated from the profile's own rows: service time of the slowest class (L) at the
+        reference clock over that at ``clock_mhz`` (linear interpolation between rows).
+        """
+        t = self.tables[(tp, JobClass.L)]
+        ref = self.profile.pool(tp).reference_clock_mhz
+        lat_ref = float(np.interp(ref, t.clocks_mhz, t.latency_s))
+        lat_f = float(np.interp(clock_mhz, t.clocks_mhz, t.latency_s))
+        return min(1.0, lat_ref / lat_f) if clock_mhz < ref else lat_ref / lat_f
 
     def temp_offset_k(self, tp: int, clock_mhz: float, measured_max_c: float) -> float:
         """Measured pool temperature minus the profile's (class M rows) at the current clock."""

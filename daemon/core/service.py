@@ -133,6 +133,17 @@ class Daemon:
                 self.fixed_clock_mhz if policy.dvfs == "fixed" else self.clock_map.applied_mhz[0]
             ),
         )
+        # profiled pool capacity at the clock each TP degree will run at (tokens/s)
+        self.capacity_tokens_per_s: dict[int, float] = {}
+        for tp in profile.tps:
+            clk = (
+                self.fixed_clock_mhz
+                if policy.dvfs == "fixed"
+                else (self.dvfs.planning_clock_mhz(tp))
+            )
+            self.capacity_tokens_per_s[tp] = profile.pool(
+                tp
+            ).capacity_tokens_per_s * self.dvfs.capacity_ratio(tp, clk)
         self.active_servers: list[bool] = [True] * self.n_servers
         self._switch_lock = asyncio.Lock()
         self._tasks: list[asyncio.Task] = []
@@ -459,7 +470,7 @@ class Daemon:
                 await asyncio.gather(*(self._drain_stop(s.pool.pool_id) for s in group))
 
     async def _start_pool(self, spec: PoolSpec) -> None:
-        cap = self.profile.pool(spec.tp).capacity_tokens_per_s
+        cap = self.capacity_tokens_per_s[spec.tp]
         self.jobs.add_pool(spec.pool_id, spec.tp, spec.gpu_indices, cap)
         for g in spec.gpu_indices:
             with contextlib.suppress(GpuError):

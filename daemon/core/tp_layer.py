@@ -9,6 +9,7 @@ layer *can* keep a mix under the GPU limit; the MPC then enforces it (docs/tp-an
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import TYPE_CHECKING, Any
 
@@ -36,7 +37,10 @@ def _thermal_modes(d: Daemon, servers: list[int]):
     rack = _rack_cache.setdefault(id(d), ZonalRack(d.cfg.plant))
     on = np.zeros(d.n_servers, dtype=bool)
     on[servers] = True
-    base = modes_from_profile(d.profile, tps=d.cfg.tp.modes)
+    base = [
+        dataclasses.replace(m, capacity_tokens_per_s=d.capacity_tokens_per_s[m.tp])
+        for m in modes_from_profile(d.profile, tps=d.cfg.tp.modes)
+    ]
     gp = d.cfg.plant.gpu_power
     ref = d.default_clock_mhz
     power = {m.tp: clocked_gpu_power(lambda f, u: float(gpu_power_w(f, u, gp)), ref) for m in base}
