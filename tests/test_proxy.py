@@ -417,3 +417,29 @@ async def test_slow_reader_backpressures_the_upstream(stack):
             tail = (tail + chunk)[-64:]
     assert a.counters.stream_events_sent == n and tail.endswith(b"data: [DONE]\n\n")
     assert stack.records[-1].ok and stack.records[-1].generated_tokens == n
+
+
+async def test_disconnect_during_classification_sends_nothing_upstream(stack):
+    from daemon.proxy.classifier import ClassPrediction
+
+    class Slow:
+        async def classify(self, req):
+            await asyncio.sleep(0.3)
+            return ClassPrediction((1.0, 0.0, 0.0), JobClass.S)
+
+    a = await stack.add_pool("a")
+    await stack.start_proxy(classifier=Slow())
+    host, port = stack.proxy_url.removeprefix("http://").split(":")
+    req = json.dumps({"model": MODEL, "prompt": "x", "max_tokens": 5}).encode()
+    _, w = await asyncio.open_connection(host, int(port))
+    w.write(
+        b"POST /v1/completions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        + f"Content-Length: {len(req)}\r\n\r\n".encode()
+        + req
+    )
+    await w.drain()
+    await asyncio.sleep(0.05)
+    w.close()
+    await asyncio.sleep(0.5)
+    assert a.counters.requests_total == 0 and stack.records == []
+    assert stack.app.active == 0 and stack.router.in_flight("a") == 0

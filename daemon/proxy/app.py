@@ -68,16 +68,23 @@ class _UpstreamStatus(Exception):
 
 
 @dataclass(slots=True)
+class _Conn:
+    """The client connection's flags, shared with the disconnect watcher."""
+
+    done: bool = False  # final body message about to be sent: ignore disconnects
+    disconnected: bool = False
+
+
+@dataclass(slots=True)
 class _State:
     """Per-request bookkeeping (one object per request)."""
 
     req: ParsedRequest
     job: JobInfo
     arrival_s: float
+    conn: _Conn
     adm: Admission | None = None
     started: bool = False  # response start sent to the client
-    done: bool = False  # final body message about to be sent: ignore disconnects
-    disconnected: bool = False
     ttft_s: float | None = None
     usage: dict[str, Any] | None = None
     events: int = 0
@@ -272,9 +279,9 @@ class ProxyApp:
         req = parse_request(raw, endpoint)
         if req.model not in self._model_set:
             raise not_found(f"The model `{req.model}` does not exist.", param="model")
-        task = asyncio.current_task()
+        conn = _Conn()
         st: _State | None = None
-        watcher = asyncio.ensure_future(self._watch(receive, task, lambda: st))
+        watcher = asyncio.ensure_future(self._watch(receive, asyncio.current_task(), conn))
         try:
             pred = await self.classifier.classify(
                 ClassifyRequest(
@@ -299,16 +306,17 @@ class ProxyApp:
                 arrival_s=arrival,
                 client_id=req.client_id,
             )
-            st = _State(req, job, arrival)
+            st = _State(req, job, arrival, conn)
             await self._relay(st, send, self._upstream_headers(scope))
         except asyncio.CancelledError:
-            if st is None or not st.disconnected:
-                raise
+            if not conn.disconnected:
+                raise  # server shutdown: propagate
             t = asyncio.current_task()
             if t is not None:
                 t.uncancel()
-            st.error = st.error or "client_disconnected"
-            st.status = 499 if not st.started else st.status
+            if st is not None:  # admitted or about to be: finish and record below
+                st.error = st.error or "client_disconnected"
+                st.status = 499 if not st.started else st.status
         finally:
             if not watcher.done():
                 watcher.cancel()
@@ -316,14 +324,14 @@ class ProxyApp:
                 st.error = st.error or "proxy_error"
                 self._close_job(st, ok=False)
 
-    async def _watch(self, receive: Callable, task: asyncio.Task | None, state: Callable) -> None:
+    @staticmethod
+    async def _watch(receive: Callable, task: asyncio.Task | None, conn: _Conn) -> None:
         """Cancel the handler when the client disconnects before the response is complete."""
         while True:
             msg = await receive()
             if msg["type"] == "http.disconnect":
-                st = state()
-                if st is not None and not st.done and task is not None:
-                    st.disconnected = True
+                if not conn.done and task is not None:
+                    conn.disconnected = True
                     task.cancel()
                 return
 
@@ -365,7 +373,7 @@ class ProxyApp:
                             raise _UpstreamStatus(resp.status, data, ctype)
                         st.status = resp.status
                         st.error = f"upstream_status_{resp.status}"
-                        st.done = True
+                        st.conn.done = True
                         await _send_simple(send, resp.status, data, [(b"content-type", ctype)])
                         self._close_job(st, ok=False)
                         return
@@ -391,7 +399,7 @@ class ProxyApp:
 
     async def _answer_failure(self, st: _State, send: Callable, e: Exception) -> None:
         """Answer a request whose every attempt failed before the first byte."""
-        st.done = True
+        st.conn.done = True
         if isinstance(e, _UpstreamStatus):
             st.status = e.status
             st.error = f"upstream_status_{e.status}"
@@ -411,7 +419,7 @@ class ProxyApp:
         now = self._now_s()
         st.ttft_s = now - st.arrival_s
         self.router.first_token(st.job.job_id, now)
-        st.done = True
+        st.conn.done = True
         ctype = resp.headers.get("Content-Type", "application/json").encode()
         await _send_simple(send, 200, data, [(b"content-type", ctype), self._pool_header(st)])
         self._close_job(st, ok=True)
@@ -471,6 +479,8 @@ class ProxyApp:
                     data = data[:cut]
                 if b'"usage"' in data:
                     data = self._take_usage(data, st)
+                if b'{"error"' in data:  # the pool's own in-stream error event
+                    st.error = "upstream_error_event"
                 st.events += data.count(b"\n\n")
                 if not st.started:
                     await self._start_stream(st, send)
@@ -484,7 +494,7 @@ class ProxyApp:
                 raise
             resp.close()
             st.error = f"upstream_{type(e).__name__}_mid_stream"
-            st.done = True
+            st.conn.done = True
             await send(
                 {
                     "type": "http.response.body",
@@ -503,9 +513,9 @@ class ProxyApp:
             raise
         if not st.started:
             await self._start_stream(st, send)
-        st.done = True
+        st.conn.done = True
         await send({"type": "http.response.body", "body": tail, "more_body": False})
-        self._close_job(st, ok=True)
+        self._close_job(st, ok=st.error is None)
 
     # --- bookkeeping ---
     def _close_job(self, st: _State, ok: bool) -> None:
