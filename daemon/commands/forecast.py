@@ -156,29 +156,36 @@ def run_eval(args: argparse.Namespace) -> int:
     split = chronological_split(len(series))
     path = Path(args.model) if args.model else resolve_model_path(fc)
     note: dict[str, object] = {}
+    model = None
     if path is not None and model_paths(path)[0].exists():
         try:
             model, meta = load_model(path, step_s, lookback, features)
         except ModelFileError as e:
-            raise CommandError(str(e)) from None
-        tr = meta.get("training", {})
-        seen = tr.get("train_end_s", float("inf")) > series.t0_s + split.train_end * step_s
-        same = tr.get("series", {}).get("source") == series.source
-        note = {
-            "model": str(model_paths(path)[0]),
-            "test_tail_seen_in_training": bool(seen and same),
-        }
+            if args.model:
+                raise CommandError(str(e)) from None
+            note["configured_model_refused"] = str(e)  # not asked for: train one instead
+        if model is not None:
+            tr = meta.get("training", {})
+            seen = tr.get("train_end_s", float("inf")) > series.t0_s + split.train_end * step_s
+            same = tr.get("series", {}).get("source") == series.source
+            note = {
+                "model": str(model_paths(path)[0]),
+                "test_tail_seen_in_training": bool(seen and same),
+            }
     elif args.model:
         raise CommandError(f"forecast model {model_paths(path)[0]} not found")
-    else:
+    if model is None:
         model = _train(args, series, step_s, lookback, features, split.train_end)
-        note = {"model": "trained in this run", "train_wall_s": model.info["train_wall_s"]}
+        note.update({"model": "trained in this run", "train_wall_s": model.info["train_wall_s"]})
     result = {**evaluate(series, model, split), **note}
     if args.json:
         print_json(result)
     else:
         for k in ("lstm", "persistence", "seasonal_naive", "ridge"):
             m = result[k]
+            if m["mape_pct"] is None:
+                print(f"{k:15s} n/a ({m.get('note', '')})")
+                continue
             print(f"{k:15s} MAPE {m['mape_pct']:6.2f} %  nRMSE {m['nrmse_pct']:6.2f} %")
         print(f"step {step_s:g} s, {result['n_test']} test steps, model: {note['model']}")
     return 0

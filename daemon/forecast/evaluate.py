@@ -75,7 +75,11 @@ def evaluate(
             **preds,
         }
     for name, p in preds.items():
-        out[name] = score(y, p, mask)
+        m = mask & (te >= info["season_steps"]) if name == "seasonal_naive" else mask
+        if m.any():
+            out[name] = score(y, p, m)
+        else:  # a series shorter than a day has no "same time yesterday"
+            out[name] = {"mape_pct": None, "nrmse_pct": None, "note": "history shorter than a day"}
     out.update(
         {
             "step_s": series.step_s,

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from daemon.forecast.metrics import mape_pct
 from daemon.forecast.series import (
     TokenSeries,
     interpolate_gaps,
@@ -310,7 +311,7 @@ def train_lstm(
     def val_mape(model: Seq2SeqLstm) -> float:
         r = TrainedLstm(hyper, scaler, [model]).predict_log_ratio(x_va, dt_va, 1)[:, 0, :]
         pred = np.expm1(last_va + r).sum(axis=-1)
-        return float(100.0 * np.mean(np.abs(pred - y_va_tot) / y_va_tot))
+        return mape_pct(y_va_tot, pred)
 
     models, per_seed = [], []
     for seed in cfg.seeds:
@@ -331,9 +332,7 @@ def train_lstm(
             print(f"seed {seed}: best epoch {best_epoch} val MAPE {best_v:.2f} %")
     out = TrainedLstm(hyper, scaler, models)
     r = out.predict_log_ratio(x_va, dt_va, 1)[:, 0, :]
-    ens_val = float(
-        100.0 * np.mean(np.abs(np.expm1(last_va + r).sum(axis=-1) - y_va_tot) / y_va_tot)
-    )
+    ens_val = float(mape_pct(y_va_tot, np.expm1(last_va + r).sum(axis=-1)))
     out.info = {
         "train_origins": len(tr_o),
         "extra_train_origins": n_extra,
