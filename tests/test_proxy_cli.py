@@ -69,3 +69,44 @@ async def test_async_classifier_adapter_combines_context_and_observes():
     assert p.job_class == JobClass.M  # 600 context tokens: at least M
     a.observe("u1", 42)
     assert inner.observed == [("u1", 42)]
+
+
+def test_proxy_start_runs_sim_pools_end_to_end(tmp_path):
+    import json
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    env = dict(os.environ, COOLSERVE__SERVING__SERVED_MODEL_NAME="simmodel")
+    p = subprocess.Popen(
+        [sys.executable, "-m", "daemon", "proxy", "--port", str(port), "--start", "1:0",
+         "--start", "2:1,2", "--classifier", "length"],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        line = ""
+        t_end = time.monotonic() + 60
+        while "pools ready" not in line and time.monotonic() < t_end:
+            line = p.stdout.readline()
+            if not line and p.poll() is not None:
+                raise AssertionError(p.stderr.read())
+        assert "pool0-tp1" in line and "pool1-tp2" in line
+        body = json.dumps({"model": "simmodel", "prompt": "hi", "max_tokens": 2}).encode()
+        req = urllib.request.Request(
+            f"http://127.0.0.1:{port}/v1/completions",
+            data=body,
+            headers={"Content-Type": "application/json"},
+        )
+        with urllib.request.urlopen(req, timeout=30) as r:
+            assert json.loads(r.read())["usage"]["completion_tokens"] == 2
+    finally:
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(30) == 0
