@@ -100,7 +100,9 @@ class PoolManager:
 
     def _route(self, status: PoolStatus) -> PoolRoute:
         spec = status.spec
-        return PoolRoute(spec.pool_id, status.base_url, spec.tp, self.capacity_for(spec))
+        return PoolRoute(
+            spec.pool_id, status.base_url, spec.tp, self.capacity_for(spec), spec.gpu_indices
+        )
 
     def _on_state(self, status: PoolStatus) -> None:
         pid = status.spec.pool_id

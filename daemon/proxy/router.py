@@ -99,6 +99,7 @@ class PoolRoute:
     base_url: str
     tp: int
     capacity_tps: float  # profiled capacity (tokens/s): the dispatch share weight
+    gpu_indices: tuple[int, ...] = ()  # the pool's GPUs (for routers that set clocks)
 
 
 @dataclass(slots=True)
