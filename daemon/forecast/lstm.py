@@ -3,16 +3,17 @@
 Input per step ``k`` of the lookback window ``[t-H, t)`` (``H`` = ``lookback_steps``):
 
 * ``log_ctx``, ``log_gen``: ``log1p`` of the step's context and generated tokens (the paper's
-  ``L_k = [n_k, g_k]``). With ``normalization="relative"`` (default) each channel is taken
-  relative to its value at the last step ``t-1`` (so the model is free of the series' absolute
-  scale and transfers to a rack of another size); with ``"zscore"`` the absolute log values are
-  used. Either way, every feature is then z-scored with the training set's mean/std.
+  ``L_k = [n_k, g_k]``), taken relative to a per-window reference: ``"window_mean"`` (default,
+  the window's mean log level), ``"relative"`` (its last step) or ``"zscore"`` (none: absolute
+  levels). The first two make the model free of the series' absolute scale, so a model trained
+  on ServeGen transfers to a rack of another size. Every feature is then z-scored with the
+  training set's mean/std (the scaler, stored with the model).
 * ``tod_sin``, ``tod_cos`` (optional): time of day of the step.
 
-Output: for each of the next ``horizon_steps`` steps, the log-ratio of each channel to its value
-at ``t-1`` (z-scored), i.e. a learned correction over persistence. An encoder LSTM reads the
-window; a decoder LSTM cell, started from the encoder state, emits one step at a time, fed its
-previous output and the time of day of the step it predicts.
+Output: the next step's log level of each channel relative to the same reference (target
+``"ratio"``; with ``"zscore"`` the absolute level, target ``"level"``), z-scored. An encoder
+LSTM reads the window; a decoder LSTM cell, started from the encoder state, emits one step at
+a time, fed its previous output (and the time of day of the step it predicts).
 
 Gap steps are never fed as zeros: inputs are filled causally (linear between valid steps, a
 trailing gap held at the last valid value) and gap targets are left out of the loss.

@@ -4,7 +4,8 @@ A :class:`TokenSeries` holds, per step of ``step_s`` seconds, the aggregated con
 tokens and generated tokens that arrived in that step, and a ``gap`` flag for steps whose data
 is missing or incomplete (collection outage, partial coverage at the edges of a trace, a step
 the daemon did not observe). Gap steps are never real lulls: they are excluded from metric
-targets and their values are filled (see :func:`causal_fill`) before being used as inputs.
+targets and their values are filled causally (see :func:`origin_window`) before being used
+as inputs.
 
 Readers: the ServeGen 10-minute aggregate CSV, an Azure per-request trace CSV (aggregated to a
 step), and a generic CSV ``t_start_s,context_tokens,generated_tokens[,gap]``.
@@ -53,16 +54,6 @@ class TokenSeries:
     @property
     def t_start_s(self) -> np.ndarray:
         return self.t0_s + self.step_s * np.arange(len(self))
-
-    def tail(self, start: int) -> TokenSeries:
-        return TokenSeries(
-            self.t0_s + start * self.step_s,
-            self.step_s,
-            self.context_tokens[start:],
-            self.generated_tokens[start:],
-            self.gap[start:],
-            self.source,
-        )
 
     def summary(self) -> dict[str, object]:
         tot = self.total_tokens[~self.gap]
@@ -123,7 +114,7 @@ def interpolate_gaps(values: np.ndarray, gap: np.ndarray) -> np.ndarray:
     """Linear interpolation over gap steps (edges held at the nearest valid value).
 
     Uses values on both sides of a gap, so it is for offline history only; at prediction
-    time use :func:`causal_fill`, which never looks past the forecast origin.
+    time use :func:`origin_window`, which never looks past the forecast origin.
     """
     values = np.asarray(values, dtype=float)
     ok = ~np.asarray(gap, dtype=bool)
@@ -131,24 +122,6 @@ def interpolate_gaps(values: np.ndarray, gap: np.ndarray) -> np.ndarray:
         raise SeriesError("series has no valid (non-gap) step")
     idx = np.arange(len(values))
     return np.interp(idx, idx[ok], values[ok])
-
-
-def causal_fill(values: np.ndarray, gap: np.ndarray) -> np.ndarray:
-    """Fill gaps using only the past and present of the array itself.
-
-    Gaps between two valid steps are linearly interpolated; a trailing gap run (no valid step
-    after it yet) is held at the last valid value; a leading run at the first valid value.
-    This is what a forecaster at the end of ``values`` can know.
-    """
-    return interpolate_gaps(values, gap)
-
-
-def last_valid_index(gap: np.ndarray) -> np.ndarray:
-    """``out[t]`` = index of the last non-gap step strictly before ``t`` (-1 if none)."""
-    gap = np.asarray(gap, dtype=bool)
-    idx = np.where(~gap, np.arange(len(gap)), -1)
-    prev = np.maximum.accumulate(idx)
-    return np.concatenate([[-1], prev[:-1]])
 
 
 def origin_window(filled_full: np.ndarray, gap: np.ndarray, t: int, length: int) -> np.ndarray:
