@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -31,6 +32,12 @@ def tiny_model(series: TokenSeries | None = None, features=("log_ctx", "log_gen"
     return train_lstm(s, hyper, TrainConfig(epochs=3, patience=3, seeds=(0, 1)), train_end=120)
 
 
+@functools.cache
+def default_tiny_model():
+    """One tiny model shared by the tests that only need *a* model (trained once per session)."""
+    return tiny_model()
+
+
 def test_tiny_training_run_completes_and_predicts_positive_totals() -> None:
     s = synthetic_series()
     m = tiny_model(s, ("log_ctx", "log_gen", "tod_sin", "tod_cos"))
@@ -51,7 +58,7 @@ def test_gap_targets_are_not_trained_on_and_gap_inputs_not_zero() -> None:
 
 def test_model_file_round_trip(tmp_path: Path) -> None:
     s = synthetic_series()
-    m = tiny_model(s)
+    m = default_tiny_model()
     out = save_model(tmp_path / "fc", m, {"series": s.summary()}, {"lstm": {"mape_pct": 1.0}})
     assert out.suffix == ".json" and model_paths(out)[1].exists()
     meta = json.loads(out.read_text())
@@ -66,7 +73,7 @@ def test_model_file_round_trip(tmp_path: Path) -> None:
 
 
 def test_model_file_mismatch_is_refused_with_a_clear_message(tmp_path: Path) -> None:
-    out = save_model(tmp_path / "fc.json", tiny_model())
+    out = save_model(tmp_path / "fc.json", default_tiny_model())
     with pytest.raises(ModelFileError, match=r"step_s is 1800.0 in the model, 600 in forecaster"):
         load_model(out, 600.0, 8, ("log_ctx", "log_gen"))
     with pytest.raises(ModelFileError, match="lookback_steps is 8 in the model, 48"):

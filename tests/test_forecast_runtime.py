@@ -12,7 +12,7 @@ import torch
 from daemon.config import ForecasterConfig
 from daemon.forecast.forecaster import DEFAULT_MODEL, Forecaster
 from daemon.forecast.model_file import ModelFileError, save_model
-from tests.test_forecast_model import STEP_S, tiny_model
+from tests.test_forecast_model import STEP_S, default_tiny_model
 
 NO_MODEL = ForecasterConfig(use_default_model=False)
 
@@ -69,7 +69,7 @@ def test_gap_steps_are_not_read_as_lulls() -> None:
 
 
 def _saved(tmp_path: Path) -> Path:
-    return save_model(tmp_path / "fc", tiny_model())
+    return save_model(tmp_path / "fc", default_tiny_model())
 
 
 def test_lstm_is_used_when_model_matches_and_history_suffices(tmp_path: Path) -> None:
