@@ -166,6 +166,11 @@ async def test_completions_and_chat_through_the_proxy(stack: Stack):
         await c.completions.create(model="nope", prompt="x", max_tokens=1)
     with pytest.raises(openai.BadRequestError):
         await c.chat.completions.create(model=MODEL, messages=[], max_tokens=1)
+    n = len(stack.records)
+    with pytest.raises(openai.BadRequestError) as e:  # vLLM's own 400, passed through
+        await c.completions.create(model=MODEL, prompt="x " * 5000, max_tokens=1)
+    assert "context" in str(e.value).lower() or "length" in str(e.value).lower()
+    assert stack.records[n].status == 400 and not stack.records[n].retried
 
 
 async def test_metrics_scrape_of_a_real_server(stack: Stack):
@@ -206,6 +211,13 @@ async def _load(stack: Stack, stop: asyncio.Event, out: list, stream: bool, work
 
 async def test_killed_server_is_restarted_while_the_other_pool_serves(stack: Stack):
     be = stack.backend
+    ready_at: list[float] = []  # when the backend reported "a" ready again
+
+    def on_state(st) -> None:
+        if st.spec.pool_id == "a" and st.state is PoolState.READY:
+            ready_at.append(time.monotonic())
+
+    be.listeners.append(on_state)
     stop = asyncio.Event()
     out: list = []
     load = asyncio.create_task(_load(stack, stop, out, stream=False))
@@ -222,7 +234,7 @@ async def test_killed_server_is_restarted_while_the_other_pool_serves(stack: Sta
     assert st.state is PoolState.READY and st.restarts == 1, st.last_error
     assert "a" in stack.router.accepting()
     # requests reach the restarted pool again
-    t_ready = time.monotonic()
+    t_ready = ready_at[0]
     while time.monotonic() < t_ready + 60:
         if any(r.pool_id == "a" and r.ok and r.arrival_s > t_ready for r in stack.records):
             break
@@ -232,10 +244,12 @@ async def test_killed_server_is_restarted_while_the_other_pool_serves(stack: Sta
     failures = [o for o in out if o[0] != "ok"]
     assert not failures, failures[:5]
     during = [r for r in stack.records[n_before:] if t_kill < r.arrival_s < t_ready]
-    assert during and all(r.ok and r.pool_id == "b" for r in during)  # b served meanwhile
+    bad = [r for r in during if not (r.ok and r.pool_id == "b")]
+    assert during and not bad, bad[:3]  # b served meanwhile
     assert any(r.pool_id == "a" and r.arrival_s > t_ready for r in stack.records)
     assert be.pid_of("a") not in (None, pid)
     assert "launch 2" in be.log_path("a").read_text()
+    be.listeners.remove(on_state)
 
 
 async def test_switch_tp1_to_tp2_under_continuous_load(stack: Stack):
