@@ -109,6 +109,7 @@ class HorizonPrediction:
     steady_cold_c: np.ndarray | None  # (B, N) steady state at the last input
     steady_return_c: np.ndarray | None  # (B,)
     steady_gpu_c: np.ndarray | None  # (B, N, G)
+    steady_gpu_max_c: np.ndarray | None = None  # (B, N) hottest GPU of each server, steady
 
 
 @dataclass(frozen=True, slots=True)
@@ -122,6 +123,10 @@ class _MaskTerms:
     conductance_w_k: np.ndarray  # rho*c_p*s_i (W/K)
     exits_m3s: np.ndarray  # (2N,) flow leaving each zone out of the zone network (to servers)
     rhs_template: np.ndarray  # (2N, N+1) right-hand side with the server-exhaust columns set
+    # The balance matrix is linear in f = (1, Phi_RCU, softplus(Phi_L), softplus(through-flows)),
+    # the through-flows are linear in f[:3]: a (column-major, flat) = lin_a @ f, t = lin_t @ f[:3].
+    lin_a: np.ndarray  # (4N^2, 3 + 2(N-1))
+    lin_t: np.ndarray  # (2(N-1), 3) cold then hot net through-flows
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,6 +137,8 @@ class _Operator:
     k_server: np.ndarray  # (2N, N)
     k_cold_supply: np.ndarray  # (N,) cold rows of k_supply
     k_cold_server: np.ndarray  # (N, N) cold rows of k_server
+    k_cr_supply: np.ndarray  # (N+1,) cold rows, then the return (mean of the hot rows)
+    k_cr_server: np.ndarray  # (N+1, N) the same for k_server
     conductance_w_k: np.ndarray  # (N,) rho*c_p*s_i
     _steady_inv: list[np.ndarray]  # lazily [(I - k_cold_server)^-1] for steady states
 
@@ -211,14 +218,20 @@ class ZonalRack:
             n = self.n_servers
             rhs = np.zeros((2 * n, n + 1), order="F")
             rhs[n + np.arange(n), 1 + np.arange(n)] = s
+            back_share = s / s.sum()
+            c0 = float(rec.sum() - s.sum())
+            exits = np.concatenate((s, np.zeros(n)))
+            lin_a, lin_t = self._linear_maps(s, rec, c0, back_share, exits)
             m = _MaskTerms(
                 s=s,
                 rec=rec,
-                rec_minus_server_m3s=float(rec.sum() - s.sum()),
-                back_share=s / s.sum(),
+                rec_minus_server_m3s=c0,
+                back_share=back_share,
                 conductance_w_k=self._rho_cp * s,
-                exits_m3s=np.concatenate((s, np.zeros(n))),
+                exits_m3s=exits,
                 rhs_template=rhs,
+                lin_a=lin_a,
+                lin_t=lin_t,
             )
             if len(self._masks) > _CACHE_SIZE:
                 self._masks.clear()
@@ -276,37 +289,74 @@ class ZonalRack:
             leakage_m3s=leak,
         )
 
+    def _linear_maps(
+        self, s: np.ndarray, rec: np.ndarray, c0: float, bs: np.ndarray, exits: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The flow network of :meth:`flows` as linear maps of f (see ``_MaskTerms``).
+
+        With P = softplus(Phi_L), Phi_L = Phi_RCU + c0: supply b = share*Phi_RCU, bypass
+        share*P, back-flow bs*(P - Phi_L), return Phi_RCU/N; the net aisle flows are their
+        cumulative per-zone balances; each edge flow is a feature (the upwinded through-flows)
+        or linear in (1, Phi_RCU, P); row z of the balance is outflow(z)*theta_z - inflows.
+        """
+        n = self.n_servers
+        r = self.params.rack
+        share = self._supply_share
+        one = np.ones(n)
+        cold = np.stack((rec - s - bs * c0, share - bs, bs - share), axis=1)  # (N, 3)
+        hot = np.stack((s - rec + bs * c0, bs - one / n, share - bs), axis=1)
+        tc, th = np.cumsum(cold, axis=0)[:-1], np.cumsum(hot, axis=0)[:-1]
+        f_n = 3 + 2 * (n - 1)
+        j = np.arange(n - 1)
+        q = np.zeros((4 * (n - 1) + 2 * n, f_n))  # edge flows, in the order of _edge_from
+        q[j, 3 + j] = 1.0  # cold forward: softplus(tc) + mixing
+        q[j, 1] += r.cold_coupling_frac / n
+        q[n - 1 + j] = q[j] - np.pad(tc, ((0, 0), (0, f_n - 3)))  # cold backward = fwd - tc
+        h0 = 2 * (n - 1)
+        q[h0 + j, 3 + n - 1 + j] = 1.0  # hot forward
+        q[h0 + j, 1] += r.hot_coupling_frac / n
+        q[h0 + n - 1 + j] = q[h0 + j] - np.pad(th, ((0, 0), (0, f_n - 3)))
+        i = np.arange(n)
+        e0 = 4 * (n - 1)
+        q[e0 + i, 0] = rec - bs * c0  # hot -> cold: recirculation + back-flow
+        q[e0 + i, 1] = -bs
+        q[e0 + i, 2] = bs
+        q[e0 + n + i, 2] = share  # cold -> hot: bypass
+        lin_a = np.zeros((4 * n * n, f_n))
+        lin_a[self._edge_flat] -= q
+        np.add.at(lin_a, self._diag_flat[self._edge_from], q)
+        lin_a[self._diag_flat, 0] += exits
+        lin_a[self._diag_flat, 1] += self._hot_ind / n
+        return lin_a, np.concatenate((tc, th))
+
     def _build_operator(self, airflow_m3s: float, on: np.ndarray) -> _Operator:
         phi = float(airflow_m3s)
         if not phi > 0.0:
             raise ValueError(f"airflow_m3s must be > 0, got {airflow_m3s}")
         m = self._mask_terms(on)
-        b, bypass, back, ret, tc, th, _ = self._flow_arrays(phi, m)
         n = self.n_servers
-        r = self.params.rack
-        xc = r.cold_coupling_frac * phi / n
-        xh = r.hot_coupling_frac * phi / n
-        c_fwd = self._pos(tc) + xc  # cold_i -> cold_{i+1} (upwinded net flow + mixing)
-        h_fwd = self._pos(th) + xh  # hot_i -> hot_{i+1}
-        # Edge flows in the order of self._edge_from / self._edge_to (see __init__).
-        q = np.concatenate((c_fwd, c_fwd - tc, h_fwd, h_fwd - th, m.rec + back, bypass))
-        # Row z of the balance: (total outflow of z) * theta_z - sum(inflows * theta_src) = ext.
-        a = np.zeros(4 * n * n)
-        a[self._edge_flat] = -q
-        a[self._diag_flat] = (
-            np.bincount(self._edge_from, q, 2 * n) + m.exits_m3s + self._hot_ind * ret
-        )
-        a = a.reshape((2 * n, 2 * n), order="F")
+        leak = phi + m.rec_minus_server_m3s
+        w = self._smooth_m3s
+        if w > 0.0:  # softplus split: bypass - back-flow = leak exactly, smooth in leak
+            pos = max(leak, 0.0) + w * math.log1p(math.exp(-abs(leak) / w))
+        else:
+            pos = max(leak, 0.0)
+        f3 = np.array((1.0, phi, pos))
+        f = np.concatenate((f3, self._pos(m.lin_t @ f3)))
+        a = (m.lin_a @ f).reshape((2 * n, 2 * n), order="F")
         rhs = m.rhs_template.copy(order="F")
-        rhs[:n, 0] = b
+        rhs[:n, 0] = self._supply_share * phi
         _, _, k, info = _dgesv(a, rhs, overwrite_a=True, overwrite_b=True)
         if info != 0:  # pragma: no cover - the matrix is a nonsingular M-matrix by construction
             raise RuntimeError(f"zone balance is singular at airflow {phi} m^3/s (info {info})")
+        k_cr = np.concatenate((k[:n], k[n:].sum(axis=0, keepdims=True) / n))
         return _Operator(
-            k_supply=k[:, 0].copy(),
-            k_server=np.ascontiguousarray(k[:, 1:]),
-            k_cold_supply=k[:n, 0].copy(),
-            k_cold_server=np.ascontiguousarray(k[:n, 1:]),
+            k_supply=k[:, 0],
+            k_server=k[:, 1:],
+            k_cold_supply=k[:n, 0],
+            k_cold_server=k[:n, 1:],
+            k_cr_supply=k_cr[:, 0],
+            k_cr_server=k_cr[:, 1:],
             conductance_w_k=m.conductance_w_k,
             _steady_inv=[],
         )
@@ -453,64 +503,26 @@ class ZonalRack:
         ``gpu_offset_c`` (N, G) is added to every GPU's steady target (a model-error estimate).
         ``server_on``: (N,) for the whole horizon, or (K, N) per sample.
         """
-        sup = np.asarray(supply_c, dtype=float)
-        air = np.asarray(airflow_m3s, dtype=float)
-        b_n, k_n = sup.shape
-        n = self.n_servers
-        power = np.asarray(gpu_power_w, dtype=float)
-        masks = self._horizon_masks(server_on, k_n)
-        xs = np.broadcast_to(state.server_c, (b_n, n))
-        xg = np.broadcast_to(state.gpu_c, (b_n, *state.gpu_c.shape))
-        cold0 = np.empty((b_n, k_n, n))
-        cold1 = np.empty((b_n, k_n, n))
-        ret0 = np.empty((b_n, k_n))
-        ret1 = np.empty((b_n, k_n))
-        gpu_max = np.empty((b_n, k_n, n))
-        ops: list[_Operator] = []
-        on = masks[0]
-        for k in range(k_n):
-            on = masks[k]
-            key = on.tobytes()
-            ops = [self._operator(a, on, key) for a in air[:, k]]
-            ks = np.stack([op.k_supply for op in ops])  # (B, 2N)
-            km = np.stack([op.k_server for op in ops])  # (B, 2N, N)
-            t = self._step_terms(ops[0], on, key, dt_s)
-            p = power[k]
-            g_off = t.w_g * gpu_offset_c if gpu_offset_c is not None else 0.0
-            z0 = ks * sup[:, k, None] + (km @ xs[:, :, None])[:, :, 0]
-            c0 = z0[:, :n]
-            xs = t.a_s * xs + t.w_s * c0 + t.w_s_psum * p.sum(axis=1) + t.w_s_base
-            xg = t.a_g * xg + t.w_g_power * p + (t.w_g * c0 + t.w_g_offset)[:, :, None] + g_off
-            z1 = ks * sup[:, k, None] + (km @ xs[:, :, None])[:, :, 0]
-            cold0[:, k], cold1[:, k] = c0, z1[:, :n]
-            ret0[:, k], ret1[:, k] = z0[:, n:].mean(axis=1), z1[:, n:].mean(axis=1)
-            gpu_max[:, k] = xg.max(axis=2)
-        ss_cold = ss_ret = ss_gpu = None
-        if steady:
-            p = power[-1]
-            inv = np.stack([op.steady_inv for op in ops])
-            kcs = ks[:, :n]
-            q_srv = self._server_power_w(p, on)
-            rhs = kcs * sup[:, -1, None] + q_srv / ops[0].conductance_w_k
-            srv = (inv @ rhs[:, :, None])[:, :, 0]
-            z = ks * sup[:, -1, None] + (km @ srv[:, :, None])[:, :, 0]
-            ss_cold, ss_ret = z[:, :n], z[:, n:].mean(axis=1)
-            g = self.params.gpu_thermal
-            ss_gpu = ss_cold[:, :, None] + np.where(
-                on[:, None], g.resistance_k_per_w * p + g.offset_k, 0.0
-            )
-            if gpu_offset_c is not None:
-                ss_gpu = ss_gpu + gpu_offset_c
-        return HorizonPrediction(
-            cold_start_c=cold0,
-            return_start_c=ret0,
-            cold_end_c=cold1,
-            return_end_c=ret1,
-            gpu_max_end_c=gpu_max,
-            gpu_end_c=xg,
-            steady_cold_c=ss_cold,
-            steady_return_c=ss_ret,
-            steady_gpu_c=ss_gpu,
+        k_n = np.shape(supply_c)[1]
+        pred = self.horizon_predictor(
+            state, gpu_power_w, server_on, k_n, dt_s, steady=steady, gpu_offset_c=gpu_offset_c
+        )
+        return pred.predict(supply_c, airflow_m3s)
+
+    def horizon_predictor(
+        self,
+        state: RackState,
+        gpu_power_w: np.ndarray,
+        server_on: ArrayLike | None,
+        k_n: int,
+        dt_s: float,
+        steady: bool = True,
+        gpu_offset_c: np.ndarray | None = None,
+    ) -> HorizonPredictor:
+        """:meth:`predict_horizon` with everything but the inputs fixed: for many calls from one
+        state (the MPC's solver iterations); arguments as there, ``k_n`` samples."""
+        return HorizonPredictor(
+            self, state, gpu_power_w, server_on, k_n, dt_s, steady, gpu_offset_c
         )
 
     def _horizon_masks(self, server_on: ArrayLike | None, k_n: int) -> list[np.ndarray]:
@@ -578,3 +590,150 @@ class ZonalRack:
     def q_load_w(self, zones: Zones, supply_c: float, airflow_m3s: float) -> float:
         """Heat the RCU removes (W): rho*c_p*Phi_RCU*(theta_ret - theta_RCU)."""
         return self._rho_cp * airflow_m3s * (zones.return_c - supply_c)
+
+
+class HorizonPredictor:
+    """:meth:`ZonalRack.predict_horizon` from one state, power forecast and mask sequence.
+
+    Everything that does not depend on the candidate inputs (step coefficients, power terms,
+    the steady GPU rise) is computed once here; :meth:`predict` does the per-candidate work.
+    The GPUs of server i follow theta_g' = a*theta_g + (1 - a)*(cold_i + R*P_g + c): the part
+    driven by each GPU's own power and start (``_d``) is the same for every candidate, the
+    part driven by the cold zone is the same for every GPU of a server, so the hottest GPU of
+    a server is max_g(d_g) + e_i without looping over GPUs per candidate.
+    """
+
+    __slots__ = (
+        "_d_end",
+        "_d_max",
+        "_e_off",
+        "_keys",
+        "_masks",
+        "_n",
+        "_rack",
+        "_s_const",
+        "_ss_gpu_rise",
+        "_ss_gpu_rise_max",
+        "_ss_q",
+        "_steps",
+        "_xs0",
+        "k_n",
+        "steady",
+    )
+
+    def __init__(
+        self,
+        rack: ZonalRack,
+        state: RackState,
+        gpu_power_w: np.ndarray,
+        server_on: ArrayLike | None,
+        k_n: int,
+        dt_s: float,
+        steady: bool,
+        gpu_offset_c: np.ndarray | None,
+    ) -> None:
+        self._rack = rack
+        self._n = rack.n_servers
+        self.k_n = k_n
+        self.steady = steady
+        power = np.asarray(gpu_power_w, dtype=float)
+        self._masks = rack._horizon_masks(server_on, k_n)
+        self._keys = [on.tobytes() for on in self._masks]
+        self._steps = []
+        self._s_const = []
+        self._e_off = []
+        self._d_max = []
+        d = np.array(state.gpu_c, dtype=float)
+        for k in range(k_n):
+            on, key = self._masks[k], self._keys[k]
+            t = rack._step_terms(rack._mask_terms(on), on, key, dt_s)
+            p = power[k]
+            self._steps.append(t)
+            # theta' = a*theta + (1 - a)*target, target = cold + P/G (server), cold + R*P + c (GPU)
+            self._s_const.append(t.w_s_psum * p.sum(axis=1) + t.w_s_base)
+            d = t.a_g * d + t.w_g_power * p
+            if gpu_offset_c is not None:
+                d = d + t.w_g * gpu_offset_c
+            self._d_max.append(d.max(axis=1))
+            self._e_off.append(t.w_g_offset)
+        self._d_end = d
+        self._xs0 = np.array(state.server_c, dtype=float)
+        self._ss_q = self._ss_gpu_rise = self._ss_gpu_rise_max = None
+        if steady:
+            p = power[-1]
+            on = self._masks[-1]
+            m = rack._mask_terms(on)
+            self._ss_q = rack._server_power_w(p, on) / m.conductance_w_k
+            g = rack.params.gpu_thermal
+            rise = np.where(on[:, None], g.resistance_k_per_w * p + g.offset_k, 0.0)
+            if gpu_offset_c is not None:
+                rise = rise + gpu_offset_c
+            self._ss_gpu_rise = rise
+            self._ss_gpu_rise_max = rise.max(axis=1)
+
+    def predict(self, supply_c: np.ndarray, airflow_m3s: np.ndarray) -> HorizonPrediction:
+        """Predictions for (B, K) held inputs ``supply_c`` (deg C), ``airflow_m3s``."""
+        sup = np.asarray(supply_c, dtype=float)
+        air = np.asarray(airflow_m3s, dtype=float)
+        b_n, k_n = sup.shape
+        if k_n != self.k_n:
+            raise ValueError(f"predictor built for {self.k_n} samples, got {k_n}")
+        n = self._n
+        ops_of = self._rack._operator
+        cold0 = np.empty((b_n, k_n, n))
+        cold1 = np.empty((b_n, k_n, n))
+        ret0 = np.empty((b_n, k_n))
+        ret1 = np.empty((b_n, k_n))
+        gpu_max = np.empty((b_n, k_n, n))
+        xs = self._xs0
+        e = None  # (B, N) GPU temperatures above self._d, driven by the cold zones
+        ops: list[_Operator] = []
+        ks = km = None
+        shared = True
+        for k, col in enumerate(air.T.tolist()):
+            on, key = self._masks[k], self._keys[k]
+            ops = [ops_of(a, on, key) for a in col]
+            shared = all(op is ops[0] for op in ops)
+            if shared:
+                ks, km = ops[0].k_cr_supply, ops[0].k_cr_server.T  # (N+1,), (N, N+1)
+            else:
+                ks = np.stack([op.k_cr_supply for op in ops])  # (B, N+1)
+                km = np.stack([op.k_cr_server for op in ops])  # (B, N+1, N)
+            t = self._steps[k]
+            s_k = sup[:, k, None]
+            z0 = s_k * ks + (xs @ km if shared else (km @ xs[..., None])[..., 0])
+            c0 = z0[:, :n]
+            xs = t.a_s * xs + t.w_s * c0 + self._s_const[k]
+            g = t.w_g * c0 + self._e_off[k]
+            e = g if e is None else t.a_g * e + g
+            z1 = s_k * ks + (xs @ km if shared else (km @ xs[..., None])[..., 0])
+            cold0[:, k], cold1[:, k] = c0, z1[:, :n]
+            ret0[:, k], ret1[:, k] = z0[:, n], z1[:, n]
+            gpu_max[:, k] = e + self._d_max[k]
+        ss_cold = ss_ret = ss_gpu = ss_gpu_max = None
+        if self.steady:
+            s_last = sup[:, -1, None]
+            if shared:
+                rhs = s_last * ops[0].k_cold_supply + self._ss_q
+                srv = rhs @ ops[0].steady_inv.T
+                z = s_last * ks + srv @ km
+            else:
+                inv = np.stack([op.steady_inv for op in ops])
+                rhs = s_last * ks[:, :n] + self._ss_q
+                srv = (inv @ rhs[:, :, None])[:, :, 0]
+                z = s_last * ks + (km @ srv[:, :, None])[:, :, 0]
+            ss_cold, ss_ret = z[:, :n], z[:, n]
+            ss_gpu = ss_cold[:, :, None] + self._ss_gpu_rise
+            ss_gpu_max = ss_cold + self._ss_gpu_rise_max
+        return HorizonPrediction(
+            cold_start_c=cold0,
+            return_start_c=ret0,
+            cold_end_c=cold1,
+            return_end_c=ret1,
+            gpu_max_end_c=gpu_max,
+            gpu_end_c=self._d_end + e[:, :, None],
+            steady_cold_c=ss_cold,
+            steady_return_c=ss_ret,
+            steady_gpu_c=ss_gpu,
+            steady_gpu_max_c=ss_gpu_max,
+        )

@@ -27,7 +27,7 @@ from scipy.optimize import minimize
 
 from daemon.config import LimitsConfig, MpcConfig
 from simplant.cooling_power import fan_power_w
-from simplant.thermal import RackState, ZonalRack, Zones
+from simplant.thermal import HorizonPredictor, RackState, ZonalRack, Zones
 
 _FEAS_TOL_C = 1e-3
 
@@ -47,15 +47,79 @@ class MpcDecision:
     safe_mode: bool
 
 
-@dataclass(frozen=True, slots=True)
 class _Prediction:
-    objective_kw: float
-    cooling_w: np.ndarray  # (Np,) mean cooling power per sample
-    slack: np.ndarray  # constraint values, >= 0 when feasible (K)
-    cold_max_c: float
-    return_max_c: float
-    gpu_max_c: float
-    terminal: tuple[float, ...]  # (supply, airflow, GPU max, cold max, return) at steady state
+    """One candidate's prediction: objective, constraint slack, and (on demand) the maxima."""
+
+    __slots__ = ("_ctx", "_temps", "_u_last", "cooling_w", "objective_kw", "slack")
+
+    def __init__(
+        self,
+        objective_kw: float,
+        cooling_w: np.ndarray,
+        slack: np.ndarray,
+        temps: np.ndarray,
+        u_last: tuple[float, float],
+        ctx: _Context,
+    ) -> None:
+        self.objective_kw = objective_kw
+        self.cooling_w = cooling_w  # (Np,) mean cooling power per sample (W)
+        self.slack = slack  # constraint values, >= 0 when feasible (K)
+        self._temps = temps  # the constrained temperatures, bias-corrected (deg C)
+        self._u_last = u_last
+        self._ctx = ctx
+
+    def _max(self, seg: slice, empty: float) -> float:
+        v = self._temps[seg]
+        return float(v.max()) if v.size else empty
+
+    @property
+    def cold_max_c(self) -> float:
+        return self._max(self._ctx.seg_cold, -np.inf)
+
+    @property
+    def return_max_c(self) -> float:
+        return self._max(self._ctx.seg_return, -np.inf)
+
+    @property
+    def gpu_max_c(self) -> float:
+        return self._max(self._ctx.seg_gpu, -np.inf)
+
+    @property
+    def terminal(self) -> tuple[float, ...]:
+        """(supply, airflow, GPU max, cold max, return) at the steady state; () without it."""
+        c = self._ctx
+        if c.seg_ss_cold is None:
+            return ()
+        return (
+            *self._u_last,
+            self._max(c.seg_ss_gpu, np.nan),
+            self._max(c.seg_ss_cold, np.nan),
+            float(self._temps[c.seg_ss_return][0]),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class _Context:
+    """Per decision: the horizon predictor from the current state, and the constraint layout.
+
+    The constrained temperatures of a candidate form one vector (cold zones at the start, then
+    at the end of each sample; return at the start and end; the GPUs of powered-on servers;
+    then the steady cold zones, return and GPUs); slack = limit - temperature.
+    """
+
+    predictor: HorizonPredictor
+    gpu_cols: np.ndarray  # flat (sample, server) indices of powered-on servers
+    ss_cols: np.ndarray | None  # powered-on servers at the last sample (steady GPUs)
+    bias: np.ndarray  # added to the model's temperatures (measured - modelled), K
+    limit: np.ndarray  # per temperature, deg C (margins applied)
+    seg_cold: slice
+    seg_return: slice
+    seg_return_start: slice
+    seg_return_end: slice
+    seg_gpu: slice
+    seg_ss_cold: slice | None
+    seg_ss_return: slice | None
+    seg_ss_gpu: slice | None
 
 
 class CoolingMpc:
@@ -82,6 +146,14 @@ class CoolingMpc:
         self._last_obs: tuple[RackState, np.ndarray, np.ndarray] | None = None
         np_ = cfg.horizon_steps
         self._z_safe = np.tile([0.0, 1.0], np_)
+        # COP over the supply range (a quadratic: its ends and its vertex); inputs are clipped
+        # to the limits, so a positive minimum here makes the per-candidate check unnecessary.
+        cp = model.params.cooling_power
+        s_lo, s_hi = limits.supply_min_c, limits.supply_max_c
+        s_chk = [s_lo, s_hi]
+        if cp.cop_a2 != 0.0 and s_lo < -cp.cop_a1 / (2 * cp.cop_a2) < s_hi:
+            s_chk.append(-cp.cop_a1 / (2 * cp.cop_a2))
+        self._cop_positive = all((cp.cop_a2 * x + cp.cop_a1) * x + cp.cop_a0 > 0 for x in s_chk)
 
     def reset(self) -> None:
         """Forget the previous plan and the GPU bias estimate (next decision starts cold)."""
@@ -143,88 +215,98 @@ class CoolingMpc:
             return np.concatenate([on, np.repeat(on[-1:], np_ - on.shape[0], axis=0)])
         raise ValueError(f"server_on must have shape ({n},) or (Np, {n}); got {on.shape}")
 
-    def _predict_batch(
+    def _context(
         self,
-        zb: np.ndarray,
         state: RackState,
         power: np.ndarray,
         on: np.ndarray,
         bias_cold: np.ndarray,
         bias_ret: float,
         bias_gpu: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-        """Objective (B,) kW, slack (B, m) K (>= 0 feasible) and cooling (B, Np) W for B inputs."""
-        m, lim, cfg = self.model, self.limits, self.cfg
-        cp = m.params.cooling_power
+    ) -> _Context:
+        """Everything of one decision that does not depend on the candidate inputs."""
+        cfg, lim = self.cfg, self.limits
         margin = cfg.temp_margin_c
-        b_n = zb.shape[0]
-        u = self._lo + zb.reshape(b_n, -1, 2) * self._span  # (B, Np, 2)
-        sup, air = u[:, :, 0], u[:, :, 1]
-        h = m.predict_horizon(
+        np_, n = on.shape
+        pred = self.model.horizon_predictor(
             state,
-            sup,
-            air,
             power,
             on,
+            np_,
             cfg.sample_s,
             steady=cfg.terminal_steady_state,
             gpu_offset_c=bias_gpu if np.any(bias_gpu) else None,
         )
-        c0 = h.cold_start_c + bias_cold
-        c1 = h.cold_end_c + bias_cold
-        r0 = h.return_start_c + bias_ret
-        r1 = h.return_end_c + bias_ret
+        gpu_cols = np.flatnonzero(on.ravel())
+        cold, ret, gpu = lim.cold_max_c - margin, lim.return_max_c - margin, lim.gpu_max_c - margin
+        sizes = [2 * np_ * n, np_, np_, gpu_cols.size]
+        limits = [cold, ret, ret, gpu]
+        biases = [np.tile(bias_cold, 2 * np_), np.full(2 * np_, bias_ret), np.zeros(gpu_cols.size)]
+        ss_cols = None
+        if cfg.terminal_steady_state:
+            ss_cols = np.flatnonzero(on[-1])
+            sizes += [n, 1, ss_cols.size]
+            limits += [cold, ret, gpu]
+            biases += [bias_cold, np.array([bias_ret]), np.zeros(ss_cols.size)]
+        ends = np.cumsum(sizes).tolist()
+        seg = [slice(e - z, e) for z, e in zip(sizes, ends, strict=True)]
+        steady = cfg.terminal_steady_state
+        return _Context(
+            predictor=pred,
+            gpu_cols=gpu_cols,
+            ss_cols=ss_cols,
+            bias=np.concatenate(biases).astype(float),
+            limit=np.repeat(limits, sizes).astype(float),
+            seg_cold=seg[0],
+            seg_return=slice(seg[1].start, seg[2].stop),
+            seg_return_start=seg[1],
+            seg_return_end=seg[2],
+            seg_gpu=seg[3],
+            seg_ss_cold=seg[4] if steady else None,
+            seg_ss_return=seg[5] if steady else None,
+            seg_ss_gpu=seg[6] if steady else None,
+        )
+
+    def _predict_batch(
+        self, zb: np.ndarray, ctx: _Context
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Objective (B,) kW, slack (B, m) K (>= 0 feasible), cooling (B, Np) W, the constrained
+        temperatures (B, m) deg C and the inputs (B, Np, 2) for B normalised inputs in [0, 1]."""
+        m = self.model
+        cp = m.params.cooling_power
+        b_n = zb.shape[0]
+        u = self._lo + zb.reshape(b_n, -1, 2) * self._span  # (B, Np, 2)
+        sup, air = u[:, :, 0], u[:, :, 1]
+        h = ctx.predictor.predict(sup, air)
+        parts = [
+            h.cold_start_c.reshape(b_n, -1),
+            h.cold_end_c.reshape(b_n, -1),
+            h.return_start_c,
+            h.return_end_c,
+            h.gpu_max_end_c.reshape(b_n, -1)[:, ctx.gpu_cols],
+        ]
+        if ctx.ss_cols is not None:
+            parts += [
+                h.steady_cold_c,
+                h.steady_return_c[:, None],
+                h.steady_gpu_max_c[:, ctx.ss_cols],
+            ]
+        temps = np.concatenate(parts, axis=1) + ctx.bias
+        r0, r1 = temps[:, ctx.seg_return_start], temps[:, ctx.seg_return_end]
         # Trapezoid of the cooling power over each sample (source + fan), paper eqs. 5-8.
         cop = (cp.cop_a2 * sup + cp.cop_a1) * sup + cp.cop_a0
-        if np.any(cop <= 0.0):
+        if not self._cop_positive and np.any(cop <= 0.0):
             raise ValueError("COP <= 0 inside the supply limits; check plant.cooling_power.cop_*")
         rho_cp = m.params.air.rho_cp_j_m3k
         q = 0.5 * (np.maximum(r0 - sup, 0.0) + np.maximum(r1 - sup, 0.0)) * rho_cp * air
         cooling = q / cop + np.asarray(fan_power_w(air, cp))
         objective = cooling.sum(axis=1) / 1000.0
-        cold_lim = lim.cold_max_c - margin
-        ret_lim = lim.return_max_c - margin
-        gpu_lim = lim.gpu_max_c - margin
-        # GPUs of powered-on servers, per sample (on: (Np, N)).
-        gpu = np.concatenate([h.gpu_max_end_c[:, k, on[k]] for k in range(on.shape[0])], axis=1)
-        parts = [
-            (cold_lim - c0).reshape(b_n, -1),
-            (cold_lim - c1).reshape(b_n, -1),
-            ret_lim - r0,
-            ret_lim - r1,
-            gpu_lim - gpu,
-        ]
-        diag = {
-            "cold_max_c": np.maximum(c0.max(axis=(1, 2)), c1.max(axis=(1, 2))),
-            "return_max_c": np.maximum(r0.max(axis=1), r1.max(axis=1)),
-            "gpu_max_c": gpu.max(axis=1) if gpu.size else np.full(b_n, -np.inf),
-        }
-        if cfg.terminal_steady_state:
-            ss_cold = h.steady_cold_c + bias_cold
-            ss_ret = h.steady_return_c + bias_ret
-            ss_gpu = h.steady_gpu_c[:, on[-1]].max(axis=2)  # (B, N_on)
-            parts += [cold_lim - ss_cold, (ret_lim - ss_ret)[:, None], gpu_lim - ss_gpu]
-            diag["terminal"] = (
-                sup[:, -1],
-                air[:, -1],
-                ss_gpu.max(axis=1) if ss_gpu.size else np.full(b_n, np.nan),
-                ss_cold.max(axis=1),
-                ss_ret,
-            )
-        return objective, np.concatenate(parts, axis=1), cooling, diag
+        return objective, ctx.limit - temps, cooling, temps, u
 
-    def _predict(self, z: np.ndarray, *args) -> _Prediction:
-        obj, slack, cooling, d = self._predict_batch(z[None, :], *args)
-        terminal = tuple(float(v[0]) for v in d["terminal"]) if "terminal" in d else ()
-        return _Prediction(
-            objective_kw=float(obj[0]),
-            cooling_w=cooling[0],
-            slack=slack[0],
-            cold_max_c=float(d["cold_max_c"][0]),
-            return_max_c=float(d["return_max_c"][0]),
-            gpu_max_c=float(d["gpu_max_c"][0]),
-            terminal=terminal,
-        )
+    def _predict(self, z: np.ndarray, ctx: _Context) -> _Prediction:
+        obj, slack, cooling, temps, u = self._predict_batch(z[None, :], ctx)
+        u_last = (float(u[0, -1, 0]), float(u[0, -1, 1]))
+        return _Prediction(float(obj[0]), cooling[0], slack[0], temps[0], u_last, ctx)
 
     def _moves(self, z: np.ndarray, z_prev: np.ndarray | None) -> np.ndarray:
         zz = z.reshape(-1, 2)
@@ -318,7 +400,7 @@ class CoolingMpc:
                 ap = None if applied_power_w is None else self._forecast(applied_power_w)[0]
                 self._update_gpu_bias(state, previous_u, elapsed_s, ap)
         self._last_obs = (state.copy(), power[0].copy(), on.copy())
-        args = (state, power, on_h, bias_cold, bias_ret, self.gpu_bias_c)
+        args = (self._context(state, power, on_h, bias_cold, bias_ret, self.gpu_bias_c),)
 
         # 1. Is the problem feasible at all? Maximum cooling is the most feasible input.
         safe_pred = self._predict(self._z_safe, *args)
@@ -368,7 +450,7 @@ class CoolingMpc:
                 base = evaluate(z)
                 steps = np.where(z + cfg.fd_step <= 1.0, cfg.fd_step, -cfg.fd_step)
                 zb = np.clip(z[None, :] + np.diag(steps), 0.0, 1.0)
-                obj_b, slack_b, _, _ = self._predict_batch(zb, *args)
+                obj_b, slack_b, _, _, _ = self._predict_batch(zb, *args)
                 jf = (obj_b - base.objective_kw) / steps
                 jg = ((slack_b - base.slack[None, :]) / steps[:, None]).T
                 mv_grad = np.zeros(z.size)
