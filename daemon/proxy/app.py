@@ -463,8 +463,12 @@ class ProxyApp:
         every = self.progress_every
         next_progress = every
         job_id = st.job.job_id
+        readany = resp.content.readany
         try:
-            async for data in resp.content.iter_any():
+            while True:
+                data = await readany()
+                if not data:
+                    break
                 if tail:
                     data = tail + data
                     tail = b""
