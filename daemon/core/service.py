@@ -550,8 +550,11 @@ class Daemon:
         period = ctl.sample_s
         last = self.clock.now_s()
         while True:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._rack_changed.wait(), period)
+            waiter = asyncio.ensure_future(self._rack_changed.wait())
+            try:  # the sample period, or earlier when the rack changed
+                await asyncio.wait({waiter}, timeout=period)
+            finally:
+                waiter.cancel()
             self._rack_changed.clear()
             now = self.clock.now_s()
             elapsed = max(now - last, 1e-3)
