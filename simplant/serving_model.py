@@ -434,7 +434,7 @@ class PoolBank:
 
     def admit_many(
         self,
-        pool_idx: np.ndarray,
+        pool_idx: np.ndarray | int,
         job_ids: np.ndarray,
         arrival_s: np.ndarray,
         ctx_tokens: np.ndarray,
@@ -442,33 +442,50 @@ class PoolBank:
     ) -> None:
         """:meth:`admit` for many jobs at once, in array order (same queue as per-job calls).
 
-        All arguments are aligned 1-D arrays (or sequences); ``arrival_s`` is each job's
-        eligibility time (s). Every pool must be active; nothing is queued otherwise.
+        ``job_ids``, ``arrival_s`` (each job's eligibility time, s), ``ctx_tokens`` and
+        ``gen_tokens`` are aligned 1-D arrays; ``pool_idx`` is one pool for all or an aligned
+        integer array. Every pool must be active; nothing is queued otherwise.
         """
-        p = np.asarray(pool_idx)
-        k = p.size
-        cols = (job_ids, arrival_s, ctx_tokens, gen_tokens)
-        if p.ndim != 1 or any(np.shape(c) != (k,) for c in cols):
+        cols = [np.asarray(c, dtype=float) for c in (job_ids, arrival_s, ctx_tokens, gen_tokens)]
+        k = cols[0].shape[0] if cols[0].ndim == 1 else -1
+        if k < 0 or any(c.shape != (k,) for c in cols):
             raise ValueError("admit_many needs aligned 1-D arrays of one length")
-        if k == 0:
-            return
-        pi = p.astype(np.int64)
-        if not np.array_equal(pi, p):
-            raise ValueError("pool indices must be integers")
-        lo, hi = int(pi.min()), int(pi.max())
-        if lo < 0 or hi >= self.n_pools or not bool(self.active[pi].all()):
-            bad = pi[(pi < 0) | (pi >= self.n_pools)]
-            if bad.size == 0:
-                bad = pi[~self.active[pi]]
-            raise ValueError(f"pool {int(bad[0])} is not an active pool")
-        block = np.empty((k, 5))
-        block[:, 0] = pi
+        if np.ndim(pool_idx) == 0:
+            i = int(pool_idx)
+            if i != pool_idx:
+                raise ValueError("pool indices must be integers")
+            if not 0 <= i < self.n_pools or not self._active[i]:
+                raise ValueError(f"pool {i} is not an active pool")
+            if k == 0:
+                return
+            block = np.empty((k, 5))
+            block[:, 0] = i
+            self._n_in[i] += k
+        else:
+            p = np.asarray(pool_idx)
+            if p.shape != (k,):
+                raise ValueError("admit_many needs aligned 1-D arrays of one length")
+            if k == 0:
+                return
+            pi = p.astype(np.int64)
+            if p.dtype.kind not in "iu" and not np.array_equal(pi, p):
+                raise ValueError("pool indices must be integers")
+            n = self.n_pools
+            cnt = np.bincount(pi - pi.min(), minlength=1)  # also fine for negative indices
+            lo = int(pi.min())
+            if lo < 0 or lo + cnt.size > n or bool(cnt[~self.active[lo : lo + cnt.size]].any()):
+                bad = pi[(pi < 0) | (pi >= n)]
+                if bad.size == 0:
+                    bad = pi[~self.active[pi]]
+                raise ValueError(f"pool {int(bad[0])} is not an active pool")
+            block = np.empty((k, 5))
+            block[:, 0] = pi
+            n_in = self._n_in
+            for j, c in enumerate(cnt.tolist(), start=lo):
+                n_in[j] += c
         for j, c in enumerate(cols, start=1):
             block[:, j] = c
         self._pending.frombytes(block.tobytes())
-        cnt = np.bincount(pi, minlength=self.n_pools)
-        for i in np.flatnonzero(cnt).tolist():
-            self._n_in[i] += int(cnt[i])
 
     def _take_pending(self) -> None:
         """Move the jobs admitted since the last step into the waiting queue (vectorized)."""

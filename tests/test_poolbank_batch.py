@@ -57,9 +57,15 @@ def _run(model, batch: bool, seed: int, dt_s: float = 5.0) -> list[StepResult]:
                 bank.admit_many(
                     p[part], ids[sel][part], arrival[part], ctx[sel][part], gen[sel][part]
                 )
+            if step % 7 == 0 and order.size:  # one pool as a scalar: the adapter's form
+                q = int(p[order[-1]])
+                bank.admit_many(q, np.array([10**7 + step]), [t], [300], [20])
         else:
             for q, jid, a, c, g in zip(p, ids[sel], arrival, ctx[sel], gen[sel], strict=True):
                 bank.admit(int(q), int(jid), float(a), int(c), int(g))
+            if step % 7 == 0 and sel.size:
+                q = int(p[np.argsort(p, kind="stable")[-1]])
+                bank.admit(q, 10**7 + step, t, 300, 20)
         out.append(bank.advance(t, dt_s, clocks[step]))
         t += dt_s
     return out
@@ -113,6 +119,10 @@ def test_admit_many_rejects_bad_input_and_queues_nothing(model) -> None:
         bank.admit_many(np.array([0, 0]), one, one, np.ones(3), one)
     with pytest.raises(ValueError, match="integers"):
         bank.admit_many(np.array([0.5, 0.0]), one, one, one, one)
+    with pytest.raises(ValueError, match="pool 1 is not an active pool"):
+        bank.admit_many(1, one, one, one, one)
+    with pytest.raises(ValueError, match="pool 7 is not an active pool"):
+        bank.admit_many(7, one, one, one, one)
     bank.admit_many(np.zeros(0, dtype=np.int64), [], [], [], [])
     assert bank.in_flight(0) == 0
     r = bank.advance(0.0, 5.0, np.full(3, 1312.0))
