@@ -11,6 +11,8 @@ import asyncio
 import contextlib
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from adapters.serving.base import (
     PoolSpec,
     PoolState,
@@ -140,6 +142,23 @@ class SimServingBackend(ServingBackend):
         admit = self._world.bank.admit
         for j, a, c, g in zip(job_ids, arrival_s, ctx, gen, strict=True):
             admit(slot, j, a, c, g)
+
+    def submit_many(
+        self,
+        counts: dict[str, int],
+        slots: np.ndarray,
+        job_ids: np.ndarray,
+        arrival_s: np.ndarray,
+        ctx: np.ndarray,
+        gen: np.ndarray,
+    ) -> None:
+        """Jobs of several pools at once (``slots`` from :meth:`slot_of`), in arrival order."""
+        for pool_id, n in counts.items():
+            st = self._status[pool_id]
+            if st.state not in (PoolState.READY, PoolState.DRAINING):
+                raise ServingError(f"pool {pool_id} is {st.state.value}, cannot take jobs")
+            st.in_flight += n
+        self._world.bank.admit_many(slots, job_ids, arrival_s, ctx, gen)
 
     def jobs_done(self, pool_id: str, n: int) -> None:
         st = self._status.get(pool_id)

@@ -80,6 +80,7 @@ class JobPath:
     _jobs: dict[int, _Job] = field(default_factory=dict)
     _order: list[str] = field(default_factory=list)
     _dispatcher: OnlineDispatcher | None = None
+    _disp_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
     admitted: int = 0
     finished: int = 0
     by_index: list[PoolEntry | None] = field(default_factory=list)
@@ -131,6 +132,9 @@ class JobPath:
             self._dispatcher = OnlineDispatcher(caps, draining=draining)
         else:
             self._dispatcher.set_capacities(caps, draining=draining)
+        self._disp_index = np.array(
+            [self.pools[i].index for i in self._dispatcher.pools], dtype=np.int32
+        )
 
     def _apply(self, p: PoolEntry, clock_mhz: int | None) -> None:
         if clock_mhz is not None and clock_mhz != p.clock_mhz:
@@ -201,9 +205,7 @@ class JobPath:
         if k == 0 or self._dispatcher is None:
             return out
         try:
-            assign = self._dispatcher.assign
-            pools = self.pools
-            out[:] = [pools[assign()].index for _ in range(k)]
+            out[:] = self._disp_index[self._dispatcher.assign_indices(k)]
         except NoEligiblePoolError:
             return out
         need = int(np.max(job_ids)) + 1

@@ -241,7 +241,15 @@ class Forecaster:
                 f"lstm needs {cfg.lstm_min_history_steps} complete steps of history, have {n_valid}"
             )
         else:
-            out = self._lstm_rollout(k0, ctx, gen, gap, n_ahead)
+            # complete steps only change once a step: memoise the rollout (the daemon asks for
+            # several horizons per step; an LSTM call costs tens of ms on a busy CPU)
+            key = (k0, len(ctx), n_ahead, float(ctx[-1]), float(gen[-1]), int(gap.sum()))
+            memo = self.__dict__.setdefault("_lstm_memo", {})
+            if key not in memo:
+                if len(memo) > 64:
+                    memo.clear()
+                memo[key] = self._lstm_rollout(k0, ctx, gen, gap, n_ahead)
+            out = memo[key]
             if out is not None:
                 return out, "lstm", f"lstm ({self.model_note}; {n_valid} steps of history)"
             reasons.append("lstm output was not finite and non-negative")

@@ -122,10 +122,10 @@ def _transitions(r: PolicyResult) -> tuple[float, float]:
     if t.size < 4:
         return 0.5, 0.5
     step_h = float(np.median(np.diff(t))) or 1 / 120
-    w = max(1, round(1.0 / step_h))
-    d = comp[w:] - comp[:-w] if comp.size > w else np.diff(comp)
-    rise = float(t[int(np.argmax(d)) + w // 2]) if d.size else 0.5
-    fall = float(t[int(np.argmin(d)) + w // 2]) if d.size else 0.5
+    w = max(1, min(round(1.0 / step_h), t.size - 1))
+    d = comp[w:] - comp[:-w]
+    rise = float(t[int(np.argmax(d)) + w // 2])
+    fall = float(t[int(np.argmin(d)) + w // 2])
     return rise, fall
 
 

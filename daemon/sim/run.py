@@ -104,6 +104,20 @@ def make_forecast(cfg: CoolserveConfig, history: DemandHistory, oracle: OracleDe
     return HistoryForecaster(cfg, history)
 
 
+def _single_thread_torch() -> None:
+    """One simulated rack per core: the forecaster's tiny LSTM runs fastest on one thread, and
+    several threads per policy process only contend (policies run in parallel processes)."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    if torch is None:
+        try:
+            import torch
+        except ImportError:  # pragma: no cover
+            return
+    torch.set_num_threads(1)
+
+
 def run_policy(
     cfg: CoolserveConfig,
     policy: Policy,
@@ -114,6 +128,7 @@ def run_policy(
     """Simulate ``trace`` under ``policy``; deterministic for a given seed."""
     opts = opts or SimOptions()
     profile = profile or load_default_profile()
+    _single_thread_torch()
     t0 = time.perf_counter()
     res = run_virtual(_run(cfg, policy, trace, opts, profile))
     res.wall_s = time.perf_counter() - t0
@@ -212,15 +227,17 @@ async def _run(
             admit_s[todo] = t
             job_pidx[todo] = pidx
             in_flight += todo.size
-            for pi in np.unique(pidx).tolist():
-                sel = todo[pidx == pi]
-                pid = jobs.by_index[pi].pool_id
-                serving.submit_batch(
-                    pid,
-                    sel.tolist(),
-                    np.maximum(arr[sel], t).tolist(),
-                    ctx_all[sel].tolist(),
-                    gen_all[sel].tolist(),
+            if todo.size:
+                cnt = np.bincount(pidx)
+                counts = {pool_ids[pi]: int(c) for pi, c in enumerate(cnt.tolist()) if c}
+                slots = np.array(
+                    [
+                        serving.slot_of(pool_ids[pi]) if c else -1
+                        for pi, c in enumerate(cnt.tolist())
+                    ]
+                )[pidx]
+                serving.submit_many(
+                    counts, slots, todo, np.maximum(arr[todo], t), ctx_all[todo], gen_all[todo]
                 )
         res = world.step(dt)
         t_after = t + dt
