@@ -89,6 +89,7 @@ class Forecaster:
         self._ridge_key: tuple[int, int] | None = None
         self._last: tuple[Source, str] | None = None
         self._recent: list[tuple[float, float, float]] = []  # (t_start_s, duration_s, tokens)
+        self._lstm_memo: dict[tuple[int, int, int], list[float] | None] = {}
 
     # ----------------------------------------------------------------------- construction
 
@@ -243,8 +244,8 @@ class Forecaster:
         else:
             # complete steps only change once a step: memoise the rollout (the daemon asks for
             # several horizons per step; an LSTM call costs tens of ms on a busy CPU)
-            key = (k0, len(ctx), n_ahead, float(ctx[-1]), float(gen[-1]), int(gap.sum()))
-            memo = self.__dict__.setdefault("_lstm_memo", {})
+            key = (k0, n_ahead, hash((ctx.tobytes(), gen.tobytes(), gap.tobytes())))
+            memo = self._lstm_memo
             if key not in memo:
                 if len(memo) > 64:
                     memo.clear()
