@@ -308,11 +308,16 @@ class CoolingMpc:
         u_last = (float(u[0, -1, 0]), float(u[0, -1, 1]))
         return _Prediction(float(obj[0]), cooling[0], slack[0], temps[0], u_last, ctx)
 
-    def _moves(self, z: np.ndarray, z_prev: np.ndarray | None) -> np.ndarray:
-        zz = z.reshape(-1, 2)
+    def _move_matrix(self, np_: int, z_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Moves between consecutive inputs (and from ``z_prev``) as ``d @ z - d0``."""
+        nz = 2 * np_
+        eye = np.eye(nz)
+        d = eye[2:] - eye[:-2]
+        d0 = np.zeros(nz - 2)
         if z_prev is not None:
-            zz = np.vstack([z_prev, zz])
-        return np.diff(zz, axis=0).ravel()
+            d = np.vstack([eye[:2], d])
+            d0 = np.concatenate([np.asarray(z_prev, dtype=float), d0])
+        return d, d0
 
     def _slew_matrix(self, np_: int, z_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Linear slew constraints  b + A z >= 0  in normalised units."""
@@ -418,29 +423,40 @@ class CoolingMpc:
         z0 = self._project_slew(z0, z_prev)
 
         a_slew, b_slew = self._slew_matrix(np_, z_prev)
-        cache: dict[str, object] = {}
+        d_mv, d0_mv = self._move_matrix(np_, z_prev)  # moves = d_mv @ z - d0_mv
+        w_mv = cfg.move_penalty_kw
+        cache: dict[bytes, _Prediction] = {}  # by the clipped input
+        last: dict[str, object] = {}
 
         best: dict[str, object] = {}
 
+        def clip01(z: np.ndarray) -> np.ndarray:
+            return np.minimum(np.maximum(z, 0.0), 1.0)
+
         def evaluate(z: np.ndarray) -> _Prediction:
             key = z.tobytes()
-            if cache.get("key") != key:
-                zc = np.clip(z, 0.0, 1.0)
+            if last.get("key") == key:
+                return last["pred"]  # type: ignore[return-value]
+            zc = clip01(z)
+            ckey = zc.tobytes()
+            pred = cache.get(ckey)
+            if pred is None:
                 pred = self._predict(zc, *args)
-                cache["key"], cache["pred"] = key, pred
+                cache[ckey] = pred
                 # Remember the best verified-feasible point the solver has visited.
                 if pred.slack.min() >= -_FEAS_TOL_C and (
                     a_slew.shape[0] == 0 or float((b_slew + a_slew @ zc).min()) >= -1e-9
                 ):
-                    mv = self._moves(zc, z_prev)
-                    f = pred.objective_kw + cfg.move_penalty_kw * float(mv @ mv)
+                    mv = d_mv @ zc - d0_mv
+                    f = pred.objective_kw + w_mv * float(mv @ mv)
                     if f < best.get("f", np.inf):  # type: ignore[operator]
                         best["f"], best["z"] = f, zc
-            return cache["pred"]  # type: ignore[return-value]
+            last["key"], last["pred"] = key, pred
+            return pred
 
         def objective(z: np.ndarray) -> float:
-            mv = self._moves(z, z_prev)
-            return evaluate(z).objective_kw + cfg.move_penalty_kw * float(mv @ mv)
+            mv = d_mv @ z - d0_mv
+            return evaluate(z).objective_kw + w_mv * float(mv @ mv)
 
         jcache: dict[str, object] = {}
 
@@ -449,23 +465,14 @@ class CoolingMpc:
             if jcache.get("key") != key:
                 base = evaluate(z)
                 steps = np.where(z + cfg.fd_step <= 1.0, cfg.fd_step, -cfg.fd_step)
-                zb = np.clip(z[None, :] + np.diag(steps), 0.0, 1.0)
+                zb = clip01(z[None, :] + np.diag(steps))
                 obj_b, slack_b, _, _, _ = self._predict_batch(zb, *args)
                 jf = (obj_b - base.objective_kw) / steps
                 jg = ((slack_b - base.slack[None, :]) / steps[:, None]).T
-                mv_grad = np.zeros(z.size)
-                if cfg.move_penalty_kw > 0.0:
-                    zz = z.reshape(-1, 2)
-                    prev = z_prev if z_prev is not None else None
-                    for k in range(zz.shape[0]):
-                        ref = zz[k - 1] if k > 0 else prev
-                        if ref is not None:
-                            d = zz[k] - ref
-                            mv_grad[2 * k : 2 * k + 2] += 2.0 * cfg.move_penalty_kw * d
-                            if k > 0:
-                                mv_grad[2 * (k - 1) : 2 * k] -= 2.0 * cfg.move_penalty_kw * d
+                if w_mv > 0.0:
+                    jf = jf + (2.0 * w_mv) * (d_mv.T @ (d_mv @ z - d0_mv))
                 jcache["key"] = key
-                jcache["val"] = (jf + mv_grad, jg)
+                jcache["val"] = (jf, jg)
             return jcache["val"]  # type: ignore[return-value]
 
         constraints = [
@@ -500,8 +507,8 @@ class CoolingMpc:
             except (ValueError, np.linalg.LinAlgError, FloatingPointError) as e:
                 return self._safe(f"solver error: {e}", safe_pred, iterations)
             iterations += int(res.nit)
-            z = np.clip(res.x, 0.0, 1.0)
-            pred = self._predict(z, *args)
+            z = clip01(res.x)
+            pred = cache.get(z.tobytes()) or self._predict(z, *args)
             slew_ok = a_slew.shape[0] == 0 or float((b_slew + a_slew @ z).min()) >= -1e-6
             if res.success and pred.slack.min() >= -_FEAS_TOL_C and slew_ok:
                 reason = "optimal" if attempt == 0 else "optimal (second start)"
@@ -510,7 +517,7 @@ class CoolingMpc:
                 # Not converged, but the solver visited points meeting every predicted
                 # constraint; the best of them is as safe as the safe setpoint and cheaper.
                 z = best["z"]  # type: ignore[assignment]
-                pred = self._predict(z, *args)
+                pred = cache.get(z.tobytes()) or self._predict(z, *args)
                 reason = f"solver stopped ({res.message}); best feasible point visited"
                 break
         else:
