@@ -147,7 +147,11 @@ class _Operator:
         """(I - k_cold_server)^-1: maps the steady right-hand side to server temperatures."""
         if not self._steady_inv:
             n = self.k_cold_server.shape[0]
-            self._steady_inv.append(np.linalg.inv(np.eye(n) - self.k_cold_server))
+            eye = np.eye(n)
+            _, _, inv, info = _dgesv(eye - self.k_cold_server, eye)
+            if info != 0:  # pragma: no cover - a server always exchanges heat with its zone
+                raise RuntimeError(f"steady state is singular (info {info})")
+            self._steady_inv.append(inv)
         return self._steady_inv[0]
 
 
