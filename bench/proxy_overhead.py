@@ -180,13 +180,14 @@ async def _bench(repeats: int, quick: bool, nice: int, layout: str, rt: bool) ->
             "repeats": repeats,
             "nice": applied,
             "proxy_sched_fifo": rt and bool(shutil.which("chrt")),
+            "loadavg_1min_at_start": os.getloadavg()[0],
         }
         conn = aiohttp.TCPConnector(limit=0)
         async with aiohttp.ClientSession(connector=conn) as session:
             await _stream_batch(session, direct, 8, 5, body.encode())  # warm-up
             await _stream_batch(session, via, 8, 5, body.encode())
             for c in LEVELS:
-                per_worker = {1: 150, 32: 12, 256: 4}[c] // (3 if quick else 1) or 1
+                per_worker = {1: 150, 32: 40, 256: 4}[c] // (3 if quick else 1) or 1
                 runs: dict[str, list[tuple[float, float]]] = {"direct": [], "proxy": []}
                 for r in range(repeats):
                     order = [("direct", direct), ("proxy", via)]
