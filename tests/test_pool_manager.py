@@ -176,3 +176,29 @@ vllm:generation_tokens_total{engine="0",model_name="m"} 40.0
     assert (st.prompt_tokens_total, st.generation_tokens_total) == (100.0, 40.0)
     with pytest.raises(ServingError):
         parse_vllm_metrics("vllm:x{ 1 2 3")
+
+
+async def test_executes_a_real_smart_switch_plan_under_load(env):
+    from daemon.controllers.smart_switch import plan_switch
+
+    backend, router, mgr, url = env
+    first = plan_switch([], {2: 2}, active_servers=[0], gpus_per_server=8, n_servers=1)
+    res = await mgr.execute(first)
+    assert res.ok and len(res.started) == 2 and sorted(router.accepting()) == sorted(res.started)
+    current = [p.spec for p in backend.pools()]
+    plan = plan_switch(current, {4: 1, 2: 1}, active_servers=[0], gpus_per_server=8, n_servers=1)
+    assert plan.feasible and plan.starts
+    stop = asyncio.Event()
+    results: list = []
+    load = asyncio.create_task(_load(url, stop, results))
+    await asyncio.sleep(0.2)
+    res = await mgr.execute(plan)
+    await asyncio.sleep(0.2)
+    stop.set()
+    await load
+    assert res.ok, res.error
+    assert results and all(ok for ok, _, _ in results)
+    assert sorted((p.spec.tp, p.spec.gpu_indices) for p in backend.pools()) == sorted(
+        (p.tp, p.gpu_indices) for p in plan.final_pools
+    )
+    assert sorted(r.pool_id for r in router.routes()) == sorted(p.pool_id for p in plan.final_pools)
