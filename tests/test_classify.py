@@ -17,6 +17,7 @@ from daemon.classify.confusion import (
     SHAREGPT_CLASS_SHARES,
     measured_confusion,
     metrics,
+    sample_predicted,
 )
 from daemon.classify.dataset import DataError, Example, labels, load_examples
 from daemon.classify.features import RequestFeatures
@@ -328,6 +329,13 @@ def test_measured_confusion_of_each_kind(tmp_path):
     np.testing.assert_allclose(length.sum(axis=1), 1.0)
 
 
+def test_sample_predicted_follows_the_confusion_row():
+    rng = np.random.default_rng(0)
+    draws = np.array([sample_predicted(2, DEFAULT_CONFUSION, rng) for _ in range(4000)])
+    share = np.bincount(draws, minlength=3) / len(draws)
+    np.testing.assert_allclose(share, DEFAULT_CONFUSION[2], atol=0.03)
+
+
 # --- data and CLI ------------------------------------------------------------------------------
 
 
@@ -373,6 +381,8 @@ def test_cli_train_tfidf_then_eval_json(tmp_path, capsys):
     assert res["simulated_max_tokens"]["simulated"] is True
     sim = res["simulated_client_history"]
     assert sim["repeat_requests"] == 60  # 30 clients x 3 turns, first turn unseen
+    assert main(["classifier", "predict", "hello", "--model", str(out), "--max-tokens", "50"]) == 0
+    assert "'predicted': 'S'" in capsys.readouterr().out
     assert main(["classifier", "eval", "--data", str(tmp_path / "no.jsonl"), "--json"]) == 2
     assert (
         main(["classifier", "eval", "--data", str(data), "--model", str(tmp_path / "x.npz")]) == 2

@@ -2,7 +2,8 @@
 request signals the data lacks (``max_tokens``, client history).
 
 Latency is per request at batch 1 through :class:`RequestClassifier` (feature extraction, model,
-blending), wall clock, after a few warm-up requests.
+blending), wall clock, after a few warm-up requests; the calling thread's CPU time is reported
+beside it.
 """
 
 from __future__ import annotations
@@ -36,16 +37,22 @@ def evaluate(
     n_lat = len(reqs) if latency_examples is None else min(latency_examples, len(reqs))
     probs = np.zeros((len(reqs), 3))
     lat_ms = np.zeros(n_lat)
+    cpu_ms = np.zeros(n_lat)
     for i, r in enumerate(reqs):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         probs[i] = rc.classify(r).as_array()
         if i < n_lat:
             lat_ms[i] = (time.perf_counter() - t0) * 1000.0
+            cpu_ms[i] = (time.thread_time() - c0) * 1000.0
     y = labels(list(examples), thresholds)
     out: dict[str, Any] = metrics(y, probs.argmax(axis=1))
     out["latency_p50_ms"] = float(np.percentile(lat_ms, 50))
     out["latency_p99_ms"] = float(np.percentile(lat_ms, 99))
     out["latency_n"] = n_lat
+    # CPU time of the calling thread: separates the classifier's cost from waiting for a core on
+    # a loaded machine (torch's intra-op threads are not counted; wall latency is the target).
+    out["cpu_p50_ms"] = float(np.percentile(cpu_ms, 50))
+    out["cpu_p99_ms"] = float(np.percentile(cpu_ms, 99))
     out["majority_accuracy"] = float(np.bincount(y, minlength=3).max() / len(y))
     return out, probs
 

@@ -13,6 +13,7 @@ scikit-learn.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import re
@@ -58,7 +59,8 @@ class TfidfOptions:
     min_df_chars: int = 5
     max_words: int = 40_000
     max_chars: int = 60_000
-    max_text_chars: int = 4000  # head of the prompt that n-grams are taken from
+    max_text_chars: int = 4000  # head of the prompt that word n-grams are taken from
+    max_char_text_chars: int = 1500  # head that character n-grams are taken from (latency)
     l2: float = 1e-4  # penalty on the mean cross entropy
     max_iter: int = 300
 
@@ -72,10 +74,10 @@ def words(text: str, opt: TfidfOptions) -> list[str]:
 
 
 def char_grams(text: str, opt: TfidfOptions) -> list[str]:
-    s = " " + _WS_RE.sub(" ", text[: opt.max_text_chars].lower()).strip() + " "
+    s = " " + _WS_RE.sub(" ", text[: opt.max_char_text_chars].lower()).strip() + " "
     out: list[str] = []
     for n in range(opt.char_min, opt.char_max + 1):
-        out.extend(s[i : i + n] for i in range(len(s) - n + 1))
+        out += [s[i : i + n] for i in range(len(s) - n + 1)]
     return out
 
 
@@ -83,7 +85,7 @@ def dense_features(text: str) -> np.ndarray:
     """Length/shape features of a prompt (see :data:`DENSE_NAMES`), unscaled."""
     n_chars = len(text)
     n_words = len(text.split())
-    digits = sum(c.isdigit() for c in text[:4000])
+    digits = sum(map(str.isdigit, text[:4000]))
     stripped = text.rstrip()
     return np.array(
         [
@@ -102,11 +104,11 @@ def dense_features(text: str) -> np.ndarray:
 def _tfidf_row(
     grams: Iterable[str], vocab: dict[str, int], idf: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    counts = Counter(g for g in grams if g in vocab)
-    if not counts:
+    ids = np.fromiter(map(vocab.get, grams, itertools.repeat(-1)), dtype=np.int64)
+    ids = ids[ids >= 0]
+    if not len(ids):
         return np.zeros(0, dtype=np.int64), np.zeros(0)
-    idx = np.fromiter((vocab[g] for g in counts), dtype=np.int64, count=len(counts))
-    tf = np.fromiter(counts.values(), dtype=float, count=len(counts))
+    idx, tf = np.unique(ids, return_counts=True)
     val = (1.0 + np.log(tf)) * idf[idx]
     val /= np.linalg.norm(val)
     return idx, val
