@@ -2,6 +2,7 @@
 
 ``--mode seeds``: train the configured LSTM recipe with several seed sets on the training
 range and report test-tail MAPE / nRMSE (mean and each) next to the baselines.
+``--mode substep``: the next-10-min forecast through the runtime Forecaster (see _substep).
 ``--mode select``: choose among a small grid of LSTM variants by rolling-origin validation
 *inside the training range only* (the test tail is never read), printing each variant's mean
 validation MAPE / nRMSE over the folds.
@@ -143,9 +144,10 @@ def _substep(args) -> dict:
     """Sub-step horizon through the runtime Forecaster, scored at the data's 10-min resolution.
 
     Observes the 10-min series one window at a time; at every 10-min boundary of the test tail
-    asks ``forecast_tokens(600)`` (the runtime's uniform split of the 30-min step forecast) and
-    compares with 10-min persistence. Also asks ``forecast_tokens(1800)`` at 30-min boundaries,
-    which must reproduce the offline LSTM test score.
+    asks ``forecast_tokens(600)`` of the 30-min forecaster (uniform split of its step forecast,
+    blended offline with 10-min persistence at several weights) and of a forecaster running a
+    model trained at the 10-min step on the same time range. Also asks
+    ``forecast_tokens(1800)`` at 30-min boundaries, which must reproduce the offline score.
     """
     from daemon.config import ForecasterConfig
     from daemon.forecast.forecaster import Forecaster
@@ -178,6 +180,24 @@ def _substep(args) -> dict:
     fc = Forecaster(fcfg, model, "bench")
     k = round(args.step_s / 600.0)
     val10_start, test10_start = split.val_start * k, split.train_end * k
+    # A model at the 10-min step itself, trained on the same time range (val = its last 15 %).
+    h10 = LstmHyper(
+        600.0, args.lookback, tuple(args.features), args.normalization, target=args.target
+    )
+    c10 = TrainConfig(seeds=tuple(range(args.n_seeds)), loss=args.loss, threads=args.threads)
+    model10 = train_lstm(s10, h10, c10, train_end=test10_start)
+    fc10 = Forecaster(
+        ForecasterConfig(
+            step_s=600.0,
+            lookback_steps=args.lookback,
+            features=tuple(args.features),
+            observation_s=600.0,
+            substep_recent_weight=0.0,
+        ),
+        model10,
+        "bench-10min",
+    )
+    q10: list[float] = []
     y10, p10, pers10, m10 = [], [], [], []
     y30, p30, m30 = [], [], []
     last_valid = None
@@ -185,6 +205,7 @@ def _substep(args) -> dict:
         t = s10.t0_s + i * 600.0
         if i >= val10_start:
             f = fc.forecast_tokens(600.0, now_s=t)
+            q10.append(fc10.forecast_tokens(600.0, now_s=t).total_tokens)
             y10.append(s10.total_tokens[i])
             p10.append(f.total_tokens)
             pers10.append(last_valid if last_valid is not None else np.nan)
@@ -197,6 +218,7 @@ def _substep(args) -> dict:
             m30.append(not s30.gap[j])
         if not s10.gap[i]:
             fc.observe(t, s10.context_tokens[i], s10.generated_tokens[i], 600.0)
+            fc10.observe(t, s10.context_tokens[i], s10.generated_tokens[i], 600.0)
             last_valid = s10.total_tokens[i]
         else:
             last_valid = None  # the recent-rate window is not covered: no blend, no persistence
@@ -212,6 +234,8 @@ def _substep(args) -> dict:
             "val": score(y10, blend, m10 & is_val),
             "test": score(y10, blend, m10 & ~is_val),
         }
+    q = np.array(q10)
+    out["10min_model"] = {"val": score(y10, q, m10 & is_val), "test": score(y10, q, m10 & ~is_val)}
     out["n_val_10min"] = int((m10 & is_val).sum())
     out["n_test_10min"] = int((m10 & ~is_val).sum())
     out["note"] = "weight 0 = uniform split of the 30-min forecast, 1 = 10-min persistence"

@@ -218,6 +218,12 @@ class ForecasterConfig(_Section):
     # with the rate observed over the last substep_recent_s (weight 0: uniform split only).
     substep_recent_s: float = Field(600.0, gt=0.0, le=86400.0)
     substep_recent_weight: float = Field(0.75, ge=0.0, le=1.0)
+    # Finer-step model (e.g. 600 s) answering horizons shorter than step_s; its step and
+    # lookback come from its file; None: the shipped 10-min model if use_default_model and
+    # use_default_substep_model.
+    # When it cannot answer (no model, too little history, bad output), the blend above is used.
+    substep_model_path: str | None = None
+    use_default_substep_model: bool = True
 
 
 class ClassifierConfig(_Section):

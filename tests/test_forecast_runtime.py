@@ -128,6 +128,11 @@ def test_shipped_default_model_loads_with_the_default_config() -> None:
     feed(fc, list(3e8 * (1.0 + 0.3 * np.sin(np.arange(30) / 7))))
     f = fc.forecast_tokens(1800.0)
     assert f.source == "lstm" and 1e8 < f.total_tokens < 1e9
+    # The shipped 10-min model answers the 5-min horizon.
+    assert fc.substep is not None, fc.substep_note
+    f5 = fc.forecast_tokens(300.0)
+    assert f5.source == "lstm" and f5.reason.startswith("sub-step model")
+    assert 1e7 < f5.total_tokens < 2e8
 
 
 def test_observe_rejects_bad_input() -> None:
@@ -173,3 +178,28 @@ def test_sub_step_forecast_blends_in_the_recent_rate() -> None:
     feed(fc0, [1800.0] * 4)
     fc0.observe(4 * STEP_S, 2400.0, 0.0, duration_s=600.0)
     assert fc0.forecast_tokens(300.0).total_tokens == pytest.approx(300.0)
+
+
+def test_sub_step_model_answers_short_horizons(tmp_path: Path) -> None:
+    from daemon.forecast.lstm import LstmHyper, TrainConfig, train_lstm
+    from daemon.forecast.series import TokenSeries
+
+    n = 150
+    v = 1e5 * (1.5 + np.sin(np.arange(n) / 9.0))
+    s10 = TokenSeries(0.0, 600.0, v, 0.1 * v, np.zeros(n, dtype=bool), "synthetic-10min")
+    hyper = LstmHyper(step_s=600.0, lookback_steps=8, hidden=8)
+    m10 = train_lstm(s10, hyper, TrainConfig(epochs=2, patience=2, seeds=(0,)), train_end=120)
+    path = save_model(tmp_path / "sub", m10)
+    cfg = ForecasterConfig(use_default_model=False, substep_model_path=str(path))
+    fc = Forecaster.from_config(cfg)
+    assert fc.substep is not None and "600 s step" in fc.status(0.0)["substep_model"]
+    for i in range(12):
+        fc.observe(i * 600.0, v[i], 0.1 * v[i], 600.0)
+    f = fc.forecast_tokens(300.0)
+    assert f.source == "lstm" and f.reason.startswith("sub-step model")
+    assert fc.forecast_tokens(1800.0).source == "persistence"  # the 30-min chain is unchanged
+    # A sub-step model whose step does not divide the main step is refused, with the reason.
+    bad = Forecaster.from_config(
+        ForecasterConfig(use_default_model=False, step_s=1000.0, substep_model_path=str(path))
+    )
+    assert bad.substep is None and "must divide" in bad.substep_note

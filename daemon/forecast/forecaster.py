@@ -42,12 +42,14 @@ import numpy as np
 from daemon.config import ForecasterConfig
 from daemon.forecast.baselines import RidgeAR
 from daemon.forecast.lstm import TrainedLstm, raw_windows
-from daemon.forecast.model_file import ModelFileError, load_model, model_paths
+from daemon.forecast.model_file import ModelFileError, load_model, model_paths, read_metadata
 from daemon.forecast.series import DAY_S, interpolate_gaps
 
 Source = Literal["lstm", "ridge", "persistence", "prior"]
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "servegen_m_small_30min.json"
+DEFAULT_SUBSTEP_MODEL = Path(__file__).resolve().parent / "models" / "servegen_m_small_10min.json"
+DEFAULT_SUBSTEP_STEP_S = 600.0
 MIN_COVERAGE_FRAC = 0.99
 
 
@@ -90,6 +92,8 @@ class Forecaster:
         self._last: tuple[Source, str] | None = None
         self._recent: list[tuple[float, float, float]] = []  # (t_start_s, duration_s, tokens)
         self._lstm_memo: dict[tuple[int, int, int], list[float] | None] = {}
+        self.substep: Forecaster | None = None  # finer-step model for horizons < step_s
+        self.substep_note = "no sub-step model configured"
 
     # ----------------------------------------------------------------------- construction
 
@@ -101,7 +105,9 @@ class Forecaster:
         """
         path = resolve_model_path(cfg)
         if path is None:
-            return cls(cfg, None, "no model configured (forecaster.model_path is null)")
+            fc = cls(cfg, None, "no model configured (forecaster.model_path is null)")
+            fc._attach_substep_model(strict)
+            return fc
         try:
             if not model_paths(path)[0].exists():
                 raise ModelFileError(f"forecast model {model_paths(path)[0]} not found")
@@ -109,8 +115,59 @@ class Forecaster:
         except ModelFileError as e:
             if strict:
                 raise
-            return cls(cfg, None, f"model refused: {e}")
-        return cls(cfg, model, f"loaded {model_paths(path)[0]}")
+            fc = cls(cfg, None, f"model refused: {e}")
+        else:
+            fc = cls(cfg, model, f"loaded {model_paths(path)[0]}")
+        fc._attach_substep_model(strict)
+        return fc
+
+    def _attach_substep_model(self, strict: bool) -> None:
+        """Load ``substep_model_path``: a finer-step model serving horizons under one step."""
+        cfg = self.cfg
+        if cfg.substep_model_path:
+            sub_path = str(cfg.substep_model_path)
+        elif (
+            cfg.use_default_model
+            and cfg.use_default_substep_model
+            and DEFAULT_SUBSTEP_MODEL.exists()
+            and cfg.step_s > DEFAULT_SUBSTEP_STEP_S
+            and cfg.step_s % DEFAULT_SUBSTEP_STEP_S == 0
+        ):
+            sub_path = str(DEFAULT_SUBSTEP_MODEL)
+        else:
+            return
+        try:
+            meta = read_metadata(sub_path)
+            sub_step = float(meta["step_s"])
+            ratio = cfg.step_s / sub_step
+            if not (sub_step < cfg.step_s and abs(ratio - round(ratio)) < 1e-9):
+                raise ModelFileError(
+                    f"sub-step model {sub_path}: its step {sub_step:g} s must divide "
+                    f"forecaster.step_s ({cfg.step_s:g} s) and be shorter"
+                )
+        except (ModelFileError, KeyError, TypeError, ValueError) as e:
+            if strict:
+                raise ModelFileError(str(e)) from None
+            self.substep_note = f"sub-step model refused: {e}"
+            return
+        sub_cfg = cfg.model_copy(
+            update={
+                "step_s": sub_step,
+                "lookback_steps": int(meta["lookback_steps"]),
+                "features": tuple(meta["features"]),
+                "model_path": sub_path,
+                "substep_model_path": None,
+                "use_default_substep_model": False,
+                "substep_recent_weight": 0.0,
+                "max_history_steps": max(cfg.max_history_steps, 2 * int(meta["lookback_steps"])),
+            }
+        )
+        child = Forecaster.from_config(sub_cfg, strict)
+        if child.model is None:
+            self.substep_note = f"sub-step {child.model_note}"
+            return
+        self.substep = child
+        self.substep_note = f"sub-step model {child.model_note} ({sub_step:g} s step)"
 
     # ----------------------------------------------------------------------- observing
 
@@ -145,6 +202,8 @@ class Forecaster:
             b[2] += seg_end - t
             t = seg_end
         self._now_s = end if self._now_s is None else max(self._now_s, end)
+        if self.substep is not None:
+            self.substep.observe(t_start_s, context_tokens, generated_tokens, d)
         self._recent.append((float(t_start_s), d, float(context_tokens + generated_tokens)))
         horizon = self._now_s - self.cfg.substep_recent_s - d
         self._recent = [r for r in self._recent if r[0] + r[1] > horizon][-10_000:]
@@ -196,6 +255,11 @@ class Forecaster:
         now = self._resolve_now(now_s)
         now = 0.0 if now is None else now
         step = self.cfg.step_s
+        if self.substep is not None and horizon_s < step:
+            f = self.substep.forecast_tokens(horizon_s, now)
+            if f.source == "lstm":
+                self._last = (f.source, f"sub-step model: {f.reason}")
+                return Forecast(f.total_tokens, "lstm", self._last[1], now, float(horizon_s))
         k0, ctx, gen, gap = self._history(now)
         first_open = k0 + len(ctx)  # first step not complete at now
         last_k = math.floor((now + horizon_s) / step - 1e-9)
@@ -349,4 +413,5 @@ class Forecaster:
             "history_steps": self.history_steps(now_s),
             "step_s": self.cfg.step_s,
             "fallback": self.cfg.fallback,
+            "substep_model": self.substep_note,
         }
