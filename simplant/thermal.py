@@ -675,20 +675,17 @@ class HorizonPredictor:
             self._ss_gpu_rise = rise
             self._ss_gpu_rise_max = rise.max(axis=1)
 
-    def predict(self, supply_c: np.ndarray, airflow_m3s: np.ndarray) -> HorizonPrediction:
-        """Predictions for (B, K) held inputs ``supply_c`` (deg C), ``airflow_m3s``."""
+    def _run(self, supply_c: np.ndarray, airflow_m3s: np.ndarray) -> tuple:
+        """The recurrence over the samples: per sample (B, N+1) zones (cold, then return) at
+        its start and end and (B, N) hottest GPUs; the final GPU rise and steady zones."""
         sup = np.asarray(supply_c, dtype=float)
         air = np.asarray(airflow_m3s, dtype=float)
-        b_n, k_n = sup.shape
+        k_n = sup.shape[1]
         if k_n != self.k_n:
             raise ValueError(f"predictor built for {self.k_n} samples, got {k_n}")
         n = self._n
         ops_of = self._rack._operator
-        cold0 = np.empty((b_n, k_n, n))
-        cold1 = np.empty((b_n, k_n, n))
-        ret0 = np.empty((b_n, k_n))
-        ret1 = np.empty((b_n, k_n))
-        gpu_max = np.empty((b_n, k_n, n))
+        z_start, z_end, g_max = [], [], []
         xs = self._xs0
         e = None  # (B, N) GPU temperatures above self._d, driven by the cold zones
         ops: list[_Operator] = []
@@ -711,30 +708,60 @@ class HorizonPredictor:
             g = t.w_g * c0 + self._e_off[k]
             e = g if e is None else t.a_g * e + g
             z1 = s_k * ks + (xs @ km if shared else (km @ xs[..., None])[..., 0])
-            cold0[:, k], cold1[:, k] = c0, z1[:, :n]
-            ret0[:, k], ret1[:, k] = z0[:, n], z1[:, n]
-            gpu_max[:, k] = e + self._d_max[k]
-        ss_cold = ss_ret = ss_gpu = ss_gpu_max = None
+            z_start.append(z0)
+            z_end.append(z1)
+            g_max.append(e + self._d_max[k])
+        z_ss = None
         if self.steady:
             s_last = sup[:, -1, None]
             if shared:
                 rhs = s_last * ops[0].k_cold_supply + self._ss_q
                 srv = rhs @ ops[0].steady_inv.T
-                z = s_last * ks + srv @ km
+                z_ss = s_last * ks + srv @ km
             else:
                 inv = np.stack([op.steady_inv for op in ops])
                 rhs = s_last * ks[:, :n] + self._ss_q
                 srv = (inv @ rhs[:, :, None])[:, :, 0]
-                z = s_last * ks + (km @ srv[:, :, None])[:, :, 0]
-            ss_cold, ss_ret = z[:, :n], z[:, n]
+                z_ss = s_last * ks + (km @ srv[:, :, None])[:, :, 0]
+        return z_start, z_end, g_max, e, z_ss
+
+    def constrained_c(
+        self,
+        supply_c: np.ndarray,
+        airflow_m3s: np.ndarray,
+        gpu_on: list[np.ndarray | None],
+        ss_gpu_on: np.ndarray | None,
+    ) -> np.ndarray:
+        """The temperatures an MPC constrains, (B, m) deg C, in this order: cold zones at the
+        start of each sample (K*N), at the end (K*N), the return at the start (K) and at the end
+        (K), the hottest GPU of the servers ``gpu_on[k]`` (indices; None: all) per sample, then
+        with ``steady`` the steady cold zones (N), return (1) and hottest GPUs of ``ss_gpu_on``."""
+        z_start, z_end, g_max, _, z_ss = self._run(supply_c, airflow_m3s)
+        n = self._n
+        parts = [z[:, :n] for z in z_start] + [z[:, :n] for z in z_end]
+        parts += [z[:, n:] for z in z_start] + [z[:, n:] for z in z_end]
+        parts += [g if sel is None else g[:, sel] for g, sel in zip(g_max, gpu_on, strict=True)]
+        if z_ss is not None:
+            ss_gpu = z_ss[:, :n] + self._ss_gpu_rise_max
+            parts += [z_ss, ss_gpu if ss_gpu_on is None else ss_gpu[:, ss_gpu_on]]
+        return np.concatenate(parts, axis=1)
+
+    def predict(self, supply_c: np.ndarray, airflow_m3s: np.ndarray) -> HorizonPrediction:
+        """Predictions for (B, K) held inputs ``supply_c`` (deg C), ``airflow_m3s``."""
+        z_start, z_end, g_max, e, z_ss = self._run(supply_c, airflow_m3s)
+        n = self._n
+        zs, ze = np.stack(z_start, axis=1), np.stack(z_end, axis=1)  # (B, K, N+1)
+        ss_cold = ss_ret = ss_gpu = ss_gpu_max = None
+        if z_ss is not None:
+            ss_cold, ss_ret = z_ss[:, :n], z_ss[:, n]
             ss_gpu = ss_cold[:, :, None] + self._ss_gpu_rise
             ss_gpu_max = ss_cold + self._ss_gpu_rise_max
         return HorizonPrediction(
-            cold_start_c=cold0,
-            return_start_c=ret0,
-            cold_end_c=cold1,
-            return_end_c=ret1,
-            gpu_max_end_c=gpu_max,
+            cold_start_c=zs[:, :, :n],
+            return_start_c=zs[:, :, n],
+            cold_end_c=ze[:, :, :n],
+            return_end_c=ze[:, :, n],
+            gpu_max_end_c=np.stack(g_max, axis=1),
             gpu_end_c=self._d_end + e[:, :, None],
             steady_cold_c=ss_cold,
             steady_return_c=ss_ret,

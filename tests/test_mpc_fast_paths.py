@@ -136,3 +136,31 @@ def test_decisions_under_other_configurations(cfg: dict) -> None:
         assert len(d.plan) == mpc.cfg.horizon_steps
         u = (d.supply_c, d.airflow_m3s)
     assert np.any(mpc.gpu_bias_c != 0.0)
+
+
+def test_constrained_layout_matches_predict() -> None:
+    rng = np.random.default_rng(9)
+    rack = ZonalRack(PlantParams())
+    state = _state(rack, rng)
+    masks = np.ones((2, N), dtype=bool)
+    masks[1, 4:6] = False
+    power = rng.uniform(40.0, 260.0, (2, N, G))
+    pred = rack.horizon_predictor(state, power, masks, 2, 30.0)
+    sup, air = rng.uniform(18.0, 27.0, (4, 2)), rng.uniform(0.9, 3.0, (4, 2))
+    gpu_on = [None, np.flatnonzero(masks[1])]
+    flat = pred.constrained_c(sup, air, gpu_on, np.flatnonzero(masks[1]))
+    h = pred.predict(sup, air)
+    ref = np.concatenate(
+        [
+            h.cold_start_c.reshape(4, -1),
+            h.cold_end_c.reshape(4, -1),
+            h.return_start_c,
+            h.return_end_c,
+            h.gpu_max_end_c.reshape(4, -1)[:, np.flatnonzero(masks.ravel())],
+            h.steady_cold_c,
+            h.steady_return_c[:, None],
+            h.steady_gpu_c.max(axis=2)[:, masks[1]],
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(flat, ref, rtol=1e-12)

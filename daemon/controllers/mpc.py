@@ -108,8 +108,8 @@ class _Context:
     """
 
     predictor: HorizonPredictor
-    gpu_cols: np.ndarray  # flat (sample, server) indices of powered-on servers
-    ss_cols: np.ndarray | None  # powered-on servers at the last sample (steady GPUs)
+    gpu_on: list[np.ndarray | None]  # powered-on servers per sample (None: all)
+    ss_gpu_on: np.ndarray | None  # powered-on servers at the last sample (steady GPUs)
     bias: np.ndarray  # added to the model's temperatures (measured - modelled), K
     limit: np.ndarray  # per temperature, deg C (margins applied)
     seg_cold: slice
@@ -253,8 +253,8 @@ class CoolingMpc:
         steady = cfg.terminal_steady_state
         return _Context(
             predictor=pred,
-            gpu_cols=gpu_cols,
-            ss_cols=ss_cols,
+            gpu_on=[None if row.all() else np.flatnonzero(row) for row in on],
+            ss_gpu_on=None if on[-1].all() else np.flatnonzero(on[-1]),
             bias=np.concatenate(biases).astype(float),
             limit=np.repeat(limits, sizes).astype(float),
             seg_cold=seg[0],
@@ -277,21 +277,7 @@ class CoolingMpc:
         b_n = zb.shape[0]
         u = self._lo + zb.reshape(b_n, -1, 2) * self._span  # (B, Np, 2)
         sup, air = u[:, :, 0], u[:, :, 1]
-        h = ctx.predictor.predict(sup, air)
-        parts = [
-            h.cold_start_c.reshape(b_n, -1),
-            h.cold_end_c.reshape(b_n, -1),
-            h.return_start_c,
-            h.return_end_c,
-            h.gpu_max_end_c.reshape(b_n, -1)[:, ctx.gpu_cols],
-        ]
-        if ctx.ss_cols is not None:
-            parts += [
-                h.steady_cold_c,
-                h.steady_return_c[:, None],
-                h.steady_gpu_max_c[:, ctx.ss_cols],
-            ]
-        temps = np.concatenate(parts, axis=1) + ctx.bias
+        temps = ctx.predictor.constrained_c(sup, air, ctx.gpu_on, ctx.ss_gpu_on) + ctx.bias
         r0, r1 = temps[:, ctx.seg_return_start], temps[:, ctx.seg_return_end]
         # Trapezoid of the cooling power over each sample (source + fan), paper eqs. 5-8.
         cop = (cp.cop_a2 * sup + cp.cop_a1) * sup + cp.cop_a0
