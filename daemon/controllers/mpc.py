@@ -146,6 +146,7 @@ class CoolingMpc:
         self._last_obs: tuple[RackState, np.ndarray, np.ndarray] | None = None
         np_ = cfg.horizon_steps
         self._z_safe = np.tile([0.0, 1.0], np_)
+        self._slew_rows: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray]] = {}
         # COP over the supply range (a quadratic: its ends and its vertex); inputs are clipped
         # to the limits, so a positive minimum here makes the per-candidate check unnecessary.
         cp = model.params.cooling_power
@@ -307,25 +308,29 @@ class CoolingMpc:
 
     def _slew_matrix(self, np_: int, z_prev: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Linear slew constraints  b + A z >= 0  in normalised units."""
-        rows, rhs = [], []
-        nz = 2 * np_
-        for k in range(np_):
-            for j in range(2):
-                if k == 0 and z_prev is None:
-                    continue
-                d = np.zeros(nz)
-                d[2 * k + j] = 1.0
-                off = 0.0
-                if k > 0:
-                    d[2 * (k - 1) + j] = -1.0
-                else:
-                    off = -z_prev[j]
-                # slew - (d.z + off) >= 0  and  slew + (d.z + off) >= 0
-                rows += [-d, d]
-                rhs += [self._slew_z[j] - off, self._slew_z[j] + off]
-        if not rows:
-            return np.zeros((0, nz)), np.zeros(0)
-        return np.array(rows), np.array(rhs)
+        key = (np_, z_prev is None)
+        cached = self._slew_rows.get(key)
+        if cached is None:
+            rows, slew = [], []
+            nz = 2 * np_
+            for k in range(np_):
+                for j in range(2):
+                    if k == 0 and z_prev is None:
+                        continue
+                    d = np.zeros(nz)
+                    d[2 * k + j] = 1.0
+                    if k > 0:
+                        d[2 * (k - 1) + j] = -1.0
+                    # slew - (d.z + off) >= 0  and  slew + (d.z + off) >= 0
+                    rows += [-d, d]
+                    slew.append(self._slew_z[j])
+            a_rows = np.array(rows) if rows else np.zeros((0, nz))
+            cached = self._slew_rows[key] = (a_rows, np.array(slew, dtype=float))
+        a_rows, slew = cached
+        off = np.zeros(slew.size)
+        if z_prev is not None:
+            off[:2] = -np.asarray(z_prev, dtype=float)  # the first move starts at z_prev
+        return a_rows, np.stack((slew - off, slew + off), axis=1).ravel()
 
     def _safe(self, reason: str, pred: _Prediction | None, iterations: int) -> MpcDecision:
         lim = self.limits
@@ -476,7 +481,7 @@ class CoolingMpc:
         # from the strongest cooling the slew limits allow.
         starts = [z0]
         z_cool = self._project_slew(self._z_safe, z_prev)
-        if not np.allclose(z_cool, z0):
+        if not bool(np.all(np.abs(z_cool - z0) <= 1e-8 + 1e-5 * np.abs(z0))):  # np.allclose
             starts.append(z_cool)
         iterations = 0
         for attempt, start in enumerate(starts):
@@ -533,13 +538,13 @@ class CoolingMpc:
         )
 
     def _project_slew(self, z: np.ndarray, z_prev: np.ndarray | None) -> np.ndarray:
-        zz = np.clip(z.reshape(-1, 2).copy(), 0.0, 1.0)
+        zz = np.minimum(np.maximum(z.reshape(-1, 2), 0.0), 1.0)  # a copy: z is not modified
         ref = z_prev
         for k in range(zz.shape[0]):
             if ref is not None:
-                zz[k] = np.clip(zz[k], ref - self._slew_z, ref + self._slew_z)
+                zz[k] = np.minimum(np.maximum(zz[k], ref - self._slew_z), ref + self._slew_z)
             ref = zz[k]
-        return np.clip(zz.ravel(), 0.0, 1.0)
+        return np.minimum(np.maximum(zz.ravel(), 0.0), 1.0)
 
     def _describe_violation(self, pred: _Prediction) -> str:
         lim, margin = self.limits, self.cfg.temp_margin_c
