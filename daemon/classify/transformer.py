@@ -62,7 +62,11 @@ class TransformerClassifier:
     name = "transformer"
 
     def __init__(
-        self, path: str | Path, max_length: int = 256, torch_threads: int | None = None
+        self,
+        path: str | Path,
+        max_length: int = 256,
+        torch_threads: int | None = None,
+        warmup: bool = True,
     ) -> None:
         import torch
 
@@ -79,16 +83,35 @@ class TransformerClassifier:
             )
         mf = Path(self.path) / METADATA_FILE
         self.meta: dict[str, Any] = json.loads(mf.read_text()) if mf.is_file() else {}
+        # Inputs are padded to a few fixed lengths: a new input shape costs a one-off kernel
+        # set-up of ~0.5 s on CPU, which at batch 1 with free lengths hits many requests.
+        self.buckets = tuple(b for b in (16, 32, 64, 128, 256, 512) if b < max_length)
+        self.buckets += (max_length,)
+        if warmup:
+            self.warmup()
+
+    def bucket(self, n_tokens: int) -> int:
+        """Padded length for a batch whose longest input has ``n_tokens`` tokens."""
+        for b in self.buckets:
+            if n_tokens <= b:
+                return b
+        return self.max_length
+
+    def warmup(self) -> None:
+        """Run each padded length once (CPU kernels are set up per input shape, ~0.5 s each)."""
+        for b in self.buckets:
+            self.predict_text(["warm up " * b])
 
     def predict_text(self, texts: Sequence[str]) -> np.ndarray:
         import torch
 
-        enc = self.tokenizer(
-            list(texts),
-            truncation=True,
-            max_length=self.max_length,
-            padding=True,
-            return_tensors="pt",
+        # Cut very long prompts before tokenizing (truncation keeps the head anyway; a WordPiece
+        # token is >= 1 character, so max_length * 16 characters always suffice in practice).
+        cut = self.max_length * 16
+        enc = self.tokenizer([t[:cut] for t in texts], truncation=True, max_length=self.max_length)
+        longest = max(len(x) for x in enc["input_ids"])
+        enc = self.tokenizer.pad(
+            enc, padding="max_length", max_length=self.bucket(longest), return_tensors="pt"
         )
         with torch.inference_mode():
             logits = self.model(**enc).logits
