@@ -38,6 +38,7 @@ class WorldSample:
     max_gpu_temp_c: float
     running: int
     waiting: int
+    tokens_per_s: float = 0.0  # tokens (context + generated) processed since the last sample
     exhaust_c: list[float] = field(default_factory=list)
 
 
@@ -104,6 +105,8 @@ class SimWorld:
         self.cooling_power_w = 0.0
         self.fan_power_w = 0.0
         self.violations = Violations()
+        self._tok_acc = 0.0
+        self._last_sample_s = 0.0
         self._temp_sum = 0.0
         self._temp_n = 0
         self.max_gpu_temp_c = float(self.state.gpu_c.max())
@@ -174,6 +177,7 @@ class SimWorld:
         self.cooling_energy_j += float(total) * dt_s
         self.fan_energy_j += float(fan) * dt_s
         self.gpu_energy_j += p * dt_s
+        self._tok_acc += float(np.sum(res.tokens))
         self.slot_running = res.running
         self.slot_waiting = res.waiting
         self.running = int(np.sum(res.running))
@@ -212,6 +216,9 @@ class SimWorld:
             > 0
         )
         util = float(self.slot_util[active].mean()) if active.any() else 0.0
+        span = self.now_s - self._last_sample_s
+        tokens_per_s = self._tok_acc / span if span > 0 else 0.0
+        self._tok_acc, self._last_sample_s = 0.0, self.now_s
         return WorldSample(
             t_s=self.now_s,
             active_servers=int(self.server_on.sum()),
@@ -230,6 +237,7 @@ class SimWorld:
             max_gpu_temp_c=max_t,
             running=self.running,
             waiting=self.waiting,
+            tokens_per_s=tokens_per_s,
             exhaust_c=[round(float(x), 3) for x in z.exhaust_c],
         )
 

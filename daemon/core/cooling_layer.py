@@ -85,16 +85,48 @@ class MpcLayer:
         st.gpu_c = np.array(obs.gpu_c, dtype=float, copy=True)
         self.state = st
         prev = self.prev or (obs.supply_c, obs.airflow_m3s)
-        d = self.mpc.decide(
-            st,
-            obs.gpu_power_w,
-            obs.server_on,
-            prev,
-            elapsed_s=dt_s,
-            applied_power_w=obs.gpu_power_w,
-        )
+        kw = {
+            "elapsed_s": dt_s,
+            "applied_power_w": obs.gpu_power_w,
+            "measured_return_c": obs.return_c,
+        }
+        d = None
+        if self.mpc_target is not None:
+            d = self.mpc_target.decide(st, obs.gpu_power_w, obs.server_on, prev, **kw)
+            if not d.feasible or d.safe_mode:
+                d = None
+                if self._target_attainable(obs):
+                    # the target can be met, only not within this horizon's slew limits:
+                    # move towards the strongest cooling as fast as the slew limits allow
+                    u = self._towards_strongest(prev)
+                    self.prev = u
+                    why = f"recovering towards the GPU target {self.cfg.mpc.gpu_target_c:g} C"
+                    return CoolingChoice(u[0], u[1], True, why)
+        if d is None:
+            d = self.mpc.decide(st, obs.gpu_power_w, obs.server_on, prev, **kw)
+            reason = d.reason
+            if self.mpc_target is not None:
+                reason = f"GPU target unattainable at this load; {reason}"
+        else:
+            reason = f"GPU target {self.cfg.mpc.gpu_target_c:g} C; {d.reason}"
         self.prev = (d.supply_c, d.airflow_m3s)
-        return CoolingChoice(d.supply_c, d.airflow_m3s, d.feasible, d.reason)
+        return CoolingChoice(d.supply_c, d.airflow_m3s, d.feasible, reason)
+
+    def _target_attainable(self, obs: Observation) -> bool:
+        """Would the strongest cooling keep every GPU at the target at the current load?"""
+        lim, m = self.cfg.limits, self.cfg.mpc
+        ss = self.model.steady_state(
+            lim.supply_min_c, lim.airflow_max_m3s, obs.gpu_power_w, obs.server_on
+        )
+        on = np.asarray(obs.server_on, dtype=bool)
+        hottest = float(np.max(np.asarray(ss.gpu_c)[on])) if on.any() else -np.inf
+        return hottest <= m.gpu_target_c - m.temp_margin_c
+
+    def _towards_strongest(self, prev: tuple[float, float]) -> tuple[float, float]:
+        lim, m = self.cfg.limits, self.cfg.mpc
+        supply = max(lim.supply_min_c, prev[0] - m.supply_slew_c_per_step)
+        airflow = min(lim.airflow_max_m3s, prev[1] + m.airflow_slew_m3s_per_step)
+        return supply, airflow
 
 
 class StaticLayer:

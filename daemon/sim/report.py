@@ -25,7 +25,7 @@ from daemon.profile import Profile
 from daemon.sim.run import PolicyResult
 
 PANELS: list[tuple[str, str, str]] = [
-    ("utilization", "Pool utilisation", "share of capacity"),
+    ("tokens_per_s", "Workload served (tokens/s)", "k tokens/s"),
     ("active_servers", "Active servers", "servers"),
     ("mean_busy_clock_mhz", "Mean GPU clock (pool GPUs)", "MHz"),
     ("compute_power_w", "Compute power", "kW"),
@@ -46,7 +46,7 @@ COLORS = {
 
 
 def _series(r: PolicyResult, key: str) -> np.ndarray:
-    scale = 1e-3 if key == "compute_power_w" else 1.0
+    scale = 1e-3 if key in ("compute_power_w", "tokens_per_s") else 1.0
     return np.array([getattr(s, key) for s in r.samples], dtype=float) * scale
 
 
