@@ -161,10 +161,11 @@ async def _run(
         h = opts.history  # the previous day: ends where this one starts
         shift = 24 * 3600.0 * max(1, int(-(-h.span_s // 86400.0)))
         b = np.floor((h.arrival_s - shift) / history.step_s).astype(np.int64)
-        tot_c = np.bincount(b - b.min(), weights=h.context_tokens)
-        tot_g = np.bincount(b - b.min(), weights=h.generated_tokens)
+        b0 = int(b.min())
+        tot_c = np.bincount(b - b0, weights=h.context_tokens)
+        tot_g = np.bincount(b - b0, weights=h.generated_tokens)
         for k in range(tot_c.size):
-            history.observe((b.min() + k) * history.step_s, tot_c[k], tot_g[k])
+            history.observe((b0 + k) * history.step_s, tot_c[k], tot_g[k])
     oracle = OracleDemand(trace.arrival_s, trace.total_tokens) if policy.oracle else None
     log = DecisionLog(opts.decision_log_path)
     clock = Clock()
