@@ -108,14 +108,26 @@ class TransformerClassifier:
         # Cut very long prompts before tokenizing (truncation keeps the head anyway; a WordPiece
         # token is >= 1 character, so max_length * 16 characters always suffice in practice).
         cut = self.max_length * 16
-        enc = self.tokenizer([t[:cut] for t in texts], truncation=True, max_length=self.max_length)
-        longest = max(len(x) for x in enc["input_ids"])
-        enc = self.tokenizer.pad(
-            enc, padding="max_length", max_length=self.bucket(longest), return_tensors="pt"
-        )
-        with torch.inference_mode():
-            logits = self.model(**enc).logits
-        return torch.softmax(logits.float(), dim=-1).numpy().astype(float)
+        ids = self.tokenizer([t[:cut] for t in texts], truncation=True, max_length=self.max_length)[
+            "input_ids"
+        ]
+        # One forward pass per length bucket: padding a micro-batch to its longest prompt would
+        # make every short request pay for the longest one.
+        groups: dict[int, list[int]] = {}
+        for i, x in enumerate(ids):
+            groups.setdefault(self.bucket(len(x)), []).append(i)
+        out = np.zeros((len(ids), 3))
+        for b, idx in groups.items():
+            enc = self.tokenizer.pad(
+                {"input_ids": [ids[i] for i in idx]},
+                padding="max_length",
+                max_length=b,
+                return_tensors="pt",
+            )
+            with torch.inference_mode():
+                logits = self.model(**enc).logits
+            out[idx] = torch.softmax(logits.float(), dim=-1).numpy()
+        return out
 
     def predict_proba(self, batch: Sequence[RequestFeatures]) -> np.ndarray:
         return self.predict_text([r.text for r in batch])
