@@ -8,10 +8,17 @@ from daemon.core.decision_log import Decision, DecisionLog, read_decisions
 def test_round_trip_and_filter(tmp_path):
     p = tmp_path / "d.jsonl"
     log = DecisionLog(p)
-    log.record(Decision(1.0, "sizing", {"n_servers": 4}, {"forecast_tokens": 1e6}, 0.5,
-                        True, "ok"))
-    log.record(Decision(2.0, "cooling", {"supply_c": 22.5}, solve_ms=12.0, feasible=False,
-                        reason="solver failed: safe setpoint"))
+    log.record(Decision(1.0, "sizing", {"n_servers": 4}, {"forecast_tokens": 1e6}, 0.5, True, "ok"))
+    log.record(
+        Decision(
+            2.0,
+            "cooling",
+            {"supply_c": 22.5},
+            solve_ms=12.0,
+            feasible=False,
+            reason="solver failed: safe setpoint",
+        )
+    )
     log.close()
     recs = list(read_decisions(p))
     assert [r["layer"] for r in recs] == ["sizing", "cooling"]
