@@ -125,24 +125,6 @@ class SimServingBackend(ServingBackend):
         st.in_flight += 1
         self._world.bank.admit(self._slot[pool_id], job_id, now_s, ctx, gen)
 
-    def submit_batch(
-        self,
-        pool_id: str,
-        job_ids: list[int],
-        arrival_s: list[float],
-        ctx: list[int],
-        gen: list[int],
-    ) -> None:
-        """:meth:`submit` for many jobs of one pool; each is eligible from its arrival time."""
-        st = self._status[pool_id]
-        if st.state not in (PoolState.READY, PoolState.DRAINING):
-            raise ServingError(f"pool {pool_id} is {st.state.value}, cannot take jobs")
-        st.in_flight += len(job_ids)
-        slot = self._slot[pool_id]
-        admit = self._world.bank.admit
-        for j, a, c, g in zip(job_ids, arrival_s, ctx, gen, strict=True):
-            admit(slot, j, a, c, g)
-
     def submit_many(
         self,
         counts: dict[str, int],

@@ -9,9 +9,6 @@ its fallbacks; :class:`OracleDemand` is the dry run's bound that knows the true 
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable
-
 import numpy as np
 
 
@@ -27,10 +24,6 @@ class DemandHistory:
         b = int(t_s // self.step_s)
         self._ctx[b] = self._ctx.get(b, 0.0) + context_tokens
         self._gen[b] = self._gen.get(b, 0.0) + generated_tokens
-
-    def observe_many(self, t_s: float, ctx: np.ndarray, gen: np.ndarray) -> None:
-        if len(ctx):
-            self.observe(t_s, float(np.sum(ctx)), float(np.sum(gen)))
 
     def complete_steps(self, now_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t_start_s, ctx, gen) of every bucket that ended before ``now_s``."""
@@ -60,19 +53,3 @@ class OracleDemand:
         if 0.0 < covered < horizon_s:
             tokens *= horizon_s / covered
         return tokens, "oracle"
-
-
-def peak_rate_forecast(
-    history: DemandHistory,
-    forecaster: Callable[[np.ndarray, np.ndarray, np.ndarray, float, float], tuple[float, str]],
-) -> Callable[[float, float], tuple[float, str]]:
-    """Adapt a forecaster over history buckets to the daemon's ``forecast(now, horizon)``."""
-
-    def forecast(now_s: float, horizon_s: float) -> tuple[float, str]:
-        t, c, g = history.complete_steps(now_s)
-        val, src = forecaster(t, c, g, now_s, horizon_s)
-        if not math.isfinite(val) or val < 0:
-            return 0.0, f"{src} (invalid, clamped)"
-        return val, src
-
-    return forecast

@@ -27,7 +27,7 @@ import numpy as np
 
 from adapters.cooling.base import CoolingUnit, CoolingUnitError
 from adapters.gpu.base import GpuBackend, GpuError
-from adapters.serving.base import PoolSpec, PoolState, ServingBackend, ServingError
+from adapters.serving.base import PoolSpec, ServingBackend, ServingError
 from daemon.config import CoolserveConfig
 from daemon.controllers.clock_map import build_clock_map, snap_down_mhz
 from daemon.core.clock import Clock
@@ -152,7 +152,6 @@ class Daemon:
         self._airflow_m3s = cfg.limits.airflow_max_m3s
         self._cooling_ctl: Any = None
         self._last_tp: dict[int, int] = {}
-        self._stopping = asyncio.Event()
         self._rack_changed = asyncio.Event()
 
     # --- demand the front end reports -------------------------------------------------------
@@ -276,7 +275,6 @@ class Daemon:
 
     async def stop(self) -> None:
         """Stop the loops and put clocks and cooling back to safe defaults."""
-        self._stopping.set()
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
@@ -702,6 +700,3 @@ class Daemon:
             self._record(
                 "safety", {}, {"safe_mode": True, "until_s": self._safe_until_s}, reason=reason
             )
-
-    def pool_states(self) -> dict[str, PoolState]:
-        return {s.spec.pool_id: s.state for s in self.a.serving.pools()}
