@@ -136,7 +136,10 @@ async def test_completions_and_chat_through_the_proxy(stack: Stack):
         assert not getattr(ch, "usage", None)  # the usage chunk the proxy asked for is stripped
         n_chunks += 1
         text += ch.choices[0].text
-    assert n_chunks == 6 and text
+    # vLLM's detokenizer may hold back a partial UTF-8 token and send it with the next one (the
+    # tiny model samples random byte tokens), so chunks <= tokens; the usage count is exact.
+    assert 1 <= n_chunks <= 6 and text
+    assert stack.records[-1].generated_tokens == 6 and stack.records[-1].usage_reported
     msgs = [{"role": "user", "content": "hello there"}]
     cr = await c.chat.completions.create(
         model=MODEL, messages=msgs, max_tokens=5, extra_body={"ignore_eos": True}
@@ -173,11 +176,23 @@ async def test_completions_and_chat_through_the_proxy(stack: Stack):
     assert stack.records[n].status == 400 and not stack.records[n].retried
 
 
+async def _generated_total(stack: Stack) -> float:
+    return sum([(await stack.backend.scrape(p)).generation_tokens_total for p in ("a", "b")])
+
+
 async def test_metrics_scrape_of_a_real_server(stack: Stack):
-    st = await stack.backend.scrape("a")
-    st_b = await stack.backend.scrape("b")
-    assert st.running == 0 and st.waiting == 0 and 0.0 <= st.kv_cache_usage_frac <= 1.0
-    assert st.generation_tokens_total + st_b.generation_tokens_total >= 24
+    before = await _generated_total(stack)
+    for _ in range(4):  # four requests: the dispatcher spreads them over both pools
+        await stack.client.completions.create(
+            model=MODEL, prompt="x", max_tokens=7, extra_body={"ignore_eos": True}
+        )
+    deadline = time.monotonic() + 10.0
+    while (after := await _generated_total(stack)) - before < 28 and time.monotonic() < deadline:
+        await asyncio.sleep(0.2)  # counters are published once per engine step
+    assert after - before >= 28
+    for p in ("a", "b"):
+        st = await stack.backend.scrape(p)
+        assert st.running == 0 and st.waiting == 0 and 0.0 <= st.kv_cache_usage_frac <= 1.0
 
 
 async def _load(stack: Stack, stop: asyncio.Event, out: list, stream: bool, workers: int = 3):
