@@ -160,13 +160,13 @@ def _substep(args) -> dict:
     fcfg = ForecasterConfig(
         model_path=args.model,
         step_s=args.step_s,
-        lookback_steps=args.lookback,
+        lookback_steps=None if args.model else args.lookback,
         features=tuple(args.features),
         observation_s=600.0,
         substep_recent_weight=0.0,
     )
     if args.model:
-        model, _ = load_model(args.model, args.step_s, args.lookback, tuple(args.features))
+        model, _ = load_model(args.model, args.step_s, None, tuple(args.features))  # its own H
     else:
         hyper = LstmHyper(
             args.step_s,

@@ -198,7 +198,10 @@ class ForecasterConfig(_Section):
     use_default_model: bool = True
     fallback: Literal["persistence", "ridge"] = "ridge"
     step_s: float = Field(1800.0, ge=60.0, le=86400.0)
-    lookback_steps: int = Field(48, ge=2, le=2016)
+    # The LSTM's input step (s) and window length (input steps). None: whatever the model file
+    # says (its input step must divide step_s); a value is checked against the file.
+    input_step_s: float | None = Field(None, ge=60.0, le=86400.0)
+    lookback_steps: int | None = Field(None, ge=2, le=2016)
     features: tuple[Literal["log_ctx", "log_gen", "tod_sin", "tod_cos"], ...] = (
         "log_ctx",
         "log_gen",
@@ -224,6 +227,16 @@ class ForecasterConfig(_Section):
     # When it cannot answer (no model, too little history, bad output), the blend above is used.
     substep_model_path: str | None = None
     use_default_substep_model: bool = True
+
+    @model_validator(mode="after")
+    def _input_step_divides(self) -> ForecasterConfig:
+        if self.input_step_s is not None:
+            r = self.step_s / self.input_step_s
+            if r < 1 or abs(r - round(r)) > 1e-9:
+                raise ValueError(
+                    f"input_step_s ({self.input_step_s:g} s) must divide step_s ({self.step_s:g} s)"
+                )
+        return self
 
 
 class ClassifierConfig(_Section):

@@ -96,7 +96,17 @@ def test_mismatched_or_missing_model_falls_back_and_says_why(tmp_path: Path) -> 
         "model refused" in st["reason"] and "lookback_steps is 8 in the model, 48" in st["reason"]
     )
     with pytest.raises(ModelFileError):
-        Forecaster.from_config(ForecasterConfig(model_path=str(path)), strict=True)
+        Forecaster.from_config(
+            ForecasterConfig(model_path=str(path), lookback_steps=48), strict=True
+        )
+    with pytest.raises(
+        ModelFileError, match="input_step_s is 1800 in the model, 600 in forecaster"
+    ):
+        Forecaster.from_config(
+            ForecasterConfig(model_path=str(path), input_step_s=600.0), strict=True
+        )
+    # unset lookback / input step: the file's own settings are taken
+    assert Forecaster.from_config(ForecasterConfig(model_path=str(path)), strict=True).model
     fc = Forecaster.from_config(ForecasterConfig(model_path=str(tmp_path / "nope.json")))
     assert "not found" in fc.model_note
     bad = tmp_path / "bad.json"

@@ -31,8 +31,20 @@ def register(sub: argparse._SubParsersAction) -> None:
             "generated_tokens[,gap] CSV",
         )
         q.add_argument("--model-name", default="m-small", help="ServeGen model rows to use")
-        q.add_argument("--step-s", type=float, default=None, help="step (default: config)")
-        q.add_argument("--lookback", type=int, default=None, help="steps (default: config)")
+        q.add_argument("--step-s", type=float, default=None, help="forecast step (default: config)")
+        q.add_argument(
+            "--input-step-s",
+            type=float,
+            default=None,
+            help="LSTM input step (default: config, else 600 s if it divides the step and the "
+            "data has that resolution, else the step)",
+        )
+        q.add_argument(
+            "--lookback",
+            type=int,
+            default=None,
+            help="input steps in the window (default: config, else one day)",
+        )
         q.add_argument(
             "--features", nargs="+", default=None, help="input features (default: config)"
         )
@@ -63,14 +75,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.set_defaults(func=run_eval)
 
 
+AUTO_INPUT_STEP_S = 600.0  # the finest step of the ServeGen data
+
+
 def _settings(args: argparse.Namespace):
     from daemon.config import load_config
 
     fc = load_config(args.config).forecaster
     step_s = args.step_s if args.step_s is not None else fc.step_s
-    lookback = args.lookback if args.lookback is not None else fc.lookback_steps
     features = tuple(args.features) if args.features is not None else tuple(fc.features)
-    return fc, step_s, lookback, features
+    return fc, step_s, features
 
 
 def _load(args: argparse.Namespace, step_s: float):
@@ -80,6 +94,32 @@ def _load(args: argparse.Namespace, step_s: float):
         return load_series(args.series, step_s, args.model_name)
     except SeriesError as e:
         raise CommandError(str(e)) from None
+
+
+def _input_series(args: argparse.Namespace, fc, step_s: float, features: tuple[str, ...]):
+    """(input step, series at that step) for training: explicit, configured, else auto."""
+    from daemon.forecast.series import SeriesError, load_series
+
+    explicit = args.input_step_s if args.input_step_s is not None else fc.input_step_s
+    if explicit is not None:
+        return float(explicit), _load(args, float(explicit))
+    auto = AUTO_INPUT_STEP_S
+    if auto < step_s and step_s % auto == 0 and "tod_sin" not in features:
+        try:
+            return auto, load_series(args.series, auto, args.model_name)
+        except SeriesError:
+            pass  # the data is coarser than 10 min: train on the step itself
+    return step_s, _load(args, step_s)
+
+
+def _lookback(args: argparse.Namespace, fc, input_step_s: float) -> int:
+    from daemon.forecast.series import DAY_S
+
+    if args.lookback is not None:
+        return args.lookback
+    if fc.lookback_steps is not None:
+        return fc.lookback_steps
+    return max(2, round(DAY_S / input_step_s))
 
 
 def _train(args, series, step_s, lookback, features, train_end):
@@ -92,6 +132,7 @@ def _train(args, series, step_s, lookback, features, train_end):
             features=features,
             normalization=args.normalization,
             target="level" if args.normalization == "zscore" else "ratio",
+            input_step_s=None if series.step_s == step_s else series.step_s,
         )
         cfg = TrainConfig(
             epochs=args.epochs,
@@ -107,18 +148,19 @@ def _train(args, series, step_s, lookback, features, train_end):
 
 def run_train(args: argparse.Namespace) -> int:
     from daemon.cli import print_json
-    from daemon.forecast.evaluate import chronological_split, evaluate
+    from daemon.forecast.evaluate import chronological_split, evaluate, input_train_end
     from daemon.forecast.model_file import save_model
 
-    _, step_s, lookback, features = _settings(args)
+    fc, step_s, features = _settings(args)
     series = _load(args, step_s)
+    in_step, inp = _input_series(args, fc, step_s, features)
     split = chronological_split(len(series))
-    train_end = len(series) if args.all else split.train_end
-    model = _train(args, series, step_s, lookback, features, train_end)
+    train_end = len(inp) if args.all else input_train_end(series, split, inp)
+    model = _train(args, inp, step_s, _lookback(args, fc, in_step), features, train_end)
     training = {
-        "series": series.summary(),
+        "series": inp.summary(),
         "train_steps": train_end,
-        "train_end_s": series.t0_s + train_end * series.step_s,
+        "train_end_s": inp.t0_s + train_end * inp.step_s,
         "held_out_test": not args.all,
         "loss": args.loss,
         "args": {
@@ -126,7 +168,7 @@ def run_train(args: argparse.Namespace) -> int:
             for k in ("series", "model_name", "epochs", "patience", "seed", "n_seeds", "all")
         },
     }
-    metrics = {} if args.all else evaluate(series, model, split)
+    metrics = {} if args.all else evaluate(series, model, split, inp)
     out = save_model(args.model_out, model, training, metrics)
     result = {
         "model": str(out),
@@ -147,25 +189,29 @@ def run_train(args: argparse.Namespace) -> int:
 
 def run_eval(args: argparse.Namespace) -> int:
     from daemon.cli import print_json
-    from daemon.forecast.evaluate import chronological_split, evaluate
+    from daemon.forecast.evaluate import chronological_split, evaluate, input_train_end
     from daemon.forecast.forecaster import resolve_model_path
     from daemon.forecast.model_file import ModelFileError, load_model, model_paths
 
-    fc, step_s, lookback, features = _settings(args)
+    fc, step_s, features = _settings(args)
+    lookback = args.lookback if args.lookback is not None else fc.lookback_steps
+    in_step_req = args.input_step_s if args.input_step_s is not None else fc.input_step_s
     series = _load(args, step_s)
+    inp = None
     split = chronological_split(len(series))
     path = Path(args.model) if args.model else resolve_model_path(fc)
     note: dict[str, object] = {}
     model = None
     if path is not None and model_paths(path)[0].exists():
         try:
-            model, meta = load_model(path, step_s, lookback, features)
+            model, meta = load_model(path, step_s, lookback, features, in_step_req)
         except ModelFileError as e:
             if args.model:
                 raise CommandError(str(e)) from None
             note["configured_model_refused"] = str(e)  # not asked for: train one instead
         if model is not None:
             tr = meta.get("training", {})
+            inp = _load(args, model.hyper.in_step_s)
             seen = tr.get("train_end_s", float("inf")) > series.t0_s + split.train_end * step_s
             same = tr.get("series", {}).get("source") == series.source
             note = {
@@ -175,9 +221,15 @@ def run_eval(args: argparse.Namespace) -> int:
     elif args.model:
         raise CommandError(f"forecast model {model_paths(path)[0]} not found")
     if model is None:
-        model = _train(args, series, step_s, lookback, features, split.train_end)
+        in_step, inp = _input_series(args, fc, step_s, features)
+        end = input_train_end(series, split, inp)
+        model = _train(args, inp, step_s, _lookback(args, fc, in_step), features, end)
         note.update({"model": "trained in this run", "train_wall_s": model.info["train_wall_s"]})
-    result = {**evaluate(series, model, split), **note}
+    try:
+        result = {**evaluate(series, model, split, inp), **note}
+    except ValueError as e:
+        raise CommandError(f"cannot evaluate: {e}") from None
+    result["lstm_input_step_s"] = model.hyper.in_step_s
     if args.json:
         print_json(result)
     else:

@@ -59,10 +59,43 @@ def baseline_predictions(
     return preds, {"ridge": info, "season_steps": season}
 
 
+def lstm_predictions(
+    model: TrainedLstm, series: TokenSeries, targets: np.ndarray, input_series: TokenSeries | None
+) -> np.ndarray:
+    """The LSTM's forecast of each target step of ``series``.
+
+    A model with a finer input step reads ``input_series`` (the same data at its input step)
+    and forecasts each target step from the input steps before the target's start.
+    """
+    h = model.hyper
+    if h.sub_steps == 1:
+        return model.predict_totals(level_logs(series), series.gap, series.t0_s, targets)
+    if input_series is None or input_series.step_s != h.in_step_s:
+        raise ValueError(f"this model reads a {h.in_step_s:g} s input series")
+    t = series.t0_s + np.asarray(targets) * series.step_s
+    origins = np.round((t - input_series.t0_s) / h.in_step_s).astype(int)
+    if origins.min() < 1 or origins.max() + h.sub_steps > len(input_series):
+        raise ValueError("input series does not cover the target steps")
+    inp = input_series
+    return model.predict_totals(level_logs(inp), inp.gap, inp.t0_s, origins)
+
+
+def input_train_end(series: TokenSeries, split: Split, input_series: TokenSeries) -> int:
+    """``split.train_end`` expressed in steps of ``input_series`` (same time boundary)."""
+    t_end = series.t0_s + split.train_end * series.step_s
+    return int(np.floor((t_end - input_series.t0_s) / input_series.step_s + 1e-9))
+
+
 def evaluate(
-    series: TokenSeries, model: TrainedLstm | None, split: Split | None = None
+    series: TokenSeries,
+    model: TrainedLstm | None,
+    split: Split | None = None,
+    input_series: TokenSeries | None = None,
 ) -> dict[str, object]:
-    """Metrics of every forecaster on the test tail, as one JSON-ready dict."""
+    """Metrics of every forecaster on the test tail, as one JSON-ready dict.
+
+    ``input_series``: the data at the LSTM's input step when it is finer than the step.
+    """
     split = split or chronological_split(len(series))
     te = split.test
     y = series.total_tokens[te]
@@ -71,7 +104,7 @@ def evaluate(
     out: dict[str, object] = {}
     if model is not None:
         preds = {
-            "lstm": model.predict_totals(level_logs(series), series.gap, series.t0_s, te),
+            "lstm": lstm_predictions(model, series, te, input_series),
             **preds,
         }
     for name, p in preds.items():

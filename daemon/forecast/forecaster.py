@@ -76,6 +76,22 @@ def resolve_model_path(cfg: ForecasterConfig) -> Path | None:
     return None
 
 
+def _split_into(
+    buckets: dict[int, list[float]], step: float, t_start_s: float, d: float, ctx: float, gen: float
+) -> None:
+    """Add a window's tokens to step buckets in proportion to its overlap with each step."""
+    t, end = float(t_start_s), float(t_start_s) + d
+    while t < end - 1e-9:
+        k = math.floor(t / step)
+        seg_end = min(end, (k + 1) * step)
+        frac = (seg_end - t) / d
+        b = buckets.setdefault(k, [0.0, 0.0, 0.0])
+        b[0] += ctx * frac
+        b[1] += gen * frac
+        b[2] += seg_end - t
+        t = seg_end
+
+
 class Forecaster:
     """Runtime forecaster. Pure: every time is an argument; no clock, no I/O after load."""
 
@@ -94,6 +110,10 @@ class Forecaster:
         self._lstm_memo: dict[tuple[int, int, int], list[float] | None] = {}
         self.substep: Forecaster | None = None  # finer-step model for horizons < step_s
         self.substep_note = "no sub-step model configured"
+        # A model with a finer input step reads its window from buckets at that step.
+        self._sub = model.hyper.sub_steps if model is not None else 1
+        self._in_step_s = model.hyper.in_step_s if model is not None else cfg.step_s
+        self._fine: dict[int, list[float]] = {}
 
     # ----------------------------------------------------------------------- construction
 
@@ -111,7 +131,9 @@ class Forecaster:
         try:
             if not model_paths(path)[0].exists():
                 raise ModelFileError(f"forecast model {model_paths(path)[0]} not found")
-            model, _ = load_model(path, cfg.step_s, cfg.lookback_steps, tuple(cfg.features))
+            model, _ = load_model(
+                path, cfg.step_s, cfg.lookback_steps, tuple(cfg.features), cfg.input_step_s
+            )
         except ModelFileError as e:
             if strict:
                 raise
@@ -190,17 +212,10 @@ class Forecaster:
             raise ValueError("observe: duration_s must be > 0 and all values finite")
         if context_tokens < 0 or generated_tokens < 0:
             raise ValueError("observe: token counts must be >= 0")
-        step = self.cfg.step_s
-        t, end = float(t_start_s), float(t_start_s) + d
-        while t < end - 1e-9:
-            k = math.floor(t / step)
-            seg_end = min(end, (k + 1) * step)
-            frac = (seg_end - t) / d
-            b = self._buckets.setdefault(k, [0.0, 0.0, 0.0])
-            b[0] += context_tokens * frac
-            b[1] += generated_tokens * frac
-            b[2] += seg_end - t
-            t = seg_end
+        _split_into(self._buckets, self.cfg.step_s, t_start_s, d, context_tokens, generated_tokens)
+        if self._sub > 1:
+            _split_into(self._fine, self._in_step_s, t_start_s, d, context_tokens, generated_tokens)
+        end = float(t_start_s) + d
         self._now_s = end if self._now_s is None else max(self._now_s, end)
         if self.substep is not None:
             self.substep.observe(t_start_s, context_tokens, generated_tokens, d)
@@ -213,24 +228,40 @@ class Forecaster:
         if len(self._buckets) > self.cfg.max_history_steps + 2:
             keep = sorted(self._buckets)[-(self.cfg.max_history_steps + 2) :]
             self._buckets = {k: self._buckets[k] for k in keep}
+        n_fine = self._fine_history_steps() + 2
+        if len(self._fine) > n_fine:
+            keep = sorted(self._fine)[-n_fine:]
+            self._fine = {k: self._fine[k] for k in keep}
+
+    def _fine_history_steps(self) -> int:
+        m = self.model
+        lookback = m.hyper.lookback_steps if m is not None else 0
+        return max(self.cfg.max_history_steps * self._sub, 2 * lookback)
 
     # ----------------------------------------------------------------------- history
 
-    def _history(self, now_s: float) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-        """(first step index, ctx, gen, gap) over the complete steps before ``now_s``."""
-        step = self.cfg.step_s
+    def _history(
+        self, now_s: float, fine: bool = False
+    ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """(first step index, ctx, gen, gap) over the complete steps before ``now_s``.
+
+        ``fine``: at the model's input step (from the fine buckets) instead of ``step_s``.
+        """
+        step = self._in_step_s if fine else self.cfg.step_s
+        buckets = self._fine if fine else self._buckets
+        max_steps = self._fine_history_steps() if fine else self.cfg.max_history_steps
         n_complete_end = math.floor(now_s / step + 1e-9)  # steps < this index are complete
-        ks = [k for k in self._buckets if k < n_complete_end]
+        ks = [k for k in buckets if k < n_complete_end]
         if not ks:
             return n_complete_end, np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool)
-        k0 = max(min(ks), n_complete_end - self.cfg.max_history_steps)
+        k0 = max(min(ks), n_complete_end - max_steps)
         n = n_complete_end - k0
         ctx, gen = np.zeros(n), np.zeros(n)
         gap = np.ones(n, dtype=bool)
         for k in ks:
             if k < k0:
                 continue
-            c, g, cov = self._buckets[k]
+            c, g, cov = buckets[k]
             ctx[k - k0], gen[k - k0] = c, g
             gap[k - k0] = cov < MIN_COVERAGE_FRAC * step
         return k0, ctx, gen, gap
@@ -299,24 +330,29 @@ class Forecaster:
         cfg = self.cfg
         n_valid = int((~gap).sum())
         reasons = []
+        if self._sub > 1:  # the model reads its window at its finer input step
+            lk0, lctx, lgen, lgap = self._history(now, fine=True)
+        else:
+            lk0, lctx, lgen, lgap = k0, ctx, gen, gap
+        l_valid = int((~lgap).sum())
+        l_need = cfg.lstm_min_history_steps * self._sub
+        unit = "steps" if self._sub == 1 else f"{self._in_step_s:g} s input steps"
         if self.model is None:
             reasons.append(f"lstm unavailable ({self.model_note})")
-        elif n_valid < cfg.lstm_min_history_steps:
-            reasons.append(
-                f"lstm needs {cfg.lstm_min_history_steps} complete steps of history, have {n_valid}"
-            )
+        elif l_valid < l_need:
+            reasons.append(f"lstm needs {l_need} complete {unit} of history, have {l_valid}")
         else:
             # complete steps only change once a step: memoise the rollout (the daemon asks for
             # several horizons per step; an LSTM call costs tens of ms on a busy CPU)
-            key = (k0, n_ahead, hash((ctx.tobytes(), gen.tobytes(), gap.tobytes())))
+            key = (lk0, n_ahead, hash((lctx.tobytes(), lgen.tobytes(), lgap.tobytes())))
             memo = self._lstm_memo
             if key not in memo:
                 if len(memo) > 64:
                     memo.clear()
-                memo[key] = self._lstm_rollout(k0, ctx, gen, gap, n_ahead)
+                memo[key] = self._lstm_rollout(lk0, lctx, lgen, lgap, n_ahead)
             out = memo[key]
             if out is not None:
-                return out, "lstm", f"lstm ({self.model_note}; {n_valid} steps of history)"
+                return out, "lstm", f"lstm ({self.model_note}; {l_valid} {unit} of history)"
             reasons.append("lstm output was not finite and non-negative")
         if cfg.fallback == "ridge":
             if n_valid >= cfg.ridge_min_history_steps:
@@ -347,11 +383,18 @@ class Forecaster:
     def _lstm_rollout(
         self, k0: int, ctx: np.ndarray, gen: np.ndarray, gap: np.ndarray, n_ahead: int
     ) -> list[float] | None:
+        """Forecasts of the next ``n_ahead`` steps, each fed back as history.
+
+        ``k0`` and the arrays are at the model's input step. A finer-input model forecasts the
+        ``step_s`` starting at the end of its last complete input step (up to one input step
+        before ``now``); the forecast is fed back as ``sub_steps`` equal input steps.
+        """
         m = self.model
         assert m is not None
+        sub = m.hyper.sub_steps
         logs = np.stack([np.log1p(ctx), np.log1p(gen)], axis=-1)
         g = gap.copy()
-        t0_s = k0 * self.cfg.step_s + 0.0
+        t0_s = k0 * m.hyper.in_step_s + 0.0
         out = []
         try:
             filled = np.stack([interpolate_gaps(logs[:, i], g) for i in (0, 1)], axis=-1)
@@ -364,8 +407,9 @@ class Forecaster:
                 if not np.all(np.isfinite(nxt)) or np.any(nxt > 60.0):
                     return None
                 out.append(float(np.expm1(nxt).sum()))
-                filled = np.vstack([filled, nxt[None, :]])
-                g = np.append(g, False)
+                each = np.log1p(np.expm1(nxt) / sub)
+                filled = np.vstack([filled, np.repeat(each[None, :], sub, axis=0)])
+                g = np.append(g, np.zeros(sub, dtype=bool))
         except (ValueError, RuntimeError):
             return None
         if any(v < 0 or not math.isfinite(v) for v in out):

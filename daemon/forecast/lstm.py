@@ -57,6 +57,10 @@ class LstmHyper:
     horizon_steps: int = 1
     # "ratio": log-ratio of the next step to the window reference; "level": absolute log1p.
     target: str = "ratio"
+    # Step of the input window (s); None: ``step_s``. A finer input step (e.g. 600 s for a
+    # 1800 s forecast) feeds the window at that resolution and the target is the sum of the
+    # next ``step_s / input_step_s`` input steps: lookback counts input steps.
+    input_step_s: float | None = None
 
     def __post_init__(self) -> None:
         if tuple(self.features[:2]) != LEVEL_FEATURES or any(
@@ -78,6 +82,24 @@ class LstmHyper:
             )
         if self.lookback_steps < 2 or self.horizon_steps < 1:
             raise ValueError("lookback_steps must be >= 2 and horizon_steps >= 1")
+        if self.input_step_s is not None:
+            ratio = self.step_s / self.input_step_s
+            if self.input_step_s <= 0 or ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
+                raise ValueError(
+                    f"input_step_s ({self.input_step_s:g} s) must divide step_s ({self.step_s:g} s)"
+                )
+            if ratio > 1 and self.use_tod:
+                raise ValueError("time-of-day features need input_step_s == step_s")
+
+    @property
+    def in_step_s(self) -> float:
+        """Step of the input window (s)."""
+        return self.step_s if self.input_step_s is None else float(self.input_step_s)
+
+    @property
+    def sub_steps(self) -> int:
+        """Input steps per forecast step (1 unless the input is finer)."""
+        return round(self.step_s / self.in_step_s)
 
     @property
     def use_tod(self) -> bool:
@@ -143,8 +165,9 @@ def raw_windows(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unscaled inputs (N, H, F), decoder time of day (N, horizon, 2), last log level (N, 2).
 
-    Step ``i`` of ``logs``/``gap`` starts at ``t0_s + i * step_s``; origin ``t`` forecasts
-    step ``t`` from steps ``< t`` (steps before 0 repeat step 0).
+    Step ``i`` of ``logs``/``gap`` (at the input step) starts at ``t0_s + i * in_step_s``;
+    origin ``t`` forecasts the ``step_s`` from step ``t`` on from steps ``< t`` (steps before 0
+    repeat step 0).
     """
     H, K = hyper.lookback_steps, hyper.horizon_steps
     xs, dts, lasts = [], [], []
@@ -235,16 +258,33 @@ class TrainedLstm:
 def _targets(
     hyper: LstmHyper, logs: np.ndarray, gap: np.ndarray, origins: np.ndarray, last: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    K = hyper.horizon_steps
+    """Target log levels (relative to ``last``) of each forecast step, and their validity.
+
+    Forecast step ``k`` of origin ``t`` sums input steps ``t + k*s .. t + (k+1)*s - 1``
+    (``s = sub_steps``); it is valid only if all of them are inside ``gap`` and not gaps.
+    """
+    K, s = hyper.horizon_steps, hyper.sub_steps
     n = len(gap)
     y = np.zeros((len(origins), K, 2))
     m = np.zeros((len(origins), K), dtype=bool)
     for i, t in enumerate(origins):
         for k in range(K):
-            if t + k < n and not gap[t + k]:
-                y[i, k] = logs[t + k] - last[i]
+            a, b = t + k * s, t + (k + 1) * s
+            if b <= n and not gap[a:b].any():
+                lv = logs[a] if s == 1 else np.log1p(np.expm1(logs[a:b]).sum(axis=0))
+                y[i, k] = lv - last[i]
                 m[i, k] = True
     return y, m
+
+
+def step_totals(series: TokenSeries, sub_steps: int, origins: np.ndarray) -> np.ndarray:
+    """Total tokens of the forecast step starting at each input-step origin (NaN past the end)."""
+    tot = series.total_tokens
+    out = np.full(len(origins), np.nan)
+    for i, t in enumerate(origins):
+        if t + sub_steps <= len(tot):
+            out[i] = tot[t : t + sub_steps].sum()
+    return out
 
 
 def train_lstm(
@@ -257,34 +297,48 @@ def train_lstm(
 ) -> TrainedLstm:
     """Train on origins ``[1, train_end)`` (default all); early stopping on the last ``val_frac``.
 
+    ``series`` is at the model's input step (``hyper.in_step_s``) and ``train_end`` counts
+    its steps; a training target must end inside the range. With a finer input step every
+    input step is a training origin (``sub_steps`` × more windows than aligned steps) and
+    the validation origins are the ones aligned to ``step_s`` (as the forecast is used).
     The validation tail is the chronologically last part of the training range; the model of
     the epoch with the lowest validation MAPE on total tokens is kept, per seed.
     ``extra_series`` (same step, same time axis, e.g. other models' traces) add training
     windows from the same time range before the validation tail only; they need a
     scale-free normalization (not ``zscore``).
     """
-    if series.step_s != hyper.step_s:
-        raise ValueError(f"series step {series.step_s:g} s != model step {hyper.step_s:g} s")
+    if series.step_s != hyper.in_step_s:
+        raise ValueError(
+            f"series step {series.step_s:g} s != model input step {hyper.in_step_s:g} s"
+        )
     torch.set_num_threads(cfg.threads)
     t_start = time.monotonic()
     n = len(series) if train_end is None else train_end
+    s = hyper.sub_steps
     logs = level_logs(series)
     n_val = max(1, round((n - 1) * cfg.val_frac))
-    first = 1
-    all_o = np.arange(first, n)
-    all_o = all_o[[not series.gap[o] for o in all_o]]  # a gap target teaches nothing
+
+    def valid_origins(gap: np.ndarray, end: int) -> np.ndarray:
+        # a target with any gap sub-step teaches nothing; it must end before ``end``
+        return np.array([o for o in range(1, end - s + 1) if not gap[o : o + s].any()], dtype=int)
+
+    all_o = valid_origins(series.gap, n)
     if len(all_o) < 8:
         raise ValueError(f"too little training data: {len(all_o)} valid targets (need >= 8)")
-    tr_o = all_o[all_o < n - n_val]
+    tr_o = all_o[all_o + s <= n - n_val]
     va_o = all_o[all_o >= n - n_val]
+    if s > 1:  # validate where the forecast is used: origins on step_s boundaries
+        q = (series.t0_s + va_o * hyper.in_step_s) / hyper.step_s
+        aligned = np.abs(q - np.round(q)) < 1e-6
+        va_o = va_o[aligned] if aligned.any() else va_o
     x_tr, dt_tr, last_tr = raw_windows(hyper, logs, series.gap, series.t0_s, tr_o)
     y_tr, m_tr = _targets(hyper, logs, series.gap[:n], tr_o, last_tr)
     n_extra = 0
     for es in extra_series:
-        if es.step_s != hyper.step_s or hyper.normalization == "zscore":
+        if es.step_s != hyper.in_step_s or hyper.normalization == "zscore":
             raise ValueError("extra_series need the model step and a scale-free normalization")
         el = level_logs(es)
-        eo = np.array([o for o in range(1, min(len(es), n - n_val)) if not es.gap[o]], dtype=int)
+        eo = valid_origins(es.gap, min(len(es), n - n_val))
         xe, de, le = raw_windows(hyper, el, es.gap, es.t0_s, eo)
         ye, me = _targets(hyper, el, es.gap[: n - n_val], eo, le)
         x_tr, dt_tr = np.concatenate([x_tr, xe]), np.concatenate([dt_tr, de])
@@ -307,7 +361,7 @@ def train_lstm(
         )
 
     data_tr = tensors(x_tr, dt_tr, y_tr, m_tr)
-    y_va_tot = series.total_tokens[va_o]
+    y_va_tot = step_totals(series, s, va_o)
 
     def val_mape(model: Seq2SeqLstm) -> float:
         r = TrainedLstm(hyper, scaler, [model]).predict_log_ratio(x_va, dt_va, 1)[:, 0, :]

@@ -59,6 +59,7 @@ def save_model(
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "step_s": h.step_s,
+        "input_step_s": h.in_step_s,
         "lookback_steps": h.lookback_steps,
         "features": list(h.features),
         "normalization": h.normalization,
@@ -100,14 +101,32 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return meta
 
 
+def model_input_step_s(meta: dict[str, Any]) -> float:
+    """The model's input step (s); files without the field have input step == step."""
+    return float(meta.get("input_step_s", meta.get("step_s", -1)))
+
+
 def check_compatible(
-    meta: dict[str, Any], step_s: float, lookback_steps: int, features: tuple[str, ...], where: str
+    meta: dict[str, Any],
+    step_s: float,
+    lookback_steps: int,
+    features: tuple[str, ...],
+    where: str,
+    input_step_s: float | None = None,
 ) -> None:
-    """Raise :class:`ModelFileError` listing every setting where model and config differ."""
+    """Raise :class:`ModelFileError` listing every setting where model and config differ.
+
+    ``input_step_s`` None: the configuration accepts any input step that divides ``step_s``.
+    """
     diffs = []
     if float(meta.get("step_s", -1)) != float(step_s):
         diffs.append(
             f"step_s is {meta.get('step_s')} in the model, {step_s:g} in forecaster.step_s"
+        )
+    if input_step_s is not None and model_input_step_s(meta) != float(input_step_s):
+        diffs.append(
+            f"input_step_s is {model_input_step_s(meta):g} in the model, {input_step_s:g} in "
+            "forecaster.input_step_s"
         )
     if int(meta.get("lookback_steps", -1)) != int(lookback_steps):
         diffs.append(
@@ -130,6 +149,7 @@ def load_model(
     step_s: float | None = None,
     lookback_steps: int | None = None,
     features: tuple[str, ...] | None = None,
+    input_step_s: float | None = None,
 ) -> tuple[TrainedLstm, dict[str, Any]]:
     """Load a model pair, refusing it (ModelFileError) if it does not match the given settings."""
     meta_p, w_p = model_paths(path)
@@ -141,6 +161,7 @@ def load_model(
             meta["lookback_steps"] if lookback_steps is None else lookback_steps,
             tuple(meta["features"]) if features is None else features,
             str(meta_p),
+            input_step_s,
         )
     w_p = meta_p.parent / meta.get("weights_file", w_p.name)
     if not w_p.exists():
@@ -158,6 +179,11 @@ def load_model(
             layers=int(arch["layers"]),
             horizon_steps=int(arch["horizon_steps"]),
             target=meta["target"],
+            input_step_s=(
+                None
+                if model_input_step_s(meta) == float(meta["step_s"])
+                else model_input_step_s(meta)
+            ),
         )
         scaler = Scaler(**meta["scaler"])
         tensors = load_file(str(w_p))
