@@ -237,6 +237,10 @@ def _cooling_unit(cfg: CoolserveConfig, world: SimWorld | None) -> CoolingUnit:
         raise StartupError(
             "cooling_unit.adapter modbus", f"{type(e).__name__}: {_one_line(e)}"
         ) from e
+    if cfg.cooling_unit.background_io:
+        from adapters.cooling.background import BackgroundCoolingUnit
+
+        return BackgroundCoolingUnit(unit, poll_s=cfg.cooling_unit.poll_s)
     return unit
 
 

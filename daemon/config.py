@@ -292,6 +292,11 @@ class CoolingAdapterConfig(_Section):
     unit_id: int = Field(1, ge=0, le=247)
     heartbeat_s: float = Field(10.0, gt=0.0, le=3600.0)
     timeout_s: float = Field(3.0, gt=0.0, le=60.0)
+    # Real units: I/O on a worker thread (adapters/cooling/background.py) so a slow or lost
+    # unit never blocks the event loop the proxy shares; readings polled every poll_s and
+    # refused as stale after 3 x poll_s.
+    background_io: bool = True
+    poll_s: float = Field(5.0, gt=0.0, le=600.0)
     # Retries of a request after a timeout (pymodbus); 0 fails fastest.
     retries: int = Field(1, ge=0, le=5)
     # 40001: vendor maps number holding registers from 40001 (Modicon); 40000 for maps that

@@ -312,3 +312,27 @@ def test_partial_point_override_keeps_the_default_register() -> None:
         CoolingAdapterConfig.model_validate({"supply_setpoint": {"unit": "%"}})
     with pytest.raises(ValueError, match="heartbeat_s must be shorter"):
         CoolingAdapterConfig.model_validate({"heartbeat_s": 600.0, "bms_timeout_min": 5.0})
+
+
+def test_background_io_over_a_real_modbus_server(unit: FakeUnit) -> None:
+    """The composition root's wrapping: writes land on the unit, close restores it."""
+    from adapters.cooling.background import BackgroundCoolingUnit
+    from daemon.compose import _cooling_unit
+    from daemon.config import config_from_mapping
+
+    cfg = config_from_mapping(
+        {"cooling_unit": {**_cfg(unit.port).model_dump(mode="json"), "poll_s": 0.1}}
+    )
+    cu = _cooling_unit(cfg, None)
+    assert isinstance(cu, BackgroundCoolingUnit)
+    cu.write_setpoints(21.0, 1.5)
+    cu.heartbeat()
+    deadline = time.monotonic() + 10.0
+    while unit.peek(SUPPLY_ADDR) != [21] and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert unit.peek(SUPPLY_ADDR) == [21] and unit.peek(FAN_ADDR) == [50]
+    while cu.read().supply_setpoint_c != 21.0 and time.monotonic() < deadline:
+        time.sleep(0.05)  # the next poll sees the new setpoint
+    assert cu.read().supply_setpoint_c == 21.0
+    cu.close()
+    assert unit.peek(SUPPLY_ADDR) == [24] and unit.peek(FAN_ADDR) == [80]

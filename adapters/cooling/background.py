@@ -1,0 +1,166 @@
+"""A cooling unit whose blocking I/O runs on its own thread, off the daemon's event loop.
+
+The Modbus adapter blocks for up to ``timeout_s × (retries + 1)`` when the unit does not
+answer; the proxy shares the daemon's event loop, so a direct call would stall every client
+request for that long. :class:`BackgroundCoolingUnit` wraps any blocking
+:class:`~adapters.cooling.base.CoolingUnit`:
+
+* ``read()`` returns the latest reading polled every ``poll_s`` by the worker thread; a failed
+  poll, or a reading older than ``stale_s``, raises :class:`CoolingUnitUnreachable` (with the
+  unit's own message), so the daemon's fault handling sees the loss as before;
+* ``write_setpoints()`` and ``heartbeat()`` hand the request to the worker and return at once;
+  the newest setpoints win (older pending ones are dropped, never reordered). A failure of the
+  worker's last write or heartbeat is raised by the next call (the request is still queued and
+  retried), so a lost unit is never a silent success;
+* ``close()`` lets the worker finish what is queued (the fail-safe setpoints written at stop
+  included), then closes the inner unit, which restores the controls it saved.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+from adapters.cooling.base import (
+    CoolingReading,
+    CoolingUnit,
+    CoolingUnitError,
+    CoolingUnitUnreachable,
+)
+
+
+class BackgroundCoolingUnit(CoolingUnit):
+    """Non-blocking facade over a blocking cooling unit (one worker thread)."""
+
+    def __init__(
+        self,
+        inner: CoolingUnit,
+        poll_s: float = 5.0,
+        stale_s: float | None = None,
+        close_timeout_s: float = 30.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if poll_s <= 0:
+            raise ValueError("poll_s must be > 0")
+        self.inner = inner
+        self.poll_s = float(poll_s)
+        self.stale_s = 3.0 * self.poll_s if stale_s is None else float(stale_s)
+        self.close_timeout_s = close_timeout_s
+        self._clock = clock
+        self._cv = threading.Condition()
+        self._pending: tuple[float, float] | None = None
+        self._retry: tuple[float, float] | None = None
+        self._beat = False
+        self._stop = False
+        self._reading: CoolingReading | None = None
+        self._read_at: float = -float("inf")
+        self._read_error: str | None = None
+        self._write_error: str | None = None
+        self._closed = False
+        self._poll_once()  # the first reading, synchronously (at start-up, before the loop)
+        self._thread = threading.Thread(target=self._run, name="cooling-unit-io", daemon=True)
+        self._thread.start()
+
+    # -- worker ------------------------------------------------------------------------------
+
+    def _poll_once(self) -> None:
+        try:
+            r = self.inner.read()
+        except CoolingUnitError as e:
+            with self._cv:
+                self._read_error = str(e)
+            return
+        with self._cv:
+            self._reading, self._read_at, self._read_error = r, self._clock(), None
+
+    def _run(self) -> None:
+        next_poll = self._clock() + self.poll_s
+        while True:
+            with self._cv:
+                while not (self._stop or self._pending or self._beat):
+                    wait = next_poll - self._clock()
+                    if wait <= 0:
+                        break
+                    self._cv.wait(wait)
+                job, beat, stop = self._pending, self._beat, self._stop
+                self._pending, self._beat = None, False
+                due = self._clock() >= next_poll
+                if job is not None:
+                    self._retry = None  # newer setpoints supersede a failed write
+                elif self._retry is not None and (due or stop):
+                    job, self._retry = self._retry, None
+            if job is not None or beat:
+                self._write(job, beat)
+            if stop:
+                return
+            if self._clock() >= next_poll:
+                self._poll_once()
+                next_poll = self._clock() + self.poll_s
+
+    def _write(self, job: tuple[float, float] | None, beat: bool) -> None:
+        try:
+            if job is not None:
+                self.inner.write_setpoints(*job)
+            if beat or job is not None:
+                self.inner.heartbeat()
+        except CoolingUnitError as e:
+            with self._cv:
+                self._write_error = str(e)
+                if job is not None and self._pending is None:
+                    self._retry = job  # retried at the next poll (or superseded)
+            return
+        with self._cv:
+            self._write_error = None
+
+    # -- CoolingUnit ---------------------------------------------------------------------------
+
+    def read(self) -> CoolingReading:
+        with self._cv:
+            r, at, err = self._reading, self._read_at, self._read_error
+        if err is not None:
+            raise CoolingUnitUnreachable(err)
+        age = self._clock() - at
+        if r is None or age > self.stale_s:
+            raise CoolingUnitUnreachable(
+                f"no reading from the cooling unit for {age:.0f} s (polled every "
+                f"{self.poll_s:g} s; the I/O thread is blocked or the unit does not answer)"
+            )
+        return r
+
+    def write_setpoints(self, supply_c: float, airflow_m3s: float) -> None:
+        with self._cv:
+            if self._closed:
+                raise CoolingUnitError("cooling unit is closed")
+            self._pending = (float(supply_c), float(airflow_m3s))
+            err = self._write_error
+            self._cv.notify()
+        if err is not None:
+            raise CoolingUnitUnreachable(f"last write to the cooling unit failed: {err}")
+
+    def heartbeat(self) -> None:
+        with self._cv:
+            if self._closed:
+                raise CoolingUnitError("cooling unit is closed")
+            self._beat = True
+            err = self._write_error
+            self._cv.notify()
+        if err is not None:
+            raise CoolingUnitUnreachable(f"last write to the cooling unit failed: {err}")
+
+    def close(self) -> None:
+        """Flush queued writes (up to ``close_timeout_s``), then close the inner unit."""
+        with self._cv:
+            if self._closed:
+                return
+            self._closed = True
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(self.close_timeout_s)
+        self.inner.close()
+
+    def __getattr__(self, name: str):
+        # save()/restore() and other adapter-specific calls go to the inner unit
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)

@@ -1,0 +1,157 @@
+"""The cooling unit's I/O thread: a hanging or lost unit never blocks the caller."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+import pytest
+
+from adapters.cooling.background import BackgroundCoolingUnit
+from adapters.cooling.base import (
+    CoolingReading,
+    CoolingUnit,
+    CoolingUnitError,
+    CoolingUnitUnreachable,
+)
+
+WAIT_S = 10.0  # generous: only bounds a test that would otherwise hang
+
+
+def reading(supply_c: float = 20.0) -> CoolingReading:
+    return CoolingReading(supply_c, 30.0, 2.0, supply_c, 2.0)
+
+
+class FakeUnit(CoolingUnit):
+    """A blocking unit: each call can be made to hang (``gate``) or fail (``fail``)."""
+
+    def __init__(self) -> None:
+        self.gate = threading.Event()
+        self.gate.set()
+        self.fail: str | None = None
+        self.writes: list[tuple[float, float]] = []
+        self.beats = 0
+        self.reads = 0
+        self.closed = False
+        self.wrote = threading.Event()
+        self.read_evt = threading.Event()
+        self.entered = threading.Event()  # set when a call has started (and may hang)
+
+    def _io(self) -> None:
+        self.entered.set()
+        assert self.gate.wait(WAIT_S), "test gate never opened"
+        if self.fail:
+            raise CoolingUnitUnreachable(self.fail)
+
+    def read(self) -> CoolingReading:
+        self._io()
+        self.reads += 1
+        self.read_evt.set()
+        return reading(20.0 + self.reads)
+
+    def write_setpoints(self, supply_c: float, airflow_m3s: float) -> None:
+        self._io()
+        self.writes.append((supply_c, airflow_m3s))
+        self.wrote.set()
+
+    def heartbeat(self) -> None:
+        self._io()
+        self.beats += 1
+
+    def close(self) -> None:
+        self.closed = True
+
+    def save(self) -> dict:
+        return {"saved": True}
+
+
+def test_calls_return_while_the_unit_hangs_and_newest_setpoints_win() -> None:
+    inner = FakeUnit()
+    unit = BackgroundCoolingUnit(inner, poll_s=60.0)
+    assert unit.read().supply_c == 21.0  # the synchronous first reading
+    inner.gate.clear()  # from now on every call to the unit hangs
+    inner.entered.clear()
+    unit.write_setpoints(22.0, 2.0)  # returns although the worker is stuck in this write
+    assert inner.entered.wait(WAIT_S)  # the worker is inside the unit's write now
+    unit.write_setpoints(23.0, 2.1)
+    unit.write_setpoints(24.0, 2.2)
+    unit.heartbeat()
+    assert unit.read().supply_c == 21.0  # the cached reading, not a blocking read
+    inner.gate.set()
+    unit.close()
+    # the first write was in flight; of the queued ones only the newest is written
+    assert inner.writes == [(22.0, 2.0), (24.0, 2.2)] and inner.beats >= 2 and inner.closed
+
+
+def test_event_loop_is_not_blocked_by_a_hanging_unit() -> None:
+    inner = FakeUnit()
+    unit = BackgroundCoolingUnit(inner, poll_s=60.0)
+    inner.gate.clear()
+
+    async def main() -> int:
+        ticks = 0
+
+        async def ticker() -> None:
+            nonlocal ticks
+            while True:
+                ticks += 1
+                await asyncio.sleep(0)
+
+        t = asyncio.create_task(ticker())
+        for i in range(5):
+            unit.write_setpoints(20.0 + i, 2.0)
+            unit.heartbeat()
+            await asyncio.sleep(0.01)
+        t.cancel()
+        return ticks
+
+    assert asyncio.run(main()) > 5
+    inner.gate.set()
+    unit.close()
+
+
+def test_a_lost_unit_is_reported_by_read_and_by_the_next_write() -> None:
+    inner = FakeUnit()
+    unit = BackgroundCoolingUnit(inner, poll_s=0.05)
+    inner.fail = "127.0.0.1:502: cannot connect"
+    inner.wrote.clear()
+    unit.write_setpoints(25.0, 1.5)  # accepted: the failure is not known yet
+    deadline = threading.Event()
+    for _ in range(200):  # until the worker's write and a poll have failed
+        if unit._write_error and unit._read_error:
+            break
+        deadline.wait(0.02)
+    with pytest.raises(CoolingUnitUnreachable, match="cannot connect"):
+        unit.read()
+    with pytest.raises(CoolingUnitUnreachable, match="last write .* cannot connect"):
+        unit.write_setpoints(25.0, 1.5)
+    inner.fail = None  # the unit is back: the queued setpoints are retried and go through
+    assert inner.wrote.wait(WAIT_S)
+    inner.read_evt.clear()
+    assert inner.read_evt.wait(WAIT_S)
+    assert inner.writes[-1] == (25.0, 1.5)
+    for _ in range(200):
+        if unit._read_error is None and unit._write_error is None:
+            break
+        deadline.wait(0.02)
+    unit.read()
+    unit.heartbeat()
+    unit.close()
+
+
+def test_a_stale_reading_is_an_error_and_close_restores_and_refuses() -> None:
+    now = [0.0]
+    inner = FakeUnit()
+    unit = BackgroundCoolingUnit(inner, poll_s=1.0, stale_s=3.0, clock=lambda: now[0])
+    assert unit.read().supply_c == 21.0
+    now[0] = 10.0  # no poll has landed for 10 s (the worker is blocked)
+    inner.gate.clear()
+    with pytest.raises(CoolingUnitUnreachable, match="no reading from the cooling unit for 10 s"):
+        unit.read()
+    assert unit.save() == {"saved": True}  # adapter-specific calls reach the inner unit
+    inner.gate.set()
+    unit.close()
+    assert inner.closed
+    with pytest.raises(CoolingUnitError, match="closed"):
+        unit.write_setpoints(20.0, 2.0)
+    unit.close()  # idempotent
