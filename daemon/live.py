@@ -85,6 +85,10 @@ class DaemonJobRouter:
         self._ids[job.job_id] = jid
         return Admission(job.job_id, adm.pool_id, st.base_url, jc, float(adm.clock_mhz))
 
+    def ready_pools(self) -> int:
+        """Pools a new request could be dispatched to now (the proxy's readiness)."""
+        return sum(1 for p in self.daemon.jobs.pools.values() if p.ready and not p.draining)
+
     def first_token(self, job_id: str, now_s: float) -> None:
         return None
 

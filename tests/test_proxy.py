@@ -135,6 +135,15 @@ async def test_models_and_health(stack):
             assert [m["id"] for m in (await r.json())["data"]] == [MODEL]
         async with s.get(stack.proxy_url + "/health") as r:
             assert r.status == 200
+        stack.router.set_accepting("a", False)  # draining: nothing could take a request
+        async with s.get(stack.proxy_url + "/health") as r:
+            assert r.status == 503 and r.headers["Retry-After"]
+            assert (await r.json())["error"]["message"] == "no serving pool is up"
+        async with s.get(stack.proxy_url + "/health/live") as r:
+            assert r.status == 200  # the process itself is alive
+        stack.router.set_accepting("a", True)
+        async with s.get(stack.proxy_url + "/health") as r:
+            assert r.status == 200
 
 
 def _err(body: bytes) -> dict:

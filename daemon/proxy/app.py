@@ -218,6 +218,12 @@ class ProxyApp:
                     )
                 await self._generate(scope, receive, send, endpoint)
             elif path == "/health":
+                # readiness: 503 while no pool could take a request (routers that can tell)
+                ready = getattr(self.router, "ready_pools", None)
+                if ready is not None and ready() == 0:
+                    raise unavailable("no serving pool is up", self.retry_after_s)
+                await _send_simple(send, 200, b"", [])
+            elif path == "/health/live":  # liveness: the proxy process answers
                 await _send_simple(send, 200, b"", [])
             elif path == "/v1/models":
                 await _send_simple(send, 200, self._models_body, [_JSON])

@@ -87,6 +87,10 @@ class JobPathRouter:
         p = self.path.pools.get(pool_id)
         return int(p.in_flight) if p is not None else 0
 
+    def ready_pools(self) -> int:
+        """Pools a new request could be dispatched to now (the proxy's readiness)."""
+        return sum(1 for p in self.path.pools.values() if p.ready and not p.draining)
+
     # --- JobRouter ---
     def admit(self, job: JobInfo) -> Admission:
         now = self._now_s()

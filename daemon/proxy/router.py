@@ -195,6 +195,10 @@ class DispatchRouter:
         now = self._now_s()
         return [pid for pid, p in self._pools.items() if self._open(p, now)]
 
+    def ready_pools(self) -> int:
+        """Pools a new request could be dispatched to now (the proxy's readiness)."""
+        return len(self.accepting())
+
     @staticmethod
     def _open(p: _Pool, now_s: float) -> bool:
         return p.accepting and now_s >= p.excluded_until_s
