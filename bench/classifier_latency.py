@@ -48,10 +48,15 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=500)
     ap.add_argument("--max-length", type=int, default=256)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--quantize", choices=["none", "dynamic_int8"], default="dynamic_int8")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     cfg = ClassifierConfig(max_length_tokens=a.max_length, torch_threads=a.threads)
-    model = load_model_path(a.model, a.max_length, a.threads) if a.model else load_model(cfg)
+    model = (
+        load_model_path(a.model, a.max_length, a.threads, a.quantize)
+        if a.model
+        else load_model(cfg)
+    )
     rc = RequestClassifier(model)
     texts = _prompts(a.n)
     for t in texts[:5]:
@@ -67,6 +72,7 @@ def main() -> None:
     ac.close()
     res = {
         "classifier": model.name,
+        "quantize": getattr(model, "quantize", None),
         "n": len(texts),
         "batch1_p50_ms": float(np.percentile(lat, 50)),
         "batch1_p99_ms": float(np.percentile(lat, 99)),

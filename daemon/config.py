@@ -249,6 +249,9 @@ class ClassifierConfig(_Section):
     client_history: bool = True
     max_length_tokens: int = Field(256, ge=8, le=4096)  # transformer input truncation
     torch_threads: int = Field(0, ge=0, le=256)  # 0: leave torch's default
+    # Transformer path: int8 dynamic quantization of the Linear layers at load (CPU): p99
+    # 25 vs 58 ms, accuracy 58.1 vs 59.9 % on the ShareGPT val split (docs/predictors.md).
+    quantize: Literal["none", "dynamic_int8"] = "dynamic_int8"
     batch_window_ms: float = Field(1.0, ge=0.0, le=50.0)  # micro-batch collection window
     max_batch: int = Field(32, ge=1, le=1024)
     history_k_half: float = Field(4.0, gt=0.0, le=1e6)  # responses for half weight on history

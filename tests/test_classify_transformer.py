@@ -112,6 +112,26 @@ def test_tiny_distilbert_train_save_load_predict(tiny_trained):
     assert isinstance(load_model_path(tiny_trained, 32), TransformerClassifier)
 
 
+def test_int8_quantized_classifier_predicts_like_the_float_one(tiny_trained):
+    import torch
+
+    from daemon.classify.factory import load_model
+
+    texts = ["hello", "write a long story about a dragon and a knight " * 3]
+    fp = TransformerClassifier(tiny_trained, max_length=32).predict_text(texts)
+    q = load_model(
+        ClassifierConfig(kind="transformer", model_path=str(tiny_trained), max_length_tokens=32)
+    )
+    assert q.quantize == "dynamic_int8"  # the config default
+    dyn = torch.ao.nn.quantized.dynamic.Linear
+    assert any(isinstance(m, dyn) for m in q.model.modules())
+    p = q.predict_text(texts)
+    assert p.shape == (2, 3) and np.allclose(p.sum(axis=1), 1.0)
+    assert np.abs(p - fp).max() < 0.1  # int8 weights move the probabilities a little
+    with pytest.raises(ValueError, match="quantize must be"):
+        TransformerClassifier(tiny_trained, max_length=32, quantize="fp4")
+
+
 def test_measured_confusion_reads_transformer_metadata(tiny_trained):
     meta = json.loads((tiny_trained / "coolserve_classifier.json").read_text())
     cm = np.array(meta["val_metrics"]["confusion"], dtype=float)

@@ -12,7 +12,10 @@ from daemon.job_classes import DEFAULT_THRESHOLDS, ClassThresholds
 
 
 def load_model_path(
-    path: str | Path, max_length_tokens: int = 256, torch_threads: int = 0
+    path: str | Path,
+    max_length_tokens: int = 256,
+    torch_threads: int = 0,
+    quantize: str = "dynamic_int8",
 ) -> Classifier:
     """A directory with ``config.json`` (or a hub id in the local cache) -> transformer;
     a ``.npz`` / ``.json`` file -> TF-IDF."""
@@ -27,7 +30,9 @@ def load_model_path(
         raise ValueError(f"classifier model file {p} does not exist")
     from daemon.classify.transformer import TransformerClassifier
 
-    return TransformerClassifier(p if p.exists() else str(path), max_length_tokens, torch_threads)
+    return TransformerClassifier(
+        p if p.exists() else str(path), max_length_tokens, torch_threads, quantize=quantize
+    )
 
 
 def load_model(cfg: ClassifierConfig) -> Classifier:
@@ -42,7 +47,9 @@ def load_model(cfg: ClassifierConfig) -> Classifier:
             )
         from daemon.classify.transformer import TransformerClassifier
 
-        return TransformerClassifier(cfg.model_path, cfg.max_length_tokens, cfg.torch_threads)
+        return TransformerClassifier(
+            cfg.model_path, cfg.max_length_tokens, cfg.torch_threads, quantize=cfg.quantize
+        )
     from daemon.classify.tfidf import TfidfClassifier
 
     return TfidfClassifier.load(cfg.model_path)

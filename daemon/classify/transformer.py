@@ -56,6 +56,17 @@ def _load(path: str, **kw: Any):
     return tok, model
 
 
+def quantize_dynamic_int8(model):
+    """int8 weights for every ``nn.Linear`` (activations quantized per batch); CPU inference."""
+    import warnings
+
+    import torch
+
+    with warnings.catch_warnings():  # torch.ao.quantization is deprecated in favour of torchao
+        warnings.simplefilter("ignore")
+        return torch.ao.quantization.quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
+
+
 class TransformerClassifier:
     """A sequence-classification model with 3 labels (S, M, L), run on CPU with torch."""
 
@@ -67,15 +78,21 @@ class TransformerClassifier:
         max_length: int = 256,
         torch_threads: int | None = None,
         warmup: bool = True,
+        quantize: str = "none",
     ) -> None:
         import torch
 
         if torch_threads:
             torch.set_num_threads(torch_threads)
+        if quantize not in ("none", "dynamic_int8"):
+            raise ValueError(f"quantize must be 'none' or 'dynamic_int8', not {quantize!r}")
         self.path = str(path)
         self.max_length = max_length
+        self.quantize = quantize
         self.tokenizer, self.model = _load(self.path)
         self.model.eval()
+        if quantize == "dynamic_int8":
+            self.model = quantize_dynamic_int8(self.model)
         if self.model.config.num_labels != 3:
             raise ValueError(
                 f"model {self.path} has {self.model.config.num_labels} labels; a job classifier "

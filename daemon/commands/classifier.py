@@ -79,7 +79,7 @@ def _model(
     th = c.torch_threads if threads is None else threads
     try:
         if args.model:
-            return load_model_path(args.model, ml, th)
+            return load_model_path(args.model, ml, th, c.quantize)
         return load_model(c.model_copy(update={"max_length_tokens": ml, "torch_threads": th}))
     except (ValueError, FileNotFoundError) as ex:
         raise CommandError(str(ex)) from None
