@@ -42,9 +42,11 @@ DVFS_ONLY = Policy("dvfs-only", sizing="all", tp="static", dvfs="per_job", cooli
 TP_ONLY = Policy("tp-only", sizing="forecast", tp="milp", dvfs="fixed", cooling="pid")
 MPC_ONLY = Policy("mpc-only", sizing="all", tp="static", dvfs="fixed", cooling="mpc")
 ORACLE = Policy("oracle", oracle=True)
+# The paper's MPC-vs-PID comparison: the same hierarchy (same workload, IT power profile), PID.
+COOLSERVE_PID = Policy("coolserve-pid", cooling="pid")
 
 NAMED: dict[str, Policy] = {
-    p.name: p for p in (BASELINE, COOLSERVE, DVFS_ONLY, TP_ONLY, MPC_ONLY, ORACLE)
+    p.name: p for p in (BASELINE, COOLSERVE, DVFS_ONLY, TP_ONLY, MPC_ONLY, ORACLE, COOLSERVE_PID)
 }
 # best-static is derived offline from the workload's peak (daemon/sim/best_static.py).
 ALL_NAMES: tuple[str, ...] = (*NAMED, "best-static")

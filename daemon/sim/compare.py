@@ -203,6 +203,10 @@ def summarize(results: list[PolicyResult], n_gpus: int) -> dict[str, Any]:
         out["mpc_vs_pid_cooling_energy_pct"] = _pct(
             by["mpc-only"]["cooling_energy_wh"], by["baseline"]["cooling_energy_wh"]
         )
+    if "coolserve" in by and "coolserve-pid" in by:  # the paper's comparison: same IT power
+        out["mpc_vs_pid_under_hierarchy_pct"] = _pct(
+            by["coolserve"]["cooling_energy_wh"], by["coolserve-pid"]["cooling_energy_wh"]
+        )
     out["wall_s_by_policy"] = {r.policy: r.wall_s for r in results}
     return out
 

@@ -42,6 +42,7 @@ COLORS = {
     "dvfs-only": "#ff7f0e",
     "tp-only": "#8c564b",
     "mpc-only": "#e377c2",
+    "coolserve-pid": "#17becf",
 }
 
 
@@ -262,7 +263,11 @@ def write_report(
             [[f"TP{m}", *[s.get(f"tp{m}", 0) for s in window]] for m in modes],
         )
     extra = []
-    for key in ("oracle_share_of_saving", "mpc_vs_pid_cooling_energy_pct"):
+    for key in (
+        "oracle_share_of_saving",
+        "mpc_vs_pid_cooling_energy_pct",
+        "mpc_vs_pid_under_hierarchy_pct",
+    ):
         if key in summary:
             extra.append(f"<li><b>{key}</b>: {_fmt(summary[key])}</li>")
     defs = summary.get("policy_definitions", {})
