@@ -23,8 +23,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from daemon.forecast.baselines import persistence_predict
-from daemon.forecast.evaluate import chronological_split, evaluate
-from daemon.forecast.lstm import LstmHyper, TrainConfig, level_logs, train_lstm
+from daemon.forecast.evaluate import chronological_split, evaluate, lstm_predictions
+from daemon.forecast.lstm import LstmHyper, TrainConfig, train_lstm
 from daemon.forecast.metrics import score
 from daemon.forecast.series import load_series
 
@@ -69,13 +69,16 @@ def _select(series, args) -> dict:
     }
     print(json.dumps(base), flush=True)
     for hyper, extra, pool in grid:
-        extra_s = [load_series(CSV, args.step_s, name) for name in pool]
+        fine = hyper.sub_steps > 1  # a finer input step: train on that series
+        src = load_series(CSV, hyper.in_step_s, args.model_name) if fine else series
+        extra_s = [load_series(CSV, hyper.in_step_s, name) for name in pool]
         cfg = TrainConfig(seeds=tuple(range(args.n_seeds)), threads=args.threads, **extra)
         ms, rs = [], []
         for fe in fold_ends:
-            m = train_lstm(series, hyper, cfg, train_end=fe, extra_series=extra_s)
+            end = fe * hyper.sub_steps if fine else fe
+            m = train_lstm(src, hyper, cfg, train_end=end, extra_series=extra_s)
             tg = np.arange(fe, fe + block)
-            p = m.predict_totals(level_logs(series), series.gap, series.t0_s, tg)
+            p = lstm_predictions(m, series, tg, src if fine else None)
             sc = score(series.total_tokens[tg], p, ~series.gap[tg])
             ms.append(sc["mape_pct"])
             rs.append(sc["nrmse_pct"])
@@ -84,6 +87,7 @@ def _select(series, args) -> dict:
             "normalization": hyper.normalization,
             "tod": hyper.use_tod,
             "lookback_steps": hyper.lookback_steps,
+            "input_step_s": hyper.in_step_s,
             "hidden": hyper.hidden,
             "horizon_steps": hyper.horizon_steps,
             "cfg": extra,
