@@ -48,6 +48,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         q.add_argument(
             "--features", nargs="+", default=None, help="input features (default: config)"
         )
+        q.add_argument(
+            "--hidden",
+            type=int,
+            default=None,
+            help="LSTM units (default: 32 with a finer input step, else 64; chosen by rolling "
+            "validation folds, docs/predictors.md)",
+        )
         q.add_argument("--epochs", type=int, default=150)
         q.add_argument("--patience", type=int, default=25)
         q.add_argument("--seed", type=int, default=0, help="first seed of the ensemble")
@@ -133,6 +140,7 @@ def _train(args, series, step_s, lookback, features, train_end):
             normalization=args.normalization,
             target="level" if args.normalization == "zscore" else "ratio",
             input_step_s=None if series.step_s == step_s else series.step_s,
+            hidden=args.hidden or (64 if series.step_s == step_s else 32),
         )
         cfg = TrainConfig(
             epochs=args.epochs,
