@@ -109,6 +109,7 @@ classifier:
   kind: default             # default (TF-IDF) | transformer | length
   model_path: null
   client_history: true
+  quantize: dynamic_int8    # transformer path: int8 Linear layers (p99 25 vs 58 ms); none = float32
 
 # --- GPU adapter ----------------------------------------------------------------------------------
 gpu:
@@ -125,6 +126,8 @@ cooling_unit:
   unit_id: 1
   timeout_s: 3.0
   retries: 1
+  background_io: true       # Modbus I/O on a worker thread: a lost unit never blocks the proxy
+  poll_s: 5.0               # reading refresh; older than 3 x poll_s counts as unreachable
   heartbeat_s: 10.0         # must be shorter than bms_timeout_min * 60
   bms_timeout_min: 5.0      # the unit takes control back this long after our last write
   max_airflow_m3s: 3.0      # airflow at 100 % fan
