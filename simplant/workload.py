@@ -324,8 +324,11 @@ def _sample_tokens(
     z = rng.standard_normal((2, n))
     ctx = np.empty(n, dtype=np.int32)
     gen = np.empty(n, dtype=np.int32)
+    # group the requests by rectangle once (a radix sort of small ints), not one mask per rect
+    order = np.argsort(which.astype(np.int8), kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(np.bincount(which, minlength=len(tables)))])
     for i, (_name, _s, rho, cq, gq) in enumerate(tables):
-        m = which == i
+        m = order[bounds[i] : bounds[i + 1]]
         z1 = z[0, m]
         z2 = rho * z1 + math.sqrt(max(1.0 - rho * rho, 0.0)) * z[1, m]
         ctx[m] = _quantile(ndtr(z1), levels, cq)
