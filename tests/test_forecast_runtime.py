@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from daemon.config import ForecasterConfig
 from daemon.forecast.forecaster import DEFAULT_MODEL, Forecaster
@@ -121,9 +120,7 @@ def test_nan_model_output_falls_back_to_ridge(tmp_path: Path) -> None:
     cfg = ForecasterConfig(model_path=str(_saved(tmp_path)), lookback_steps=8)
     fc = Forecaster.from_config(cfg)
     assert fc.model is not None
-    with torch.no_grad():
-        for m in fc.model.models:
-            m.head.bias.fill_(float("nan"))
+    fc.model.ensemble.head_b[:] = float("nan")  # the runtime's numpy model
     feed(fc, list(1000.0 + 50.0 * np.arange(20)))
     f = fc.forecast_tokens(1800.0)
     assert f.source == "ridge" and "lstm output was not finite" in f.reason

@@ -9,11 +9,16 @@ are excluded from the metrics and gap inputs are filled causally, never read as 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from daemon.forecast.baselines import fit_ridge_select, persistence_predict, seasonal_naive_predict
-from daemon.forecast.lstm import TrainedLstm, level_logs
+from daemon.forecast.windows import level_logs
+
+if TYPE_CHECKING:
+    from daemon.forecast.lstm import TrainedLstm
+    from daemon.forecast.lstm_numpy import NumpyLstm
 from daemon.forecast.metrics import score
 from daemon.forecast.series import DAY_S, TokenSeries
 
@@ -60,7 +65,10 @@ def baseline_predictions(
 
 
 def lstm_predictions(
-    model: TrainedLstm, series: TokenSeries, targets: np.ndarray, input_series: TokenSeries | None
+    model: TrainedLstm | NumpyLstm,
+    series: TokenSeries,
+    targets: np.ndarray,
+    input_series: TokenSeries | None,
 ) -> np.ndarray:
     """The LSTM's forecast of each target step of ``series``.
 
@@ -88,7 +96,7 @@ def input_train_end(series: TokenSeries, split: Split, input_series: TokenSeries
 
 def evaluate(
     series: TokenSeries,
-    model: TrainedLstm | None,
+    model: TrainedLstm | NumpyLstm | None,
     split: Split | None = None,
     input_series: TokenSeries | None = None,
 ) -> dict[str, object]:

@@ -35,14 +35,23 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from daemon.config import ForecasterConfig
 from daemon.forecast.baselines import RidgeAR
-from daemon.forecast.lstm import TrainedLstm, raw_windows
-from daemon.forecast.model_file import ModelFileError, load_model, model_paths, read_metadata
+from daemon.forecast.lstm_numpy import NumpyLstm
+from daemon.forecast.model_file import (
+    ModelFileError,
+    load_runtime_model,
+    model_paths,
+    read_metadata,
+)
+from daemon.forecast.windows import raw_windows
+
+if TYPE_CHECKING:
+    from daemon.forecast.lstm import TrainedLstm
 from daemon.forecast.series import DAY_S, interpolate_gaps
 
 Source = Literal["lstm", "ridge", "persistence", "prior"]
@@ -96,7 +105,10 @@ class Forecaster:
     """Runtime forecaster. Pure: every time is an argument; no clock, no I/O after load."""
 
     def __init__(
-        self, cfg: ForecasterConfig, model: TrainedLstm | None = None, model_note: str = ""
+        self,
+        cfg: ForecasterConfig,
+        model: NumpyLstm | TrainedLstm | None = None,
+        model_note: str = "",
     ) -> None:
         self.cfg = cfg
         self.model = model
@@ -131,7 +143,7 @@ class Forecaster:
         try:
             if not model_paths(path)[0].exists():
                 raise ModelFileError(f"forecast model {model_paths(path)[0]} not found")
-            model, _ = load_model(
+            model, _ = load_runtime_model(
                 path, cfg.step_s, cfg.lookback_steps, tuple(cfg.features), cfg.input_step_s
             )
         except ModelFileError as e:

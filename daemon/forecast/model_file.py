@@ -12,12 +12,13 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
-from safetensors.torch import load_file, save_file
+from daemon.forecast.lstm_numpy import NumpyLstm
+from daemon.forecast.windows import LstmHyper, Scaler
 
-from daemon.forecast.lstm import LstmHyper, Scaler, Seq2SeqLstm, TrainedLstm
+if TYPE_CHECKING:  # torch only for training and offline evaluation
+    from daemon.forecast.lstm import TrainedLstm
 
 FORMAT = "coolserve-forecast-lstm"
 FORMAT_VERSION = 1
@@ -46,6 +47,9 @@ def save_model(
     metrics: dict[str, Any] | None = None,
 ) -> Path:
     """Write the model pair; returns the metadata path."""
+    import torch
+    from safetensors.torch import save_file
+
     meta_p, w_p = model_paths(path)
     meta_p.parent.mkdir(parents=True, exist_ok=True)
     tensors = {
@@ -144,14 +148,14 @@ def check_compatible(
         )
 
 
-def load_model(
+def _open(
     path: str | Path,
-    step_s: float | None = None,
-    lookback_steps: int | None = None,
-    features: tuple[str, ...] | None = None,
-    input_step_s: float | None = None,
-) -> tuple[TrainedLstm, dict[str, Any]]:
-    """Load a model pair, refusing it (ModelFileError) if it does not match the given settings."""
+    step_s: float | None,
+    lookback_steps: int | None,
+    features: tuple[str, ...] | None,
+    input_step_s: float | None,
+) -> tuple[dict[str, Any], Path, Path]:
+    """Metadata (checked against the given settings) and the verified weights path."""
     meta_p, w_p = model_paths(path)
     meta = read_metadata(meta_p)
     if step_s is not None or lookback_steps is not None or features is not None:
@@ -168,27 +172,46 @@ def load_model(
         raise ModelFileError(f"forecast model weights {w_p} not found (metadata {meta_p})")
     if _sha256(w_p) != meta.get("weights_sha256"):
         raise ModelFileError(f"forecast model weights {w_p} do not match the SHA-256 in {meta_p}")
+    return meta, meta_p, w_p
+
+
+def _hyper_of(meta: dict[str, Any]) -> tuple[LstmHyper, Scaler, int]:
+    arch = meta["architecture"]
+    hyper = LstmHyper(
+        step_s=float(meta["step_s"]),
+        lookback_steps=int(meta["lookback_steps"]),
+        features=tuple(meta["features"]),
+        normalization=meta["normalization"],
+        hidden=int(arch["hidden"]),
+        layers=int(arch["layers"]),
+        horizon_steps=int(arch["horizon_steps"]),
+        target=meta["target"],
+        input_step_s=(
+            None if model_input_step_s(meta) == float(meta["step_s"]) else model_input_step_s(meta)
+        ),
+    )
+    return hyper, Scaler(**meta["scaler"]), int(arch["n_models"])
+
+
+def load_model(
+    path: str | Path,
+    step_s: float | None = None,
+    lookback_steps: int | None = None,
+    features: tuple[str, ...] | None = None,
+    input_step_s: float | None = None,
+) -> tuple[TrainedLstm, dict[str, Any]]:
+    """Load a model pair for torch (training, evaluation), refusing it (ModelFileError) if it
+    does not match the given settings."""
+    from safetensors.torch import load_file
+
+    from daemon.forecast.lstm import Seq2SeqLstm, TrainedLstm
+
+    meta, meta_p, w_p = _open(path, step_s, lookback_steps, features, input_step_s)
     try:
-        arch = meta["architecture"]
-        hyper = LstmHyper(
-            step_s=float(meta["step_s"]),
-            lookback_steps=int(meta["lookback_steps"]),
-            features=tuple(meta["features"]),
-            normalization=meta["normalization"],
-            hidden=int(arch["hidden"]),
-            layers=int(arch["layers"]),
-            horizon_steps=int(arch["horizon_steps"]),
-            target=meta["target"],
-            input_step_s=(
-                None
-                if model_input_step_s(meta) == float(meta["step_s"])
-                else model_input_step_s(meta)
-            ),
-        )
-        scaler = Scaler(**meta["scaler"])
+        hyper, scaler, n_models = _hyper_of(meta)
         tensors = load_file(str(w_p))
         models = []
-        for i in range(int(arch["n_models"])):
+        for i in range(n_models):
             m = Seq2SeqLstm(hyper)
             pre = f"m{i}."
             m.load_state_dict({k[len(pre) :]: v for k, v in tensors.items() if k.startswith(pre)})
@@ -199,3 +222,25 @@ def load_model(
             f"forecast model {meta_p} is inconsistent with its weights: {e}"
         ) from None
     return TrainedLstm(hyper, scaler, models, dict(meta.get("training", {}))), meta
+
+
+def load_runtime_model(
+    path: str | Path,
+    step_s: float | None = None,
+    lookback_steps: int | None = None,
+    features: tuple[str, ...] | None = None,
+    input_step_s: float | None = None,
+) -> tuple[NumpyLstm, dict[str, Any]]:
+    """:func:`load_model` for the daemon: the same checks, a numpy model, no torch."""
+    from safetensors.numpy import load_file
+
+    meta, meta_p, w_p = _open(path, step_s, lookback_steps, features, input_step_s)
+    try:
+        hyper, scaler, n_models = _hyper_of(meta)
+        model = NumpyLstm.from_tensors(hyper, scaler, load_file(str(w_p)), n_models)
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise ModelFileError(
+            f"forecast model {meta_p} is inconsistent with its weights: {e}"
+        ) from None
+    model.info = dict(meta.get("training", {}))
+    return model, meta

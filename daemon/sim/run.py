@@ -105,17 +105,13 @@ def make_forecast(cfg: CoolserveConfig, history: DemandHistory, oracle: OracleDe
 
 
 def _single_thread_torch() -> None:
-    """One simulated rack per core: the forecaster's tiny LSTM runs fastest on one thread, and
-    several threads per policy process only contend (policies run in parallel processes)."""
+    """One simulated rack per core: if torch is loaded (the forecaster runs in numpy and does
+    not need it), one thread per policy process; several would only contend."""
     import sys
 
     torch = sys.modules.get("torch")
-    if torch is None:
-        try:
-            import torch
-        except ImportError:  # pragma: no cover
-            return
-    torch.set_num_threads(1)
+    if torch is not None:
+        torch.set_num_threads(1)
 
 
 def run_policy(
