@@ -25,6 +25,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 import argparse  # noqa: E402
+import functools  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -41,19 +42,26 @@ WARMUP_S = 600.0
 DT_S = 5.0
 
 
+@functools.cache
+def _day():
+    """(config, the default day's trace), built once per worker process."""
+    from daemon.config import config_from_mapping
+    from daemon.profile import load_default_profile
+    from daemon.sim.compare import default_workload
+
+    cfg = config_from_mapping({})
+    return cfg, default_workload(cfg, load_default_profile(), 24.0, 0).trace
+
+
 def _hour_table(
     hour: int, servers: tuple[int, ...], clocks: tuple[int, ...], thr_s: tuple[float, ...]
 ):
     """Rows (hour, k, f, requests, within per bound, kwh, p50_s) for one hour of the day."""
-    from daemon.config import config_from_mapping
-    from daemon.profile import load_default_profile
-    from daemon.sim.compare import default_workload
     from simplant.gpu_power import gpu_power_w
     from simplant.serving_model import PoolBank, ServingModel
 
-    cfg = config_from_mapping({})
+    cfg, tr = _day()
     rack = cfg.plant.rack
-    tr = default_workload(cfg, load_default_profile(), 24.0, 0).trace
     model = ServingModel(cfg.plant.serving)
     h0, h1 = hour * 3600.0, (hour + 1) * 3600.0
     in_hour = np.where((tr.arrival_s >= h0 - WARMUP_S) & (tr.arrival_s < h1))[0]

@@ -87,7 +87,7 @@ class DaemonJobRouter:
 
     def ready_pools(self) -> int:
         """Pools a new request could be dispatched to now (the proxy's readiness)."""
-        return sum(1 for p in self.daemon.jobs.pools.values() if p.ready and not p.draining)
+        return self.daemon.jobs.ready_pool_count()
 
     def first_token(self, job_id: str, now_s: float) -> None:
         return None

@@ -128,25 +128,25 @@ class BackgroundCoolingUnit(CoolingUnit):
             )
         return r
 
-    def write_setpoints(self, supply_c: float, airflow_m3s: float) -> None:
+    def _request(self, setpoints: tuple[float, float] | None) -> None:
+        """Queue setpoints (newest wins) or a heartbeat; raise the last write's failure."""
         with self._cv:
             if self._closed:
                 raise CoolingUnitError("cooling unit is closed")
-            self._pending = (float(supply_c), float(airflow_m3s))
+            if setpoints is None:
+                self._beat = True
+            else:
+                self._pending = setpoints
             err = self._write_error
             self._cv.notify()
         if err is not None:
             raise CoolingUnitUnreachable(f"last write to the cooling unit failed: {err}")
 
+    def write_setpoints(self, supply_c: float, airflow_m3s: float) -> None:
+        self._request((float(supply_c), float(airflow_m3s)))
+
     def heartbeat(self) -> None:
-        with self._cv:
-            if self._closed:
-                raise CoolingUnitError("cooling unit is closed")
-            self._beat = True
-            err = self._write_error
-            self._cv.notify()
-        if err is not None:
-            raise CoolingUnitUnreachable(f"last write to the cooling unit failed: {err}")
+        self._request(None)
 
     def close(self) -> None:
         """Flush queued writes (up to ``close_timeout_s``), then close the inner unit."""

@@ -158,10 +158,11 @@ def run_train(args: argparse.Namespace) -> int:
     from daemon.cli import print_json
     from daemon.forecast.evaluate import chronological_split, evaluate, input_train_end
     from daemon.forecast.model_file import save_model
+    from daemon.forecast.series import aggregate
 
     fc, step_s, features = _settings(args)
-    series = _load(args, step_s)
     in_step, inp = _input_series(args, fc, step_s, features)
+    series = aggregate(inp, step_s)  # the scored steps, from the data already read
     split = chronological_split(len(series))
     train_end = len(inp) if args.all else input_train_end(series, split, inp)
     model = _train(args, inp, step_s, _lookback(args, fc, in_step), features, train_end)

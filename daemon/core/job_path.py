@@ -108,6 +108,10 @@ class JobPath:
         self._apply(p, p.arbiter.current_clock_mhz)
         self._rebuild()
 
+    def ready_pool_count(self) -> int:
+        """Pools a new job could be admitted to now (ready, not draining)."""
+        return sum(1 for p in self.pools.values() if p.ready and not p.draining)
+
     def set_draining(self, pool_id: str) -> None:
         p = self.pools.get(pool_id)
         if p is not None:

@@ -48,11 +48,11 @@ from daemon.forecast.model_file import (
     model_paths,
     read_metadata,
 )
+from daemon.forecast.series import DAY_S, interpolate_gaps
 from daemon.forecast.windows import raw_windows
 
 if TYPE_CHECKING:
     from daemon.forecast.lstm import TrainedLstm
-from daemon.forecast.series import DAY_S, interpolate_gaps
 
 Source = Literal["lstm", "ridge", "persistence", "prior"]
 

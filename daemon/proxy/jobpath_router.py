@@ -89,7 +89,7 @@ class JobPathRouter:
 
     def ready_pools(self) -> int:
         """Pools a new request could be dispatched to now (the proxy's readiness)."""
-        return sum(1 for p in self.path.pools.values() if p.ready and not p.draining)
+        return int(self.path.ready_pool_count())
 
     # --- JobRouter ---
     def admit(self, job: JobInfo) -> Admission:
