@@ -3,6 +3,8 @@
 ``--mode seeds``: train the configured LSTM recipe with several seed sets on the training
 range and report test-tail MAPE / nRMSE (mean and each) next to the baselines.
 ``--mode substep``: the next-10-min forecast through the runtime Forecaster (see _substep).
+``--mode blend``: the ridge weight of the LSTM + ridge AR blend, by the same rolling folds.
+``--mode protocols``: the shipped model under the causal gap fill and the README's interpolation.
 ``--mode select``: choose among a small grid of LSTM variants by rolling-origin validation
 *inside the training range only* (the test tail is never read), printing each variant's mean
 validation MAPE / nRMSE over the folds.
@@ -106,6 +108,100 @@ def _select(series, args) -> dict:
         "rows": rows,
         "best_by_val_mape_plus_nrmse": best,
     }
+
+
+BLEND_WEIGHTS = (0.0, 0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 1.0)
+
+
+def _blend(series, args) -> dict:
+    """Weight of the ridge AR in the geometric blend with the LSTM, by the rolling folds of
+    ``--mode select`` (inside the training range only). The LSTM is the shipped model's recipe
+    (hyper-parameters from its metadata), retrained per fold; the ridge is fitted per fold on
+    the same range (``fit_blend``). Weight 0 is the LSTM alone, 1 the ridge alone."""
+    from daemon.forecast.blend import fit_blend
+    from daemon.forecast.forecaster import DEFAULT_MODEL
+    from daemon.forecast.model_file import _hyper_of, read_metadata
+
+    hyper, _, _ = _hyper_of(read_metadata(DEFAULT_MODEL))
+    split = chronological_split(len(series))
+    end = split.train_end
+    block = round(end * 0.125)
+    fold_ends = [end - 3 * block, end - 2 * block, end - block]
+    fine = hyper.sub_steps > 1
+    src = load_series(CSV, hyper.in_step_s, args.model_name) if fine else series
+    cfg = TrainConfig(seeds=tuple(range(args.n_seeds)), threads=args.threads)
+    y, gap = series.total_tokens, series.gap
+    per_w: dict[float, list[dict[str, float]]] = {w: [] for w in BLEND_WEIGHTS}
+    for fe in fold_ends:
+        m = train_lstm(src, hyper, cfg, train_end=fe * hyper.sub_steps if fine else fe)
+        tg = np.arange(fe, fe + block)
+        lstm = lstm_predictions(m, series, tg, src if fine else None)
+        b = fit_blend(y, gap, series.t_start_s, series.step_s, fe)
+        ridge = b.ridge.predict(y, gap, series.t_start_s, series.step_s, tg)
+        for w in BLEND_WEIGHTS:
+            p = lstm if w == 0 else ridge if w == 1 else (lstm ** (1 - w)) * ridge**w
+            per_w[w].append(score(y[tg], p, ~gap[tg]))
+        print(json.dumps({"fold_end": fe, "done": True}), flush=True)
+    rows = [
+        {
+            "ridge_weight": w,
+            "val_mape_pct": float(np.mean([r["mape_pct"] for r in rs])),
+            "val_nrmse_pct": float(np.mean([r["nrmse_pct"] for r in rs])),
+            "folds": rs,
+        }
+        for w, rs in per_w.items()
+    ]
+    best = min(rows, key=lambda r: r["val_mape_pct"] + r["val_nrmse_pct"])
+    return {
+        "mode": "blend",
+        "hyper": {k: v for k, v in hyper.__dict__.items()},
+        "n_seeds": args.n_seeds,
+        "fold_ends": fold_ends,
+        "block_steps": block,
+        "rows": rows,
+        "best_ridge_weight": best["ridge_weight"],
+    }
+
+
+def _protocols(series, args) -> dict:
+    """The shipped model on the test tail under two gap conventions: coolserve's causal fill
+    (``forecast eval``) and the ServeGen README's, which interpolates gap inputs linearly with
+    the value after the gap (so it can read the target itself; persistence there is the
+    README's 15.2 / 30.3). Gap targets are masked in both."""
+    import dataclasses
+
+    from daemon.forecast.evaluate import baseline_predictions
+    from daemon.forecast.forecaster import DEFAULT_MODEL
+    from daemon.forecast.model_file import load_runtime_model
+    from daemon.forecast.series import interpolate_gaps
+
+    def interpolated(s):
+        return dataclasses.replace(
+            s,
+            context_tokens=interpolate_gaps(s.context_tokens, s.gap),
+            generated_tokens=interpolate_gaps(s.generated_tokens, s.gap),
+            gap=np.zeros(len(s), dtype=bool),
+        )
+
+    model, _ = load_runtime_model(args.model or DEFAULT_MODEL)
+    h = model.hyper
+    fine = load_series(CSV, h.in_step_s, args.model_name) if h.sub_steps > 1 else None
+    split = chronological_split(len(series))
+    te = split.test
+    y, mask = series.total_tokens[te], ~series.gap[te]
+    out: dict[str, object] = {"mode": "protocols", "n_test_scored": int(mask.sum())}
+    for name, s30, inp in (
+        ("causal", series, fine),
+        ("readme_interpolated", interpolated(series), None if fine is None else interpolated(fine)),
+    ):
+        preds, _ = baseline_predictions(s30, split, te)
+        preds = {
+            "lstm": lstm_predictions(model, s30, te, inp),
+            "lstm_alone": lstm_predictions(model, s30, te, inp, blend=False),
+            **preds,
+        }
+        out[name] = {k: score(y, p, mask) for k, p in preds.items() if k != "seasonal_naive"}
+    return out
 
 
 def _seeds(series, args) -> dict:
@@ -248,7 +344,9 @@ def _substep(args) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--mode", choices=["seeds", "select", "substep"], default="seeds")
+    ap.add_argument(
+        "--mode", choices=["seeds", "select", "substep", "blend", "protocols"], default="seeds"
+    )
     ap.add_argument("--model-name", default="m-small")
     ap.add_argument("--step-s", type=float, default=1800.0)
     ap.add_argument("--lookback", type=int, default=48)
@@ -259,7 +357,9 @@ def main() -> int:
     ap.add_argument("--n-seeds", type=int, default=3, help="ensemble size per run")
     ap.add_argument("--repeats", type=int, default=3, help="independent runs (seed sets)")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--model", default=None, help="substep mode: model file (else train)")
+    ap.add_argument(
+        "--model", default=None, help="substep/protocols mode: model file (substep: else train)"
+    )
     ap.add_argument("--pool", nargs="*", default=[], help="extra ServeGen models to train on")
     ap.add_argument("--refit", action="store_true", help="refit on train + val (seeds mode)")
     ap.add_argument("--variants", default=None, help='select mode: JSON [{"hyper":{},"cfg":{}}]')
@@ -274,6 +374,10 @@ def main() -> int:
         out = _select(series, args)
     elif args.mode == "substep":
         out = _substep(args)
+    elif args.mode == "blend":
+        out = _blend(series, args)
+    elif args.mode == "protocols":
+        out = _protocols(series, args)
     else:
         out = _seeds(series, args)
     out["wall_s"] = time.monotonic() - t0

@@ -212,6 +212,9 @@ class ForecasterConfig(_Section):
     ridge_min_history_steps: int = Field(12, ge=3, le=2016)
     ridge_lags: int = Field(4, ge=1, le=96)
     ridge_alpha: float = Field(1.0, ge=0.0, le=1e6)
+    # Blend the LSTM with the ridge AR stored in its model file, if it has one (the shipped
+    # model does: weight 0.3; docs/predictors.md). False: the LSTM alone.
+    ridge_blend: bool = True
     # Forecast rate before anything has been observed.
     prior_tokens_per_s: float = Field(1000.0, ge=0.0, le=1e9)
     max_history_steps: int = Field(672, ge=8, le=100_000)

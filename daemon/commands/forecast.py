@@ -15,6 +15,7 @@ from pathlib import Path
 from daemon.cli import CommandError
 
 DEFAULT_OUT = "runs/forecast/lstm_30min.json"
+DEFAULT_RIDGE_WEIGHT = 0.3  # = daemon.forecast.blend.DEFAULT_RIDGE_WEIGHT (no import at start)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -67,6 +68,14 @@ def register(sub: argparse._SubParsersAction) -> None:
             help="input reference (zscore = absolute levels, target the level)",
         )
         q.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+        q.add_argument(
+            "--ridge-blend-weight",
+            type=float,
+            default=DEFAULT_RIDGE_WEIGHT,
+            help="weight of a ridge AR fitted on the training range in the geometric blend "
+            f"with the LSTM (default {DEFAULT_RIDGE_WEIGHT:g}, chosen by rolling validation "
+            "folds; 0: the LSTM alone)",
+        )
         q.add_argument("--json", action="store_true", help="print one JSON object")
 
     t = fsub.add_parser("train", help="train and save a model")
@@ -154,6 +163,22 @@ def _train(args, series, step_s, lookback, features, train_end):
         raise CommandError(f"cannot train: {e}") from None
 
 
+def _attach_blend(args: argparse.Namespace, model, series, train_end: int) -> None:
+    """Fit the ridge blend on the first ``train_end`` steps of ``series`` (the forecast step)."""
+    from daemon.forecast.blend import fit_blend
+
+    w = args.ridge_blend_weight
+    if w == 0:
+        model.blend = None
+        return
+    try:
+        model.blend = fit_blend(
+            series.total_tokens, series.gap, series.t_start_s, series.step_s, train_end, w
+        )
+    except ValueError as e:
+        raise CommandError(f"cannot fit the ridge blend: {e}") from None
+
+
 def run_train(args: argparse.Namespace) -> int:
     from daemon.cli import print_json
     from daemon.forecast.evaluate import chronological_split, evaluate, input_train_end
@@ -166,6 +191,7 @@ def run_train(args: argparse.Namespace) -> int:
     split = chronological_split(len(series))
     train_end = len(inp) if args.all else input_train_end(series, split, inp)
     model = _train(args, inp, step_s, _lookback(args, fc, in_step), features, train_end)
+    _attach_blend(args, model, series, len(series) if args.all else split.train_end)
     training = {
         "series": inp.summary(),
         "train_steps": train_end,
@@ -174,7 +200,16 @@ def run_train(args: argparse.Namespace) -> int:
         "loss": args.loss,
         "args": {
             k: getattr(args, k)
-            for k in ("series", "model_name", "epochs", "patience", "seed", "n_seeds", "all")
+            for k in (
+                "series",
+                "model_name",
+                "epochs",
+                "patience",
+                "seed",
+                "n_seeds",
+                "all",
+                "ridge_blend_weight",
+            )
         },
     }
     metrics = {} if args.all else evaluate(series, model, split, inp)
@@ -183,13 +218,18 @@ def run_train(args: argparse.Namespace) -> int:
         "model": str(out),
         "train_wall_s": model.info["train_wall_s"],
         "ensemble_val_mape_pct": model.info["ensemble_val_mape_pct"],
-        **({k: metrics[k] for k in ("lstm", "persistence", "ridge")} if metrics else {}),
+        **(
+            {k: metrics[k] for k in ("lstm", "lstm_alone", "persistence", "ridge") if k in metrics}
+            if metrics
+            else {}
+        ),
+        "lstm_ridge_blend_weight": model.blend.weight if model.blend else 0.0,
     }
     if args.json:
         print_json(result)
     else:
         print(f"wrote {out} in {result['train_wall_s']:.1f} s")
-        for k in ("lstm", "persistence", "ridge"):
+        for k in ("lstm", "lstm_alone", "persistence", "ridge"):
             if k in result:
                 m = result[k]
                 print(f"  {k:12s} test MAPE {m['mape_pct']:.2f} %  nRMSE {m['nrmse_pct']:.2f} %")
@@ -233,7 +273,10 @@ def run_eval(args: argparse.Namespace) -> int:
         in_step, inp = _input_series(args, fc, step_s, features)
         end = input_train_end(series, split, inp)
         model = _train(args, inp, step_s, _lookback(args, fc, in_step), features, end)
+        _attach_blend(args, model, series, split.train_end)
         note.update({"model": "trained in this run", "train_wall_s": model.info["train_wall_s"]})
+    if not fc.ridge_blend:
+        model.blend = None  # forecaster.ridge_blend: false — score the LSTM as the daemon runs it
     try:
         result = {**evaluate(series, model, split, inp), **note}
     except ValueError as e:
@@ -242,7 +285,9 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.json:
         print_json(result)
     else:
-        for k in ("lstm", "persistence", "seasonal_naive", "ridge"):
+        for k in ("lstm", "lstm_alone", "persistence", "seasonal_naive", "ridge"):
+            if k not in result:
+                continue
             m = result[k]
             if m["mape_pct"] is None:
                 print(f"{k:15s} n/a ({m.get('note', '')})")

@@ -69,23 +69,31 @@ def lstm_predictions(
     series: TokenSeries,
     targets: np.ndarray,
     input_series: TokenSeries | None,
+    blend: bool = True,
 ) -> np.ndarray:
-    """The LSTM's forecast of each target step of ``series``.
+    """The LSTM's forecast of each target step of ``series``; with ``blend`` (and a model that
+    carries a ridge blend) the blended forecast the daemon makes.
 
     A model with a finer input step reads ``input_series`` (the same data at its input step)
     and forecasts each target step from the input steps before the target's start.
     """
     h = model.hyper
     if h.sub_steps == 1:
-        return model.predict_totals(level_logs(series), series.gap, series.t0_s, targets)
-    if input_series is None or input_series.step_s != h.in_step_s:
-        raise ValueError(f"this model reads a {h.in_step_s:g} s input series")
-    t = series.t0_s + np.asarray(targets) * series.step_s
-    origins = np.round((t - input_series.t0_s) / h.in_step_s).astype(int)
-    if origins.min() < 1 or origins.max() + h.sub_steps > len(input_series):
-        raise ValueError("input series does not cover the target steps")
-    inp = input_series
-    return model.predict_totals(level_logs(inp), inp.gap, inp.t0_s, origins)
+        p = model.predict_totals(level_logs(series), series.gap, series.t0_s, targets)
+    else:
+        if input_series is None or input_series.step_s != h.in_step_s:
+            raise ValueError(f"this model reads a {h.in_step_s:g} s input series")
+        t = series.t0_s + np.asarray(targets) * series.step_s
+        origins = np.round((t - input_series.t0_s) / h.in_step_s).astype(int)
+        if origins.min() < 1 or origins.max() + h.sub_steps > len(input_series):
+            raise ValueError("input series does not cover the target steps")
+        inp = input_series
+        p = model.predict_totals(level_logs(inp), inp.gap, inp.t0_s, origins)
+    b = model.blend if blend else None
+    if b is None:
+        return p
+    r = b.ridge.predict(series.total_tokens, series.gap, series.t_start_s, series.step_s, targets)
+    return b.combine(p, r)
 
 
 def input_train_end(series: TokenSeries, split: Split, input_series: TokenSeries) -> int:
@@ -111,10 +119,10 @@ def evaluate(
     preds, info = baseline_predictions(series, split, te)
     out: dict[str, object] = {}
     if model is not None:
-        preds = {
-            "lstm": lstm_predictions(model, series, te, input_series),
-            **preds,
-        }
+        lstm = {"lstm": lstm_predictions(model, series, te, input_series)}
+        if model.blend is not None:  # also the LSTM alone, for transparency
+            lstm["lstm_alone"] = lstm_predictions(model, series, te, input_series, blend=False)
+        preds = {**lstm, **preds}
     for name, p in preds.items():
         m = mask & (te >= info["season_steps"]) if name == "seasonal_naive" else mask
         if m.any():
@@ -130,6 +138,9 @@ def evaluate(
             "n_gap_steps": int(series.gap.sum()),
             "test_start_s": float(series.t0_s + split.train_end * series.step_s),
             "ridge_selected": info["ridge"],
+            "lstm_ridge_blend_weight": (
+                model.blend.weight if model is not None and model.blend is not None else 0.0
+            ),
             "source": series.source,
         }
     )

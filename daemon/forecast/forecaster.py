@@ -13,7 +13,9 @@ and why):
 
 1. ``lstm``: a model is loaded, matches the config, at least ``lstm_min_history_steps``
    complete valid steps exist (shorter windows are padded with the first step, as in
-   training), and the output is finite and non-negative;
+   training), and the output is finite and non-negative; when the model file carries a ridge
+   blend (and ``ridge_blend`` is on) each step forecast is its geometric blend with that
+   fitted ridge AR (daemon/forecast/blend.py);
 2. ``ridge`` (if ``fallback: ridge``): ridge AR on the log-differences, fitted on the observed
    history, once ``ridge_min_history_steps`` valid steps exist;
 3. ``persistence``: the last complete valid step, or the rate of the current partial step when
@@ -364,7 +366,16 @@ class Forecaster:
                 memo[key] = self._lstm_rollout(lk0, lctx, lgen, lgap, n_ahead)
             out = memo[key]
             if out is not None:
-                return out, "lstm", f"lstm ({self.model_note}; {l_valid} {unit} of history)"
+                why = f"lstm ({self.model_note}; {l_valid} {unit} of history)"
+                blend = self.model.blend if cfg.ridge_blend else None
+                if blend is not None:
+                    r = self._rollout(blend.ridge, k0, ctx + gen, gap, n_ahead)
+                    if r is not None:
+                        out = [float(v) for v in blend.combine(out, r)]
+                        why += f", blended with the model's ridge AR (weight {blend.weight:g})"
+                    else:
+                        why += ", ridge blend skipped (ridge output not finite)"
+                return out, "lstm", why
             reasons.append("lstm output was not finite and non-negative")
         if cfg.fallback == "ridge":
             if n_valid >= cfg.ridge_min_history_steps:
@@ -431,23 +442,38 @@ class Forecaster:
     def _ridge_rollout(
         self, k0: int, total: np.ndarray, gap: np.ndarray, n_ahead: int
     ) -> list[float] | None:
+        """The fallback: a ridge AR fitted on the observed history, rolled forward."""
         cfg = self.cfg
         step = cfg.step_s
         n = len(total)
-        t_start = (k0 + np.arange(n + n_ahead)) * step + cfg.tod_offset_s
         key = (k0, n)
         try:
             if self._ridge is None or self._ridge_key != key:
                 lags = min(cfg.ridge_lags, max(1, n // 4))
                 # Time of day only once a full day is seen (else it just fits the trend).
                 use_tod = n * step >= DAY_S
+                t_start = (k0 + np.arange(n)) * step + cfg.tod_offset_s
                 self._ridge = RidgeAR(lags, cfg.ridge_alpha, use_tod).fit(
-                    total, gap, t_start[:n], step, np.arange(1, n)
+                    total, gap, t_start, step, np.arange(1, n)
                 )
                 self._ridge_key = key
-            tot, g, out = total.copy(), gap.copy(), []
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+        return self._rollout(self._ridge, k0, total, gap, n_ahead)
+
+    def _rollout(
+        self, ridge: RidgeAR, k0: int, total: np.ndarray, gap: np.ndarray, n_ahead: int
+    ) -> list[float] | None:
+        """``ridge``'s forecasts of the next ``n_ahead`` steps, each fed back as history."""
+        step = self.cfg.step_s
+        n = len(total)
+        if n == 0 or gap.all():
+            return None
+        t_start = (k0 + np.arange(n + n_ahead)) * step + self.cfg.tod_offset_s
+        tot, g, out = total.copy(), gap.copy(), []
+        try:
             for _ in range(max(n_ahead, 0)):
-                p = float(self._ridge.predict(tot, g, t_start[: len(tot) + 1], step, [len(tot)])[0])
+                p = float(ridge.predict(tot, g, t_start[: len(tot) + 1], step, [len(tot)])[0])
                 if not math.isfinite(p) or p < 0:
                     return None
                 out.append(p)
@@ -470,4 +496,9 @@ class Forecaster:
             "step_s": self.cfg.step_s,
             "fallback": self.cfg.fallback,
             "substep_model": self.substep_note,
+            "ridge_blend_weight": (
+                self.model.blend.weight
+                if self.cfg.ridge_blend and self.model is not None and self.model.blend
+                else 0.0
+            ),
         }

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from daemon.forecast.blend import RidgeBlend
 from daemon.forecast.metrics import mape_pct
 from daemon.forecast.series import TokenSeries
 from daemon.forecast.windows import (  # noqa: F401  (re-exported: the training API)
@@ -109,6 +110,8 @@ class TrainedLstm:
     scaler: Scaler
     models: list[Seq2SeqLstm]
     info: dict[str, object] = field(default_factory=dict)
+    # The ridge forecast blended into this model's step forecasts (None: the LSTM alone).
+    blend: RidgeBlend | None = None
 
     def predict_log_ratio(self, x: np.ndarray, dec_tod: np.ndarray, steps: int) -> np.ndarray:
         """Unscaled inputs -> (N, steps, 2) predicted log-ratio to the last step."""

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from daemon.forecast.blend import RidgeBlend
 from daemon.forecast.windows import LstmHyper, Scaler, raw_windows
 
 
@@ -107,6 +108,7 @@ class NumpyLstm:
     scaler: Scaler
     ensemble: _Ensemble
     info: dict[str, object] = field(default_factory=dict)
+    blend: RidgeBlend | None = None  # the model file's ridge blend, if any
 
     @property
     def n_models(self) -> int:

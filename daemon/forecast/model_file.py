@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from daemon.forecast.blend import RidgeBlend
 from daemon.forecast.lstm_numpy import NumpyLstm
 from daemon.forecast.windows import LstmHyper, Scaler
 
@@ -78,6 +79,7 @@ def save_model(
         "scaler": model.scaler.to_json(),
         "training": {**(training or {}), **model.info},
         "metrics": metrics or {},
+        **({"ridge_blend": model.blend.to_json()} if model.blend is not None else {}),
         "weights_file": w_p.name,
         "weights_sha256": _sha256(w_p),
         "torch_version": torch.__version__,
@@ -175,6 +177,17 @@ def _open(
     return meta, meta_p, w_p
 
 
+def _blend_of(meta: dict[str, Any], meta_p: Path) -> RidgeBlend | None:
+    """The optional ``ridge_blend`` block (see daemon/forecast/blend.py)."""
+    d = meta.get("ridge_blend")
+    if d is None:
+        return None
+    try:
+        return RidgeBlend.from_json(d)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ModelFileError(f"forecast model {meta_p}: bad ridge_blend block: {e}") from None
+
+
 def _hyper_of(meta: dict[str, Any]) -> tuple[LstmHyper, Scaler, int]:
     arch = meta["architecture"]
     hyper = LstmHyper(
@@ -221,7 +234,9 @@ def load_model(
         raise ModelFileError(
             f"forecast model {meta_p} is inconsistent with its weights: {e}"
         ) from None
-    return TrainedLstm(hyper, scaler, models, dict(meta.get("training", {}))), meta
+    trained = TrainedLstm(hyper, scaler, models, dict(meta.get("training", {})))
+    trained.blend = _blend_of(meta, meta_p)
+    return trained, meta
 
 
 def load_runtime_model(
@@ -243,4 +258,5 @@ def load_runtime_model(
             f"forecast model {meta_p} is inconsistent with its weights: {e}"
         ) from None
     model.info = dict(meta.get("training", {}))
+    model.blend = _blend_of(meta, meta_p)
     return model, meta
