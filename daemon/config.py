@@ -95,6 +95,22 @@ class TpConfig(_Section):
     pool_overhead_w: float = Field(1.0, ge=0.0, le=1000.0)
 
 
+class LanesConfig(_Section):
+    """Prompt lanes (daemon/controllers/prompt_lanes.py, docs/evaluation.md): long prompts and
+    short prompts on separate pools, each lane dispatched by Algorithm 1, under the policies
+    that enable them (coolserve, coolserve-pid, oracle)."""
+
+    enabled: bool = True
+    # Prompts with at least this many tokens take the long lane.
+    prompt_threshold_tokens: int = Field(1024, ge=1, le=10_000_000)
+    # A job's work = prompt tokens + this x generated tokens (decode vs prefill cost per token).
+    gen_token_weight: float = Field(6.0, ge=0.0, le=1000.0)
+    # The long lane's share of the work before any job was served.
+    initial_long_share: float = Field(0.7, gt=0.0, lt=1.0)
+    # Time constant of the measured work shares; the split is redone every TP window.
+    share_tau_s: float = Field(1800.0, gt=0.0, le=86400.0)
+
+
 class SizingConfig(_Section):
     period_s: float = Field(1800.0, ge=60.0, le=86400.0)
     # N = ceil((1 + headroom) * L30 / C8): 1.0 plans servers at <= 50 % of TP8 saturation
@@ -374,6 +390,7 @@ class CoolserveConfig(_Section):
     classes: ClassThresholds = ClassThresholds()
     dvfs: DvfsConfig = DvfsConfig()
     tp: TpConfig = TpConfig()
+    lanes: LanesConfig = LanesConfig()
     sizing: SizingConfig = SizingConfig()
     mpc: MpcConfig = MpcConfig()
     pid: PidConfig = PidConfig()

@@ -74,7 +74,9 @@ class DaemonJobRouter:
         jid = self._ids.get(job.job_id) or next(self._next)
         exclude = next(iter(sorted(job.exclude_pools)), None) if job.exclude_pools else None
         try:
-            adm = d.jobs.admit(jid, jc, d.clock.now_s(), exclude=exclude)
+            adm = d.jobs.admit(
+                jid, jc, d.clock.now_s(), exclude=exclude, prompt_tokens=job.prompt_tokens
+            )
         except CoreNoPool as e:
             raise NoPoolAvailable(str(e)) from None
         st = self._pool_status(adm.pool_id)
@@ -114,6 +116,7 @@ class DaemonJobRouter:
             st.in_flight = max(0, st.in_flight - 1)
         if ok:
             d.observe_finished(now, float(prompt_tokens), float(generated_tokens))
+            d.jobs.record_job(float(prompt_tokens), float(generated_tokens), now)
 
     def exclude(self, pool_id: str) -> None:
         return None  # the retry's admit passes the failed pool in JobInfo.exclude_pools
@@ -195,7 +198,7 @@ class WorldStepper:
             jc = classify_tokens(c, g, d.cfg.classes)
             j = next(self._ids)
             try:
-                adm = d.jobs.admit(j, jc, now)
+                adm = d.jobs.admit(j, jc, now, prompt_tokens=c)
                 serving.submit(adm.pool_id, j, self.world.now_s, c, g)
             except Exception as e:
                 if d.jobs.job_pool(j) is not None:
@@ -222,6 +225,7 @@ class WorldStepper:
             pool_id, jc, c, g = info
             d.a.serving.job_done(pool_id)  # type: ignore[attr-defined]
             d.jobs.finish(j, now)
+            d.jobs.record_job(c, g, now)
             ctx_sum += c
             gen_sum += g
             self.finished += 1

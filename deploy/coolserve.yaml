@@ -54,13 +54,21 @@ tp:
   modes: [2, 4, 8]          # TP degrees; each must divide plant.rack.gpus_per_server
   solver: auto              # auto | highs | cbc
   reconfig_cost_s: 60.0     # time a vLLM server needs to start, charged against a switch
-  capacity_headroom_frac: 0.15
+  capacity_headroom_frac: 0.5   # keep half of each pool's profiled capacity free (latency tail)
   min_pools: 1
+
+# --- prompt lanes: long and short prompts on separate pools (coolserve policy) -----------------
+lanes:
+  enabled: true
+  prompt_threshold_tokens: 1024   # prompts with at least this many tokens take the long lane
+  gen_token_weight: 6.0           # job work = prompt + 6 x generated tokens (lane sizing)
+  initial_long_share: 0.7         # long lane's share of the work until measured
+  share_tau_s: 1800.0
 
 # --- sizing: servers kept on, every period ---------------------------------------------------------
 sizing:
   period_s: 1800.0
-  headroom_frac: 0.15
+  headroom_frac: 1.0         # plan servers at <= 50 % of TP8 saturation (docs/evaluation.md)
   min_servers: 1
 
 # --- cooling: MPC (eq. 9), or the PID baseline --------------------------------------------------
@@ -69,7 +77,7 @@ mpc:
   horizon_steps: 2
   supply_slew_c_per_step: 2.0
   airflow_slew_m3s_per_step: 0.5
-  temp_margin_c: 0.3
+  temp_margin_c: 0.5
 pid:
   return_setpoint_c: 32.0
   sample_s: 30.0

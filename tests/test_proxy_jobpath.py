@@ -94,3 +94,24 @@ async def test_proxy_on_jobpath_records_the_clock():
         await app.shutdown()
     assert records[0].clock_mhz == 900 and records[0].pool_id == "a"
     assert ("a", (0,), 900) in applied and r.in_flight("a") == 0
+
+
+def test_prompt_lanes_route_by_prompt_tokens_and_learn_the_share():
+    import dataclasses
+
+    clock = Clock()
+    r, _ = make(clock)
+    r.path.lane_threshold_tokens = 1024
+    r.path.lane_long_share = 0.5
+    for i, name in enumerate("abcd"):
+        r.add_pool(PoolRoute(name, f"http://{name}", 2, 1.0, (2 * i, 2 * i + 1)))
+    split = r.path.split
+    assert split is not None and split.long_pools == ("a", "b")
+    long_job = dataclasses.replace(job(1), prompt_tokens=3000)
+    short_pools = {r.admit(job(10 + k)).pool_id for k in range(6)}
+    long_pools = {r.admit(dataclasses.replace(long_job, job_id=f"L{k}")).pool_id for k in range(6)}
+    assert short_pools == {"c", "d"} and long_pools == {"a", "b"}
+    for k in range(6):  # finished jobs feed the lanes' measured work shares
+        r.finish(f"L{k}", 1.0, 3000, 100, True)
+        r.finish(f"j{10 + k}", 1.0, 10, 16, True)
+    assert r.path.measured_long_share() == pytest.approx(3600 / (3600 + 106))

@@ -13,6 +13,14 @@ import numpy as np
 
 from daemon.controllers.dispatch import NoEligiblePoolError, OnlineDispatcher
 from daemon.controllers.pool_clock import PoolClockArbiter
+from daemon.controllers.prompt_lanes import (
+    LONG,
+    SHORT,
+    LaneSplit,
+    job_work,
+    prompt_lane,
+    split_lanes,
+)
 from daemon.job_classes import CLASSES as _CLASSES
 from daemon.job_classes import JobClass
 
@@ -87,6 +95,16 @@ class JobPath:
     # batch path (dense integer job ids): pool index and clock of each job in flight
     _b_pool: np.ndarray = field(default_factory=lambda: np.full(0, -1, dtype=np.int32))
     _b_clock: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
+    # prompt lanes (daemon/controllers/prompt_lanes.py); None: one lane, Algorithm 1 over all
+    lane_threshold_tokens: int | None = None
+    lane_long_share: float = 0.7  # the long lane's share of the work, until measured
+    lane_tau_s: float = 1800.0  # time constant of the measured work shares
+    lane_gen_token_weight: float = 6.0  # work = prompt + this x generated tokens
+    split: LaneSplit | None = None
+    _lane_disp: dict[str, OnlineDispatcher] = field(default_factory=dict)
+    _lane_index: dict[str, np.ndarray] = field(default_factory=dict)
+    _lane_work: list[float] = field(default_factory=lambda: [0.0, 0.0])  # long, short
+    _lane_work_t: float | None = None
 
     # --- pools -----------------------------------------------------------------------------
     def add_pool(
@@ -139,6 +157,64 @@ class JobPath:
         self._disp_index = np.array(
             [self.pools[i].index for i in self._dispatcher.pools], dtype=np.int32
         )
+        self._rebuild_lanes()
+
+    # --- prompt lanes ----------------------------------------------------------------------
+    def _rebuild_lanes(self) -> None:
+        if self.lane_threshold_tokens is None:
+            return
+        caps = {i: _round_sig(self.pools[i].capacity_tokens_per_s) for i in self._order}
+        split = split_lanes(caps, self.lane_long_share)
+        self.split = split
+        if split is None:
+            self._lane_disp, self._lane_index = {}, {}
+            return
+        for lane, ids in ((LONG, split.long_pools), (SHORT, split.short_pools)):
+            lc = {i: caps[i] for i in ids}
+            d = self._lane_disp.get(lane)
+            if d is None:
+                d = self._lane_disp[lane] = OnlineDispatcher(lc)
+            else:
+                d.set_capacities(lc)
+            self._lane_index[lane] = np.array([self.pools[i].index for i in d.pools], np.int32)
+
+    def set_lane_share(self, long_work_share: float) -> LaneSplit | None:
+        """Re-split the pools for the long lane's share of the work (0..1); returns the split."""
+        self.lane_long_share = min(max(float(long_work_share), 0.0), 1.0)
+        self._rebuild_lanes()
+        return self.split
+
+    def record_lane_work(self, long_work: float, short_work: float, now_s: float) -> None:
+        """Work (prompt-token units) of jobs served, by lane; decays with ``lane_tau_s``."""
+        if self._lane_work_t is not None and now_s > self._lane_work_t:
+            k = float(np.exp(-(now_s - self._lane_work_t) / self.lane_tau_s))
+            self._lane_work = [self._lane_work[0] * k, self._lane_work[1] * k]
+        self._lane_work_t = now_s if self._lane_work_t is None else max(now_s, self._lane_work_t)
+        self._lane_work[0] += max(float(long_work), 0.0)
+        self._lane_work[1] += max(float(short_work), 0.0)
+
+    def record_job(self, prompt_tokens: float, generated_tokens: float, now_s: float) -> None:
+        """One served job's tokens into the lanes' work shares (no-op with lanes off)."""
+        thr = self.lane_threshold_tokens
+        if thr is None:
+            return
+        w = job_work(prompt_tokens, generated_tokens, self.lane_gen_token_weight)
+        long = prompt_lane(prompt_tokens, thr) == LONG
+        self.record_lane_work(w if long else 0.0, 0.0 if long else w, now_s)
+
+    def measured_long_share(self) -> float | None:
+        """The long lane's share of the recent work; None before any job was recorded."""
+        tot = self._lane_work[0] + self._lane_work[1]
+        return None if tot <= 0 else self._lane_work[0] / tot
+
+    def _lane_pool(self, prompt_tokens: float | None) -> PoolEntry | None:
+        if self.split is None or prompt_tokens is None or self.lane_threshold_tokens is None:
+            return None
+        lane = prompt_lane(prompt_tokens, self.lane_threshold_tokens)
+        try:
+            return self.pools[self._lane_disp[lane].assign()]
+        except (NoEligiblePoolError, KeyError):
+            return None
 
     def _apply(self, p: PoolEntry, clock_mhz: int | None) -> None:
         if clock_mhz is not None and clock_mhz != p.clock_mhz:
@@ -147,15 +223,28 @@ class JobPath:
 
     # --- jobs ------------------------------------------------------------------------------
     def admit(
-        self, job_id: int, job_class: JobClass, now_s: float, exclude: str | None = None
+        self,
+        job_id: int,
+        job_class: JobClass,
+        now_s: float,
+        exclude: str | None = None,
+        prompt_tokens: float | None = None,
     ) -> Admission:
-        """Choose the pool and the clock for a job; raises NoPoolAvailable."""
-        try:
-            pool = self.pools[self._dispatcher.assign()]  # type: ignore[union-attr]
-        except (NoEligiblePoolError, AttributeError):
-            raise NoPoolAvailable("no serving pool is ready") from None
+        """Choose the pool and the clock for a job; raises NoPoolAvailable.
+
+        With prompt lanes on and ``prompt_tokens`` known, Algorithm 1 runs among the pools of
+        the job's lane; otherwise among all ready pools.
+        """
+        pool = self._lane_pool(prompt_tokens)
+        if pool is None:
+            try:
+                pool = self.pools[self._dispatcher.assign()]  # type: ignore[union-attr]
+            except (NoEligiblePoolError, AttributeError):
+                raise NoPoolAvailable("no serving pool is ready") from None
         if exclude is not None and pool.pool_id == exclude:
-            others = [i for i in self._order if i != exclude]
+            lane = self.split.lane_of_pool(exclude) if self.split else None
+            same = self.split.long_pools if lane == LONG else self.split.short_pools if lane else ()
+            others = [i for i in same if i != exclude] or [i for i in self._order if i != exclude]
             if not others:
                 raise NoPoolAvailable(f"no pool other than {exclude} is ready")
             pool = self.pools[others[job_id % len(others)]]
@@ -198,18 +287,34 @@ class JobPath:
             self._apply(p, p.arbiter.tick(now_s))
 
     # --- batch path (the dry run: dense integer job ids, many jobs per step) -------------------
-    def admit_batch(self, job_ids: np.ndarray, classes: np.ndarray, now_s: float) -> np.ndarray:
+    def admit_batch(
+        self,
+        job_ids: np.ndarray,
+        classes: np.ndarray,
+        now_s: float,
+        prompt_tokens: np.ndarray | None = None,
+    ) -> np.ndarray:
         """:meth:`admit` for many jobs at once; returns each job's pool index (-1: no pool).
 
         Same decisions as calling :meth:`admit` job by job at ``now_s``: Algorithm 1 in arrival
-        order, the DVFS clock of each job, and the pool clocks from the arbiters' batch calls.
+        order (within each prompt lane when lanes are on and ``prompt_tokens`` is given), the
+        DVFS clock of each job, and the pool clocks from the arbiters' batch calls.
         """
         k = len(job_ids)
         out = np.full(k, -1, dtype=np.int32)
         if k == 0 or self._dispatcher is None:
             return out
         try:
-            out[:] = self._disp_index[self._dispatcher.assign_indices(k)]
+            if self.split is not None and prompt_tokens is not None:
+                thr = self.lane_threshold_tokens
+                is_long = np.asarray(prompt_tokens) >= thr
+                for lane, m in ((LONG, is_long), (SHORT, ~is_long)):
+                    n = int(m.sum())
+                    if n:
+                        d = self._lane_disp[lane]
+                        out[m] = self._lane_index[lane][d.assign_indices(n)]
+            else:
+                out[:] = self._disp_index[self._dispatcher.assign_indices(k)]
         except NoEligiblePoolError:
             return out
         need = int(np.max(job_ids)) + 1

@@ -133,6 +133,12 @@ class Daemon:
                 self.fixed_clock_mhz if policy.dvfs == "fixed" else self.clock_map.applied_mhz[0]
             ),
         )
+        lanes = cfg.lanes
+        if policy.prompt_lanes and lanes.enabled:
+            self.jobs.lane_threshold_tokens = lanes.prompt_threshold_tokens
+            self.jobs.lane_long_share = lanes.initial_long_share
+            self.jobs.lane_tau_s = lanes.share_tau_s
+            self.jobs.lane_gen_token_weight = lanes.gen_token_weight
         # profiled pool capacity at the clock each TP degree will run at (tokens/s)
         self.capacity_tokens_per_s: dict[int, float] = {}
         for tp in profile.tps:
@@ -441,6 +447,7 @@ class Daemon:
                 ):
                     self._server_standby(i, True)
                     self.active_servers[i] = False
+            self._update_lanes(self.clock.now_s())
             self.status.active_servers = sum(self.active_servers)
             self.status.pools = [
                 {
@@ -452,6 +459,24 @@ class Daemon:
                 }
                 for p in self.jobs.pools.values()
             ]
+
+    def _update_lanes(self, now_s: float) -> None:
+        """Re-split the pools into prompt lanes from the measured work shares (per window)."""
+        jp = self.jobs
+        if jp.lane_threshold_tokens is None:
+            return
+        share = jp.measured_long_share()
+        split = jp.set_lane_share(jp.lane_long_share if share is None else share)
+        self._record(
+            "lanes",
+            {"measured_long_share": share, "threshold_tokens": jp.lane_threshold_tokens},
+            {
+                "long_pools": list(split.long_pools) if split else [],
+                "short_pools": list(split.short_pools) if split else [],
+                "long_capacity_share": split.long_capacity_share if split else None,
+            },
+            reason="" if split else "fewer than two ready pools: one lane",
+        )
 
     async def _execute(self, plan, initial: bool) -> None:
         """Run a switch plan: groups of consecutive same-kind steps run concurrently."""

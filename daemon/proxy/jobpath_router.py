@@ -102,7 +102,7 @@ class JobPathRouter:
         iid = next(self._ids)
         exclude = next(iter(sorted(job.exclude_pools)), None)
         try:
-            adm = self.path.admit(iid, jc, now, exclude=exclude)
+            adm = self.path.admit(iid, jc, now, exclude=exclude, prompt_tokens=job.prompt_tokens)
         except Exception as e:  # the core's own NoPoolAvailable
             if type(e).__name__ == "NoPoolAvailable":
                 raise NoPoolAvailable(str(e)) from None
@@ -135,6 +135,8 @@ class JobPathRouter:
         j = self._jobs.pop(job_id, None)
         if j is not None:
             self.path.finish(j.iid, now_s)
+            if ok:
+                self.path.record_job(prompt_tokens, generated_tokens, now_s)
 
     def exclude(self, pool_id: str) -> None:
         if pool_id in self._urls:

@@ -197,6 +197,8 @@ async def _run(
     i_next = 0
     pending: deque[int] = deque()
     jobs = daemon.jobs
+    lane_thr = jobs.lane_threshold_tokens
+    lane_gen_w = jobs.lane_gen_token_weight
     pool_ids = _PoolIds(jobs)
     t = 0.0
     end_t = horizon + opts.drain_grace_s
@@ -216,7 +218,7 @@ async def _run(
         if i_end > i_new:
             daemon.observe_arrivals(t, float(ctx_all[i_new:i_end].sum()))
         if todo.size:
-            pidx = jobs.admit_batch(todo, job_cls[todo], t)
+            pidx = jobs.admit_batch(todo, job_cls[todo], t, ctx_all[todo])
             held = pidx < 0
             if held.any():  # no pool ready: the client retries (the proxy answers 503)
                 pending.extend(todo[held].tolist())
@@ -247,6 +249,10 @@ async def _run(
                 serving.jobs_done(pool_ids[pi], int(cnt))
             in_flight -= fin.size
             daemon.observe_finished(t_after, float(ctx_all[fin].sum()), float(gen_all[fin].sum()))
+            if lane_thr is not None:
+                w = ctx_all[fin] + lane_gen_w * gen_all[fin]
+                w_long = float(w[ctx_all[fin] >= lane_thr].sum())
+                jobs.record_lane_work(w_long, float(w.sum()) - w_long, t_after)
         if t_after >= next_sample and t_after <= horizon + 1e-9:
             samples.append(world.sample())
             next_sample += opts.sample_s
