@@ -74,6 +74,15 @@ class DvfsConfig(_Section):
     # Eq. 10's per-class latency bound: at most this much slower than the class's profiled
     # latency at the fastest applied clock (and never above the profile's SLO bound).
     max_slowdown_frac: float = Field(0.15, ge=0.0, le=10.0)
+    # Queue boost (daemon/controllers/queue_boost.py): with every server on and jobs waiting,
+    # raise all pools' clock floor one profiled level per trigger up to boost_max_mhz. Off by
+    # default: it buys SLO on saturated days at a large cooling cost (docs/evaluation.md).
+    queue_boost: bool = False
+    boost_up_waiting_per_pool: float = Field(8.0, gt=0.0, le=10_000.0)
+    boost_down_waiting_per_pool: float = Field(2.0, ge=0.0, le=10_000.0)
+    boost_hold_s: float = Field(120.0, ge=0.0, le=3600.0)
+    # None: the device default application clock (the baseline's, 1312 MHz on V100-SXM2).
+    boost_max_mhz: int | None = Field(None, ge=1, le=10_000)
 
 
 class TpConfig(_Section):

@@ -100,6 +100,8 @@ class JobPath:
     lane_long_share: float = 0.7  # the long lane's share of the work, until measured
     lane_tau_s: float = 1800.0  # time constant of the measured work shares
     lane_gen_token_weight: float = 6.0  # work = prompt + this x generated tokens
+    # Lowest clock of every pool (the queue boost, daemon/controllers/queue_boost.py), or None.
+    clock_floor_mhz: int | None = None
     split: LaneSplit | None = None
     _lane_disp: dict[str, OnlineDispatcher] = field(default_factory=dict)
     _lane_index: dict[str, np.ndarray] = field(default_factory=dict)
@@ -217,9 +219,22 @@ class JobPath:
             return None
 
     def _apply(self, p: PoolEntry, clock_mhz: int | None) -> None:
-        if clock_mhz is not None and clock_mhz != p.clock_mhz:
+        if clock_mhz is None:
+            return
+        if self.clock_floor_mhz is not None:
+            clock_mhz = max(clock_mhz, self.clock_floor_mhz)
+        if clock_mhz != p.clock_mhz:
             p.clock_mhz = clock_mhz
             self.set_pool_clock(p, clock_mhz)
+
+    def set_clock_floor(self, floor_mhz: int | None) -> None:
+        """Raise (or drop, with None) every pool's clock floor now; jobs keep their own clocks."""
+        if floor_mhz == self.clock_floor_mhz:
+            return
+        self.clock_floor_mhz = floor_mhz
+        for p in self.pools.values():
+            if p.ready:
+                self._apply(p, p.arbiter.current_clock_mhz)
 
     # --- jobs ------------------------------------------------------------------------------
     def admit(

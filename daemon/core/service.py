@@ -30,6 +30,7 @@ from adapters.gpu.base import GpuBackend, GpuError
 from adapters.serving.base import PoolSpec, ServingBackend, ServingError
 from daemon.config import CoolserveConfig
 from daemon.controllers.clock_map import build_clock_map, snap_down_mhz
+from daemon.controllers.queue_boost import BoostState, QueueBoostParams, decide_boost
 from daemon.core.clock import Clock
 from daemon.core.decision_log import Decision, DecisionLog
 from daemon.core.demand import DemandHistory
@@ -133,6 +134,16 @@ class Daemon:
                 self.fixed_clock_mhz if policy.dvfs == "fixed" else self.clock_map.applied_mhz[0]
             ),
         )
+        self._boost = BoostState()
+        self._boost_params: QueueBoostParams | None = None
+        if cfg.dvfs.queue_boost and policy.dvfs == "per_job":
+            d = cfg.dvfs
+            self._boost_params = QueueBoostParams(
+                up_waiting_per_pool=d.boost_up_waiting_per_pool,
+                down_waiting_per_pool=d.boost_down_waiting_per_pool,
+                hold_s=d.boost_hold_s,
+                max_mhz=d.boost_max_mhz if d.boost_max_mhz is not None else self.fixed_clock_mhz,
+            )
         lanes = cfg.lanes
         if policy.prompt_lanes and lanes.enabled:
             self.jobs.lane_threshold_tokens = lanes.prompt_threshold_tokens
@@ -670,19 +681,56 @@ class Daemon:
             if hot > lim.gpu_hard_max_c:
                 self._enter_safe_mode(now, f"GPU at {hot:.1f} C > hard limit {lim.gpu_hard_max_c}")
 
-    async def _queue_guard(self, now: float) -> None:
-        """Jobs piling up in the pools mean the plan is short of capacity: re-plan at once."""
-        if self.policy.sizing != "forecast" and self.policy.tp != "milp":
-            return
+    async def _pool_waiting(self) -> tuple[float, int]:
+        """(jobs waiting in the ready pools, number of those pools) from the serving adapter."""
         pools = [p for p in self.jobs.pools.values() if p.ready and not p.draining]
-        if not pools:
-            return
         waiting = 0.0
         for p in pools:
             try:
                 waiting += (await self.a.serving.scrape(p.pool_id)).waiting
             except ServingError:
                 continue
+        return waiting, len(pools)
+
+    def _queue_boost(self, now: float, waiting: float, n_pools: int) -> None:
+        """Raise / lower every pool's clock floor with the queues (per-job DVFS policies)."""
+        if self._boost_params is None:
+            return
+        if self.status.safe_mode or self.overrides.clock_mhz is not None or not n_pools:
+            self._boost = BoostState()
+            self.jobs.set_clock_floor(None)
+            return
+        can_add = self.policy.sizing == "forecast" and sum(self._target_servers) < self.n_servers
+        new = decide_boost(
+            self._boost,
+            waiting / n_pools,
+            can_add,
+            self.clock_map.applied_mhz[0],
+            self.clock_map.applied_mhz,  # the profiled levels, not every supported clock
+            self._boost_params,
+            now,
+        )
+        if new.floor_mhz != self._boost.floor_mhz:
+            self._record(
+                "queue_boost",
+                {"waiting_per_pool": waiting / n_pools, "can_add_servers": can_add},
+                {"floor_mhz": new.floor_mhz, "previous_mhz": self._boost.floor_mhz},
+                reason="jobs queueing with every server on"
+                if (new.floor_mhz or 0) > (self._boost.floor_mhz or 0)
+                else "queues short again",
+            )
+        self._boost = new
+        self.jobs.set_clock_floor(new.floor_mhz)
+
+    async def _queue_guard(self, now: float) -> None:
+        """Jobs piling up in the pools mean the plan is short of capacity: re-plan at once."""
+        waiting, n_pools = await self._pool_waiting()
+        self._queue_boost(now, waiting, n_pools)
+        if self.policy.sizing != "forecast" and self.policy.tp != "milp":
+            return
+        if not n_pools:
+            return
+        pools = [p for p in self.jobs.pools.values() if p.ready and not p.draining]
         limit = self.cfg.sizing.queue_guard_waiting_per_pool * len(pools)
         self._pressure_ticks = self._pressure_ticks + 1 if waiting > limit else 0
         if self._pressure_ticks < 2 or self._switch_lock.locked():
@@ -715,6 +763,8 @@ class Daemon:
         first = now >= self._safe_until_s
         self._safe_until_s = now + 120.0
         self.status.safe_mode = True
+        self._boost = BoostState()
+        self.jobs.set_clock_floor(None)  # thermal limits outrank the queue boost
         self._apply_cooling(self.cfg.limits.supply_min_c, self.cfg.limits.airflow_max_m3s, reason)
         low = self.clock_map.applied_mhz[0]
         for p in self.jobs.pools.values():  # cap every pool at the lowest clock while hot
