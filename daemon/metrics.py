@@ -247,6 +247,24 @@ class DaemonCollector(Collector):
         for tp, n in sorted(counts.items()):
             pools.add_metric([str(tp)], float(n))
         yield from (pools, in_flight, pool_clock)
+        split = d.jobs.split
+        lane = GaugeMetricFamily(
+            PREFIX + "lane_pools", "Pools per prompt lane (0 with lanes off)", labels=["lane"]
+        )
+        lane.add_metric(["long"], float(len(split.long_pools)) if split else 0.0)
+        lane.add_metric(["short"], float(len(split.short_pools)) if split else 0.0)
+        yield lane
+        yield GaugeMetricFamily(
+            PREFIX + "lane_long_work_ratio",
+            "Long-prompt lane's share of the work the lane split uses (0-1; measured, or the "
+            "initial share before any job finished)",
+            value=float(d.jobs.lane_long_share),
+        )
+        yield GaugeMetricFamily(
+            PREFIX + "clock_floor_hertz",
+            "Queue-boost clock floor of every pool (0: none)",
+            value=float(d.jobs.clock_floor_mhz or 0) * 1e6,
+        )
         ov = GaugeMetricFamily(
             PREFIX + "override_active", "1 when an operator override is set", labels=["field"]
         )

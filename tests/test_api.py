@@ -170,6 +170,12 @@ def test_dry_run_clients_flow_through_the_job_path(live):
     s = c.get("/status").json()
     assert s["jobs"]["admitted"] >= st.admitted
     assert "coolserve_requests_total{" in c.get("/metrics").text
+    lanes = s["lanes"]
+    assert set(lanes) >= {"enabled", "threshold_tokens", "long_pools", "short_pools"}
+    if lanes["long_pools"]:  # every pool of a lane is listed with its lane
+        by_id = {p["pool_id"]: p["lane"] for p in s["pools"]}
+        assert all(by_id[p] == "long" for p in lanes["long_pools"])
+    assert "coolserve_lane_pools{" in c.get("/metrics").text
 
 
 def test_daemon_job_router_admits_onto_the_daemon_pools(live):

@@ -86,6 +86,7 @@ def test_every_series_has_prefix_and_base_unit(rt):
         unitless = {
             "coolserve_active_servers",
             "coolserve_pools",
+            "coolserve_lane_pools",
             "coolserve_pool_jobs_in_flight",
             "coolserve_safe_mode",
             "coolserve_daemon_started",
