@@ -113,11 +113,14 @@ class LanesConfig(_Section):
     # Prompts with at least this many tokens take the long lane.
     prompt_threshold_tokens: int = Field(1024, ge=1, le=10_000_000)
     # A job's work = prompt tokens + this x generated tokens (decode vs prefill cost per token).
-    gen_token_weight: float = Field(6.0, ge=0.0, le=1000.0)
+    gen_token_weight: float = Field(24.0, ge=0.0, le=1000.0)
     # The long lane's share of the work before any job was served.
     initial_long_share: float = Field(0.7, gt=0.0, lt=1.0)
     # Time constant of the measured work shares; the split is redone every TP window.
     share_tau_s: float = Field(1800.0, gt=0.0, le=86400.0)
+    # Long prompts overflow to the short lane while the long lane holds more than this many
+    # times the short lane's jobs in flight per unit of capacity (None: never).
+    overflow_ratio: float | None = Field(4.0, gt=0.0, le=100.0)
 
 
 class SizingConfig(_Section):

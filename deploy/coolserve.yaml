@@ -61,9 +61,10 @@ tp:
 lanes:
   enabled: true
   prompt_threshold_tokens: 1024   # prompts with at least this many tokens take the long lane
-  gen_token_weight: 6.0           # job work = prompt + 6 x generated tokens (lane sizing)
+  gen_token_weight: 24.0          # job work = prompt + 24 x generated tokens (lane sizing)
   initial_long_share: 0.7         # long lane's share of the work until measured
   share_tau_s: 1800.0
+  overflow_ratio: 4.0             # long jobs spill to the short lane while its load is 4x lower
 
 # --- sizing: servers kept on, every period ---------------------------------------------------------
 sizing:

@@ -125,6 +125,28 @@ def test_batch_admission_equals_single_admissions() -> None:
     assert single == batch
 
 
+def test_long_jobs_overflow_to_the_short_lane_when_the_long_lane_is_loaded() -> None:
+    jp = _path()  # long lane p0..p2, short lane p3, equal capacities
+    jp.lane_overflow_ratio = 2.0
+    # load = (1 + jobs in flight) / capacity: long (1 + n) / 300 vs short (1 + 0) / 100; the
+    # long lane overflows once 1 + n > 2 x 3, i.e. from the 7th long job on
+    for i in range(6):
+        assert jp.admit(i, JobClass.L, 0.0, prompt_tokens=4000).pool_id != "p3"
+    assert jp.admit(6, JobClass.L, 0.0, prompt_tokens=4000).pool_id == "p3"
+    # short jobs never go to the long lane
+    assert jp.admit(10, JobClass.S, 0.0, prompt_tokens=10).pool_id == "p3"
+    # batch path: the same test, once per batch
+    b = _path()
+    b.lane_overflow_ratio = 2.0
+    idx = b.admit_batch(np.arange(6), np.full(6, int(JobClass.L)), 0.0, np.full(6, 4000))
+    assert {b.by_index[i].pool_id for i in idx.tolist()} == {"p0", "p1", "p2"}
+    idx = b.admit_batch(np.arange(6, 9), np.full(3, int(JobClass.L)), 0.0, np.full(3, 4000))
+    assert {b.by_index[i].pool_id for i in idx.tolist()} == {"p3"}
+    off = _path()  # no ratio: never overflows
+    for i in range(30):
+        assert off.admit(i, JobClass.L, 0.0, prompt_tokens=4000).pool_id != "p3"
+
+
 def test_work_meter_decays_and_resplits() -> None:
     jp = _path()
     assert jp.measured_long_share() is None

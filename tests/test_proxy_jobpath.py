@@ -114,4 +114,7 @@ def test_prompt_lanes_route_by_prompt_tokens_and_learn_the_share():
     for k in range(6):  # finished jobs feed the lanes' measured work shares
         r.finish(f"L{k}", 1.0, 3000, 100, True)
         r.finish(f"j{10 + k}", 1.0, 10, 16, True)
-    assert r.path.measured_long_share() == pytest.approx(3600 / (3600 + 106))
+    w = r.path.lane_gen_token_weight
+    assert r.path.measured_long_share() == pytest.approx(
+        (3000 + w * 100) / (3000 + w * 100 + 10 + w * 16)
+    )

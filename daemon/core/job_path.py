@@ -99,7 +99,10 @@ class JobPath:
     lane_threshold_tokens: int | None = None
     lane_long_share: float = 0.7  # the long lane's share of the work, until measured
     lane_tau_s: float = 1800.0  # time constant of the measured work shares
-    lane_gen_token_weight: float = 6.0  # work = prompt + this x generated tokens
+    lane_gen_token_weight: float = 24.0  # work = prompt + this x generated tokens
+    # Long jobs overflow to the short lane while the long lane holds more than this many times
+    # the short lane's jobs in flight per unit of capacity (None: never).
+    lane_overflow_ratio: float | None = None
     # Lowest clock of every pool (the queue boost, daemon/controllers/queue_boost.py), or None.
     clock_floor_mhz: int | None = None
     split: LaneSplit | None = None
@@ -209,10 +212,25 @@ class JobPath:
         tot = self._lane_work[0] + self._lane_work[1]
         return None if tot <= 0 else self._lane_work[0] / tot
 
+    def _long_overflows(self) -> bool:
+        """The long lane is loaded beyond ``lane_overflow_ratio`` x the short lane (jobs in
+        flight per capacity, +1 job per lane so empty lanes compare sanely)."""
+        r, sp = self.lane_overflow_ratio, self.split
+        if r is None or sp is None:
+            return False
+
+        def load(ids: tuple[str, ...]) -> float:
+            cap = sum(self.pools[i].capacity_tokens_per_s for i in ids)
+            return (1 + sum(self.pools[i].in_flight for i in ids)) / max(cap, 1e-9)
+
+        return load(sp.long_pools) > r * load(sp.short_pools)
+
     def _lane_pool(self, prompt_tokens: float | None) -> PoolEntry | None:
         if self.split is None or prompt_tokens is None or self.lane_threshold_tokens is None:
             return None
         lane = prompt_lane(prompt_tokens, self.lane_threshold_tokens)
+        if lane == LONG and self._long_overflows():
+            lane = SHORT
         try:
             return self.pools[self._lane_disp[lane].assign()]
         except (NoEligiblePoolError, KeyError):
@@ -248,7 +266,8 @@ class JobPath:
         """Choose the pool and the clock for a job; raises NoPoolAvailable.
 
         With prompt lanes on and ``prompt_tokens`` known, Algorithm 1 runs among the pools of
-        the job's lane; otherwise among all ready pools.
+        the job's lane (a long job overflows to the short lane while the long lane is loaded
+        beyond ``lane_overflow_ratio``); otherwise among all ready pools.
         """
         pool = self._lane_pool(prompt_tokens)
         if pool is None:
@@ -313,7 +332,8 @@ class JobPath:
 
         Same decisions as calling :meth:`admit` job by job at ``now_s``: Algorithm 1 in arrival
         order (within each prompt lane when lanes are on and ``prompt_tokens`` is given), the
-        DVFS clock of each job, and the pool clocks from the arbiters' batch calls.
+        DVFS clock of each job, and the pool clocks from the arbiters' batch calls; only the
+        lane overflow test is made once for the whole batch instead of once per job.
         """
         k = len(job_ids)
         out = np.full(k, -1, dtype=np.int32)
@@ -323,6 +343,8 @@ class JobPath:
             if self.split is not None and prompt_tokens is not None:
                 thr = self.lane_threshold_tokens
                 is_long = np.asarray(prompt_tokens) >= thr
+                if self._long_overflows():  # evaluated once per batch
+                    is_long = np.zeros(k, dtype=bool)
                 for lane, m in ((LONG, is_long), (SHORT, ~is_long)):
                     n = int(m.sum())
                     if n:

@@ -150,6 +150,7 @@ class Daemon:
             self.jobs.lane_long_share = lanes.initial_long_share
             self.jobs.lane_tau_s = lanes.share_tau_s
             self.jobs.lane_gen_token_weight = lanes.gen_token_weight
+            self.jobs.lane_overflow_ratio = lanes.overflow_ratio
         # profiled pool capacity at the clock each TP degree will run at (tokens/s)
         self.capacity_tokens_per_s: dict[int, float] = {}
         for tp in profile.tps:
