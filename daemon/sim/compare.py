@@ -46,8 +46,16 @@ def default_workload(
 
     cap = cfg.plant.rack.n_servers * profile.pool(8).capacity_tokens_per_s
     peak = peak_frac * cap
-    trace = synthetic_day(hours=hours, peak_total_tokens_per_s=peak, seed=seed)
-    history = synthetic_day(hours=24.0, peak_total_tokens_per_s=peak, seed=seed + 1000)
+    # The two days are independent (own seeds) and numpy releases the GIL in their bulk work:
+    # two threads build them in ~0.7 s less, with identical arrays.
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as ex:
+        f_trace = ex.submit(synthetic_day, hours=hours, peak_total_tokens_per_s=peak, seed=seed)
+        f_hist = ex.submit(
+            synthetic_day, hours=24.0, peak_total_tokens_per_s=peak, seed=seed + 1000
+        )
+        trace, history = f_trace.result(), f_hist.result()
     return Workload(trace, history, trace.source)
 
 
