@@ -25,7 +25,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from daemon.forecast.baselines import persistence_predict
-from daemon.forecast.evaluate import chronological_split, evaluate, lstm_predictions
+from daemon.forecast.evaluate import (
+    apply_blend,
+    chronological_split,
+    evaluate,
+    lstm_predictions,
+)
 from daemon.forecast.lstm import LstmHyper, TrainConfig, train_lstm
 from daemon.forecast.metrics import score
 from daemon.forecast.series import load_series
@@ -195,11 +200,8 @@ def _protocols(series, args) -> dict:
         ("readme_interpolated", interpolated(series), None if fine is None else interpolated(fine)),
     ):
         preds, _ = baseline_predictions(s30, split, te)
-        preds = {
-            "lstm": lstm_predictions(model, s30, te, inp),
-            "lstm_alone": lstm_predictions(model, s30, te, inp, blend=False),
-            **preds,
-        }
+        alone = lstm_predictions(model, s30, te, inp, blend=False)
+        preds = {"lstm": apply_blend(model, s30, te, alone), "lstm_alone": alone, **preds}
         out[name] = {k: score(y, p, mask) for k, p in preds.items() if k != "seasonal_naive"}
     return out
 

@@ -66,6 +66,7 @@ def prompt_lane(prompt_tokens: float, threshold_tokens: int) -> str:
     return LONG if prompt_tokens >= threshold_tokens else SHORT
 
 
-def job_work(prompt_tokens: float, generated_tokens: float, gen_token_weight: float) -> float:
-    """A job's share of a pool's time in prompt-token units: prompt + weight x generated."""
-    return float(prompt_tokens) + gen_token_weight * float(generated_tokens)
+def job_work(prompt_tokens, generated_tokens, gen_token_weight: float):
+    """A job's share of a pool's time in prompt-token units: prompt + weight x generated
+    (numbers or numpy arrays)."""
+    return prompt_tokens + gen_token_weight * generated_tokens

@@ -162,13 +162,17 @@ class JobPath:
         self._disp_index = np.array(
             [self.pools[i].index for i in self._dispatcher.pools], dtype=np.int32
         )
-        self._rebuild_lanes()
+        self._rebuild_lanes(caps)
 
     # --- prompt lanes ----------------------------------------------------------------------
-    def _rebuild_lanes(self) -> None:
+    def _rebuild_lanes(self, ready_caps: dict[str, float] | None = None) -> None:
+        """Re-split the routable pools; ``ready_caps``: the rounded capacities of the ready
+        pools when the caller has them."""
         if self.lane_threshold_tokens is None:
             return
-        caps = {i: _round_sig(self.pools[i].capacity_tokens_per_s) for i in self._order}
+        if ready_caps is None:
+            ready_caps = {i: _round_sig(self.pools[i].capacity_tokens_per_s) for i in self._order}
+        caps = {i: ready_caps[i] for i in self._order}
         split = split_lanes(caps, self.lane_long_share)
         self.split = split
         if split is None:
@@ -203,7 +207,7 @@ class JobPath:
         thr = self.lane_threshold_tokens
         if thr is None:
             return
-        w = job_work(prompt_tokens, generated_tokens, self.lane_gen_token_weight)
+        w = float(job_work(prompt_tokens, generated_tokens, self.lane_gen_token_weight))
         long = prompt_lane(prompt_tokens, thr) == LONG
         self.record_lane_work(w if long else 0.0, 0.0 if long else w, now_s)
 

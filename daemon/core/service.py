@@ -731,8 +731,7 @@ class Daemon:
             return
         if not n_pools:
             return
-        pools = [p for p in self.jobs.pools.values() if p.ready and not p.draining]
-        limit = self.cfg.sizing.queue_guard_waiting_per_pool * len(pools)
+        limit = self.cfg.sizing.queue_guard_waiting_per_pool * n_pools
         self._pressure_ticks = self._pressure_ticks + 1 if waiting > limit else 0
         if self._pressure_ticks < 2 or self._switch_lock.locked():
             return
@@ -741,7 +740,7 @@ class Daemon:
         self._pressure_until_s = now + self.cfg.tp.window_s
         self._record(
             "queue_guard",
-            {"waiting": waiting, "limit": limit, "pools": len(pools)},
+            {"waiting": waiting, "limit": limit, "pools": n_pools},
             {"boost_frac": self.pressure_boost_frac, "until_s": self._pressure_until_s},
             reason="jobs queueing beyond the guard: re-planning with boosted demand",
         )

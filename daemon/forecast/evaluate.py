@@ -89,11 +89,19 @@ def lstm_predictions(
             raise ValueError("input series does not cover the target steps")
         inp = input_series
         p = model.predict_totals(level_logs(inp), inp.gap, inp.t0_s, origins)
-    b = model.blend if blend else None
+    return apply_blend(model, series, targets, p) if blend else p
+
+
+def apply_blend(
+    model: TrainedLstm | NumpyLstm, series: TokenSeries, targets: np.ndarray, lstm: np.ndarray
+) -> np.ndarray:
+    """The LSTM forecasts ``lstm`` of ``targets`` blended with the model's ridge (as is, when
+    the model carries no blend)."""
+    b = model.blend
     if b is None:
-        return p
+        return lstm
     r = b.ridge.predict(series.total_tokens, series.gap, series.t_start_s, series.step_s, targets)
-    return b.combine(p, r)
+    return b.combine(lstm, r)
 
 
 def input_train_end(series: TokenSeries, split: Split, input_series: TokenSeries) -> int:
@@ -119,9 +127,10 @@ def evaluate(
     preds, info = baseline_predictions(series, split, te)
     out: dict[str, object] = {}
     if model is not None:
-        lstm = {"lstm": lstm_predictions(model, series, te, input_series)}
+        alone = lstm_predictions(model, series, te, input_series, blend=False)
+        lstm = {"lstm": apply_blend(model, series, te, alone)}
         if model.blend is not None:  # also the LSTM alone, for transparency
-            lstm["lstm_alone"] = lstm_predictions(model, series, te, input_series, blend=False)
+            lstm["lstm_alone"] = alone
         preds = {**lstm, **preds}
     for name, p in preds.items():
         m = mask & (te >= info["season_steps"]) if name == "seasonal_naive" else mask

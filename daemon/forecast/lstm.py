@@ -39,6 +39,7 @@ from daemon.forecast.windows import (  # noqa: F401  (re-exported: the training 
     LstmHyper,
     Scaler,
     level_logs,
+    predict_totals_with,
     raw_windows,
 )
 
@@ -128,9 +129,7 @@ class TrainedLstm:
         self, logs: np.ndarray, gap: np.ndarray, t0_s: float, origins: Sequence[int]
     ) -> np.ndarray:
         """Next-step total tokens (context + generated) at each origin."""
-        x, dt, last = raw_windows(self.hyper, logs, gap, t0_s, origins)
-        r = self.predict_log_ratio(x, dt, 1)[:, 0, :]
-        return np.expm1(last + r).sum(axis=-1)
+        return predict_totals_with(self, logs, gap, t0_s, origins)
 
 
 def _targets(

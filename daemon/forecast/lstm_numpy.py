@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from daemon.forecast.blend import RidgeBlend
-from daemon.forecast.windows import LstmHyper, Scaler, raw_windows
+from daemon.forecast.windows import LstmHyper, Scaler, predict_totals_with
 
 
 @dataclass(frozen=True)
@@ -159,6 +159,4 @@ class NumpyLstm:
         self, logs: np.ndarray, gap: np.ndarray, t0_s: float, origins: Sequence[int]
     ) -> np.ndarray:
         """Total tokens (context + generated) of the forecast step at each origin."""
-        x, dt, last = raw_windows(self.hyper, logs, gap, t0_s, origins)
-        r = self.predict_log_ratio(x, dt, 1)[:, 0, :]
-        return np.expm1(last + r).sum(axis=-1)
+        return predict_totals_with(self, logs, gap, t0_s, origins)

@@ -147,3 +147,13 @@ def raw_windows(
     x = np.array(xs).reshape(len(xs), H, len(hyper.features))
     dt = np.array(dts).reshape(len(xs), K, 2) if hyper.use_tod else np.zeros((len(xs), K, 0))
     return x, dt, np.array(lasts).reshape(len(xs), 2)
+
+
+def predict_totals_with(
+    model, logs: np.ndarray, gap: np.ndarray, t0_s: float, origins: Sequence[int]
+) -> np.ndarray:
+    """Total tokens (context + generated) of the forecast step at each origin, for any model
+    with ``hyper`` and ``predict_log_ratio`` (the torch and the numpy ensemble alike)."""
+    x, dt, last = raw_windows(model.hyper, logs, gap, t0_s, origins)
+    r = model.predict_log_ratio(x, dt, 1)[:, 0, :]
+    return np.expm1(last + r).sum(axis=-1)

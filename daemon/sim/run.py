@@ -21,6 +21,7 @@ from adapters.cooling.sim import SimCoolingUnit
 from adapters.gpu.sim import V100_DEFAULT_MHZ, SimGpuBackend
 from adapters.serving.sim_inprocess import SimServingBackend
 from daemon.config import CoolserveConfig
+from daemon.controllers.prompt_lanes import job_work
 from daemon.core.clock import Clock, run_virtual
 from daemon.core.decision_log import DecisionLog
 from daemon.core.demand import DemandHistory, OracleDemand
@@ -250,7 +251,7 @@ async def _run(
             in_flight -= fin.size
             daemon.observe_finished(t_after, float(ctx_all[fin].sum()), float(gen_all[fin].sum()))
             if lane_thr is not None:
-                w = ctx_all[fin] + lane_gen_w * gen_all[fin]
+                w = job_work(ctx_all[fin], gen_all[fin], lane_gen_w)
                 w_long = float(w[ctx_all[fin] >= lane_thr].sum())
                 jobs.record_lane_work(w_long, float(w.sum()) - w_long, t_after)
         if t_after >= next_sample and t_after <= horizon + 1e-9:
