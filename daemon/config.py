@@ -81,6 +81,13 @@ class DvfsConfig(_Section):
     boost_up_waiting_per_pool: float = Field(8.0, gt=0.0, le=10_000.0)
     boost_down_waiting_per_pool: float = Field(2.0, ge=0.0, le=10_000.0)
     boost_hold_s: float = Field(120.0, ge=0.0, le=3600.0)
+    # What raises the floor: "expected_wait" (default), the expected wait (s) of a job joining
+    # the queues = jobs waiting / the rack's completion rate, against boost_up_wait_s /
+    # boost_down_wait_s; "waiting", jobs waiting per pool against boost_up_waiting_per_pool /
+    # boost_down_waiting_per_pool.
+    boost_trigger: Literal["waiting", "expected_wait"] = "expected_wait"
+    boost_up_wait_s: float = Field(5.0, gt=0.0, le=3600.0)
+    boost_down_wait_s: float = Field(2.0, ge=0.0, le=3600.0)
     # None: the device default application clock (the baseline's, 1312 MHz on V100-SXM2).
     boost_max_mhz: int | None = Field(None, ge=1, le=10_000)
 

@@ -47,6 +47,12 @@ dvfs:
   idle_clock: min           # clock of GPUs in no pool: min | default
   clock_map_mode: snap_down # profile clock -> device clock: snap_down | ratio
   live_temperature_offset: true
+  # Queue boost: with every server on and queued jobs near their bounds, raise all pools'
+  # clock floor (costs cooling energy; docs/evaluation.md "Queue boost"). Off by default.
+  queue_boost: false
+  boost_trigger: expected_wait  # expected_wait (s) | waiting (jobs per pool)
+  boost_up_wait_s: 5.0
+  boost_down_wait_s: 2.0
 
 # --- TP pool mix (MILP, eq. 8) every window ------------------------------------------------------
 tp:

@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
-from daemon.controllers.queue_boost import BoostState, QueueBoostParams, decide_boost
+import math
+
+from daemon.controllers.queue_boost import (
+    BoostState,
+    CompletionRate,
+    QueueBoostParams,
+    decide_boost,
+    expected_wait_s,
+)
 from daemon.core.job_path import JobPath
 from daemon.job_classes import JobClass
 
@@ -46,6 +54,23 @@ def test_several_levels_step_one_at_a_time() -> None:
         s = decide_boost(s, 30.0, False, 997, LEVELS, p, float(t))
         seen.append(s.floor_mhz)
     assert seen == [1200, 1395, 1530, 1530, 1530]
+
+
+def test_completion_rate_smooths_the_finished_count() -> None:
+    r = CompletionRate().update(100, 0.0)
+    assert r.rate_per_s == 0.0  # the first observation only sets the mark
+    r = r.update(150, 5.0)  # 10 jobs/s over the interval
+    assert math.isclose(r.rate_per_s, 0.3 * 10.0)
+    r = r.update(150, 5.0)  # no time passed: unchanged rate, new mark
+    assert math.isclose(r.rate_per_s, 3.0)
+    r = r.update(200, 10.0)
+    assert math.isclose(r.rate_per_s, 0.7 * 3.0 + 0.3 * 10.0)
+
+
+def test_expected_wait_is_jobs_ahead_over_the_completion_rate() -> None:
+    assert expected_wait_s(0.0, 0.0) == 0.0
+    assert expected_wait_s(40.0, 8.0) == 5.0
+    assert expected_wait_s(1.0, 0.0) == math.inf
 
 
 def _path() -> tuple[JobPath, list]:
@@ -94,3 +119,6 @@ def test_daemon_runs_the_boost_only_when_enabled_and_with_per_job_dvfs() -> None
     assert "queue_boost" not in off.decisions_by_layer
     fixed = run_policy(cfg, BASELINE, tr, SimOptions(seed=0), prof)  # fixed clocks: no boost
     assert "queue_boost" not in fixed.decisions_by_layer
+    ew = config_from_mapping({"dvfs": {"queue_boost": True, "boost_trigger": "expected_wait"}})
+    wait = run_policy(ew, COOLSERVE, tr, SimOptions(seed=0), prof)
+    assert wait.decisions_by_layer.get("queue_boost", 0) > 0

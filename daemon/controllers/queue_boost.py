@@ -6,8 +6,11 @@ that clock (every server already on, jobs waiting in the pools), the low clock c
 and the queue, not the job, breaks the SLO. The boost then raises a clock floor for all pools one
 supported level at a time, up to ``max_mhz`` (default the device's default application clock,
 at which the static rack is provisioned), and lowers it one level at a time once the queues
-have stayed short for ``hold_s``. Thermal safety still outranks it: the daemon drops the floor
-in safe mode and under a clock override.
+have stayed short for ``hold_s``. "Short" is measured by a pressure the caller passes: by
+default the expected wait of a job joining the queues (jobs waiting / the rack's completion
+rate, :func:`expected_wait_s`), which is high only when jobs are near their bounds, or the
+jobs waiting per pool. Thermal safety still outranks it: the daemon drops the floor in safe
+mode and under a clock override.
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class QueueBoostParams:
+    # The pressure thresholds, in the trigger's unit: jobs waiting per pool, or with the
+    # daemon's default trigger the expected wait in s (:func:`expected_wait_s`).
     up_waiting_per_pool: float = 8.0  # raise after `up_ticks` ticks above this
     down_waiting_per_pool: float = 2.0  # lower after `hold_s` below this
     up_ticks: int = 2
@@ -44,7 +49,8 @@ def decide_boost(
     params: QueueBoostParams,
     now_s: float,
 ) -> BoostState:
-    """The next state after one telemetry tick.
+    """The next state after one telemetry tick; ``waiting_per_pool`` is the pressure, in the
+    unit of ``params``' thresholds (jobs per pool, or expected wait s).
 
     ``base_mhz``: the clock the pools run at without a floor (the lowest DVFS clock in use);
     ``supported_mhz``: the applied clocks, ascending. The floor moves along the supported
@@ -66,3 +72,31 @@ def decide_boost(
         below = [c for c in levels if c < floor]
         return BoostState(below[-1] if below else None, 0, now_s)
     return BoostState(floor, ticks, low_since)
+
+
+@dataclass(frozen=True)
+class CompletionRate:
+    """Smoothed rate of finished jobs (jobs/s) from a running count of finished jobs."""
+
+    rate_per_s: float = 0.0
+    finished: int = 0
+    at_s: float | None = None
+    weight: float = 0.3  # weight of the newest interval in the moving average
+
+    def update(self, finished: int, now_s: float) -> CompletionRate:
+        """The state after observing the count ``finished`` at ``now_s``."""
+        if self.at_s is None or now_s <= self.at_s:
+            return CompletionRate(self.rate_per_s, finished, now_s, self.weight)
+        rate = max(finished - self.finished, 0) / (now_s - self.at_s)
+        smoothed = (1.0 - self.weight) * self.rate_per_s + self.weight * rate
+        return CompletionRate(smoothed, finished, now_s, self.weight)
+
+
+def expected_wait_s(waiting_jobs: float, completion_rate_per_s: float) -> float:
+    """How long a job joining the queues now waits (s): jobs ahead / jobs finished per s.
+    With nothing finishing, any waiting job means an unbounded wait (``inf``)."""
+    if waiting_jobs <= 0:
+        return 0.0
+    if completion_rate_per_s <= 0:
+        return float("inf")
+    return waiting_jobs / completion_rate_per_s

@@ -30,7 +30,13 @@ from adapters.gpu.base import GpuBackend, GpuError
 from adapters.serving.base import PoolSpec, ServingBackend, ServingError
 from daemon.config import CoolserveConfig
 from daemon.controllers.clock_map import build_clock_map, snap_down_mhz
-from daemon.controllers.queue_boost import BoostState, QueueBoostParams, decide_boost
+from daemon.controllers.queue_boost import (
+    BoostState,
+    CompletionRate,
+    QueueBoostParams,
+    decide_boost,
+    expected_wait_s,
+)
 from daemon.core.clock import Clock
 from daemon.core.decision_log import Decision, DecisionLog
 from daemon.core.demand import DemandHistory
@@ -135,12 +141,16 @@ class Daemon:
             ),
         )
         self._boost = BoostState()
+        self._completion = CompletionRate()
         self._boost_params: QueueBoostParams | None = None
         if cfg.dvfs.queue_boost and policy.dvfs == "per_job":
             d = cfg.dvfs
+            wait = d.boost_trigger == "expected_wait"
             self._boost_params = QueueBoostParams(
-                up_waiting_per_pool=d.boost_up_waiting_per_pool,
-                down_waiting_per_pool=d.boost_down_waiting_per_pool,
+                up_waiting_per_pool=d.boost_up_wait_s if wait else d.boost_up_waiting_per_pool,
+                down_waiting_per_pool=(
+                    d.boost_down_wait_s if wait else d.boost_down_waiting_per_pool
+                ),
                 hold_s=d.boost_hold_s,
                 max_mhz=d.boost_max_mhz if d.boost_max_mhz is not None else self.fixed_clock_mhz,
             )
@@ -702,9 +712,13 @@ class Daemon:
             self.jobs.set_clock_floor(None)
             return
         can_add = self.policy.sizing == "forecast" and sum(self._target_servers) < self.n_servers
+        pressure = waiting / n_pools
+        if self.cfg.dvfs.boost_trigger == "expected_wait":
+            self._completion = self._completion.update(self.jobs.finished, now)
+            pressure = expected_wait_s(waiting, self._completion.rate_per_s)
         new = decide_boost(
             self._boost,
-            waiting / n_pools,
+            pressure,
             can_add,
             self.clock_map.applied_mhz[0],
             self.clock_map.applied_mhz,  # the profiled levels, not every supported clock
@@ -714,7 +728,12 @@ class Daemon:
         if new.floor_mhz != self._boost.floor_mhz:
             self._record(
                 "queue_boost",
-                {"waiting_per_pool": waiting / n_pools, "can_add_servers": can_add},
+                {
+                    "waiting_per_pool": waiting / n_pools,
+                    "trigger": self.cfg.dvfs.boost_trigger,
+                    "pressure": pressure if math.isfinite(pressure) else None,
+                    "can_add_servers": can_add,
+                },
                 {"floor_mhz": new.floor_mhz, "previous_mhz": self._boost.floor_mhz},
                 reason="jobs queueing with every server on"
                 if (new.floor_mhz or 0) > (self._boost.floor_mhz or 0)
