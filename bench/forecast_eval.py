@@ -115,7 +115,7 @@ def _select(series, args) -> dict:
     }
 
 
-BLEND_WEIGHTS = (0.0, 0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 1.0)
+BLEND_WEIGHTS = (0.0, 0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.7, 1.0)
 
 
 def _blend(series, args) -> dict:
@@ -141,7 +141,7 @@ def _blend(series, args) -> dict:
         m = train_lstm(src, hyper, cfg, train_end=fe * hyper.sub_steps if fine else fe)
         tg = np.arange(fe, fe + block)
         lstm = lstm_predictions(m, series, tg, src if fine else None)
-        b = fit_blend(y, gap, series.t_start_s, series.step_s, fe)
+        b = fit_blend(y, gap, series.t_start_s, series.step_s, fe, kind=args.blend_kind)
         ridge = b.ridge.predict(y, gap, series.t_start_s, series.step_s, tg)
         for w in BLEND_WEIGHTS:
             p = lstm if w == 0 else ridge if w == 1 else (lstm ** (1 - w)) * ridge**w
@@ -159,6 +159,7 @@ def _blend(series, args) -> dict:
     best = min(rows, key=lambda r: r["val_mape_pct"] + r["val_nrmse_pct"])
     return {
         "mode": "blend",
+        "blend_kind": args.blend_kind,
         "hyper": {k: v for k, v in hyper.__dict__.items()},
         "n_seeds": args.n_seeds,
         "fold_ends": fold_ends,
@@ -363,6 +364,9 @@ def main() -> int:
         "--model", default=None, help="substep/protocols mode: model file (substep: else train)"
     )
     ap.add_argument("--pool", nargs="*", default=[], help="extra ServeGen models to train on")
+    ap.add_argument(
+        "--blend-kind", choices=["seasonal", "plain"], default="seasonal", help="blend mode: ridge"
+    )
     ap.add_argument("--refit", action="store_true", help="refit on train + val (seeds mode)")
     ap.add_argument("--variants", default=None, help='select mode: JSON [{"hyper":{},"cfg":{}}]')
     ap.add_argument("--json", action="store_true")

@@ -15,7 +15,10 @@ from pathlib import Path
 from daemon.cli import CommandError
 
 DEFAULT_OUT = "runs/forecast/lstm_30min.json"
-DEFAULT_RIDGE_WEIGHT = 0.3  # = daemon.forecast.blend.DEFAULT_RIDGE_WEIGHT (no import at start)
+# = daemon.forecast.blend's constants (not imported at start: the CLI starts without numpy)
+DEFAULT_RIDGE_WEIGHT = 0.45
+PLAIN_RIDGE_WEIGHT = 0.3
+BLEND_KINDS = ("seasonal", "plain")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,10 +74,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         q.add_argument(
             "--ridge-blend-weight",
             type=float,
-            default=DEFAULT_RIDGE_WEIGHT,
+            default=None,
             help="weight of a ridge AR fitted on the training range in the geometric blend "
-            f"with the LSTM (default {DEFAULT_RIDGE_WEIGHT:g}, chosen by rolling validation "
-            "folds; 0: the LSTM alone)",
+            f"with the LSTM (default: {DEFAULT_RIDGE_WEIGHT:g} for the seasonal ridge, "
+            f"{PLAIN_RIDGE_WEIGHT:g} for the plain one, chosen by rolling validation folds; "
+            "0: the LSTM alone)",
+        )
+        q.add_argument(
+            "--ridge-blend-kind",
+            choices=list(BLEND_KINDS),
+            default="seasonal",
+            help="the blend's ridge: seasonal (4 lags, time of day, the levels a day back; "
+            "default) or plain (the ridge baseline's model)",
         )
         q.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -173,7 +184,13 @@ def _attach_blend(args: argparse.Namespace, model, series, train_end: int) -> No
         return
     try:
         model.blend = fit_blend(
-            series.total_tokens, series.gap, series.t_start_s, series.step_s, train_end, w
+            series.total_tokens,
+            series.gap,
+            series.t_start_s,
+            series.step_s,
+            train_end,
+            w,
+            kind=args.ridge_blend_kind,
         )
     except ValueError as e:
         raise CommandError(f"cannot fit the ridge blend: {e}") from None
@@ -209,6 +226,7 @@ def run_train(args: argparse.Namespace) -> int:
                 "n_seeds",
                 "all",
                 "ridge_blend_weight",
+                "ridge_blend_kind",
             )
         },
     }
@@ -219,7 +237,11 @@ def run_train(args: argparse.Namespace) -> int:
         "train_wall_s": model.info["train_wall_s"],
         "ensemble_val_mape_pct": model.info["ensemble_val_mape_pct"],
         **(
-            {k: metrics[k] for k in ("lstm", "lstm_alone", "persistence", "ridge") if k in metrics}
+            {
+                k: metrics[k]
+                for k in ("lstm", "lstm_alone", "blend_ridge", "persistence", "ridge")
+                if k in metrics
+            }
             if metrics
             else {}
         ),
@@ -229,7 +251,7 @@ def run_train(args: argparse.Namespace) -> int:
         print_json(result)
     else:
         print(f"wrote {out} in {result['train_wall_s']:.1f} s")
-        for k in ("lstm", "lstm_alone", "persistence", "ridge"):
+        for k in ("lstm", "lstm_alone", "blend_ridge", "persistence", "ridge"):
             if k in result:
                 m = result[k]
                 print(f"  {k:12s} test MAPE {m['mape_pct']:.2f} %  nRMSE {m['nrmse_pct']:.2f} %")
@@ -285,7 +307,7 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.json:
         print_json(result)
     else:
-        for k in ("lstm", "lstm_alone", "persistence", "seasonal_naive", "ridge"):
+        for k in ("lstm", "lstm_alone", "blend_ridge", "persistence", "seasonal_naive", "ridge"):
             if k not in result:
                 continue
             m = result[k]

@@ -30,12 +30,19 @@ def seasonal_naive_predict(
     return np.array([origin_window(filled, gap, int(t), season_steps)[0] for t in targets])
 
 
+SEASONAL_FEATURES = 3  # features a seasonal ridge adds (see RidgeAR)
+
+
 @dataclass
 class RidgeAR:
     """Ridge regression of the next log-difference on the last ``lags`` log-differences.
 
-    Works on ``log1p(total tokens)``; optional time-of-day sin/cos of the target step. The
-    forecast is ``expm1(log_last + predicted_diff)``.
+    Works on ``log1p(total tokens)``; optional time-of-day sin/cos of the target step. With
+    ``season_steps`` S > 0 (one day of steps) three seasonal terms are added: the log levels a
+    day before the target (``t-S``) and of the step after it (``t-S+1``), each relative to the
+    last step ``t-1``, and yesterday's own step change (``t-S`` minus ``t-S-1``). All are
+    steps before ``t``; a forecast needs :attr:`min_history_steps` of history (S + 1 steps:
+    one day). The forecast is ``expm1(log_last + predicted_diff)``.
     """
 
     lags: int = 8
@@ -45,14 +52,42 @@ class RidgeAR:
     intercept: float = 0.0
     mu: np.ndarray = field(default_factory=lambda: np.zeros(0))
     sd: np.ndarray = field(default_factory=lambda: np.ones(0))
+    season_steps: int = 0
+
+    def __post_init__(self) -> None:
+        if self.lags < 1 or self.season_steps < 0 or self.season_steps == 1:
+            raise ValueError(
+                f"ridge AR needs lags >= 1 and season_steps 0 or >= 2, got {self.lags}, "
+                f"{self.season_steps}"
+            )
+
+    @property
+    def min_history_steps(self) -> int:
+        """Steps before the target the features read (earlier ones repeat the first step)."""
+        return max(self.lags + 1, self.season_steps + 1) if self.season_steps else self.lags + 1
+
+    @property
+    def n_features(self) -> int:
+        return (
+            self.lags + (2 if self.use_tod else 0) + (SEASONAL_FEATURES if self.season_steps else 0)
+        )
 
     def _features(
         self, log_filled: np.ndarray, gap: np.ndarray, tod: np.ndarray, t: int
     ) -> tuple[np.ndarray, float]:
-        w = origin_window(log_filled, gap, t, self.lags + 1)
-        x = np.diff(w)
+        S = self.season_steps
+        if not S:
+            w = origin_window(log_filled, gap, t, self.lags + 1)
+            x = np.diff(w)
+        else:  # w[-k] is step t-k
+            w = origin_window(log_filled, gap, t, max(self.lags + 1, S + 1))
+            x = np.diff(w[-(self.lags + 1) :])
         if self.use_tod:
             x = np.concatenate([x, tod])
+        if S:
+            cur = w[-1]
+            seas = (w[-S] - cur, w[-(S - 1)] - cur, w[-S] - w[-(S + 1)])
+            x = np.concatenate([x, seas])
         return x, float(w[-1])
 
     def _design(
@@ -121,8 +156,11 @@ def fit_ridge_select(
     val_targets: np.ndarray,
     lags_grid: Sequence[int] = (1, 2, 4, 8, 16, 24, 48),
     alpha_grid: Sequence[float] = (0.1, 1.0, 10.0, 100.0, 1000.0),
+    season_steps: int = 0,
 ) -> tuple[RidgeAR, dict[str, float]]:
-    """Pick lags/alpha/time-of-day by validation MAPE, then refit on train + validation."""
+    """Pick lags/alpha/time-of-day by validation MAPE, then refit on train + validation.
+
+    ``season_steps`` > 0: a seasonal ridge (:class:`RidgeAR`) with that season."""
     best: tuple[float, int, float, bool] | None = None
     vmask = ~gap[val_targets]
     for lags in lags_grid:
@@ -130,7 +168,9 @@ def fit_ridge_select(
             continue
         for alpha in alpha_grid:
             for use_tod in (False, True):
-                m = RidgeAR(lags, alpha, use_tod).fit(total, gap, t_start_s, step_s, train_targets)
+                m = RidgeAR(lags, alpha, use_tod, season_steps=season_steps).fit(
+                    total, gap, t_start_s, step_s, train_targets
+                )
                 pred = m.predict(total, gap, t_start_s, step_s, val_targets)
                 e = mape_pct(total[val_targets], pred, vmask)
                 if best is None or e < best[0]:
@@ -138,5 +178,10 @@ def fit_ridge_select(
     assert best is not None
     e, lags, alpha, use_tod = best
     allt = np.concatenate([train_targets, val_targets])
-    m = RidgeAR(lags, alpha, use_tod).fit(total, gap, t_start_s, step_s, allt)
-    return m, {"val_mape_pct": e, "lags": lags, "alpha": alpha, "use_tod": use_tod}
+    m = RidgeAR(lags, alpha, use_tod, season_steps=season_steps).fit(
+        total, gap, t_start_s, step_s, allt
+    )
+    info = {"val_mape_pct": e, "lags": lags, "alpha": alpha, "use_tod": use_tod}
+    if season_steps:
+        info["season_steps"] = season_steps
+    return m, info

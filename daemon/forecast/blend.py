@@ -1,13 +1,16 @@
 """The LSTM forecast blended with a ridge AR forecast (geometric mean, fixed weight).
 
 Chosen by rolling-origin validation inside the training range (``bench/forecast_eval.py
---mode blend``; docs/predictors.md): the LSTM ensemble and the ridge AR on log-differences err
-on different steps, and ``exp((1 - w) log lstm + w log ridge)`` at ``w = 0.3`` beat the LSTM
-alone on every fold. The ridge is fitted offline on the model's own training range (lags,
-alpha and time of day chosen on its validation tail, as the ``ridge`` baseline of
-``forecast eval``) and stored in the model file's metadata, so the daemon and the evaluation
-run the same forecaster. Both parts are scale-free (log ratios), so the blend carries over to
-another rack's scale as the LSTM does.
+--mode blend``; docs/predictors.md): the LSTM ensemble and a ridge AR on log-differences err
+on different steps, and ``exp((1 - w) log lstm + w log ridge)`` beat the LSTM alone on every
+fold. The default ridge is *seasonal* (:class:`~daemon.forecast.baselines.RidgeAR` with
+``season_steps`` = one day: 4 lags, time of day, and the levels a day before the target
+relative to the last step), fitted offline on the model's own training range with fixed
+settings chosen by the folds, weight 0.45; ``kind="plain"`` is the earlier recipe (the ``ridge``
+baseline's model: lags, alpha and time of day chosen on the validation tail; weight 0.3). The
+ridge is stored in the model file's metadata, so the daemon and the evaluation run the same
+forecaster. Both parts are scale-free (log ratios), so the blend carries over to another
+rack's scale as the LSTM does.
 """
 
 from __future__ import annotations
@@ -19,9 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from daemon.forecast.baselines import RidgeAR, fit_ridge_select
+from daemon.forecast.baselines import SEASONAL_FEATURES, RidgeAR, fit_ridge_select
 
-DEFAULT_RIDGE_WEIGHT = 0.3
+DAY_S = 86400.0
+DEFAULT_RIDGE_WEIGHT = 0.45  # with the seasonal ridge (the default kind)
+PLAIN_RIDGE_WEIGHT = 0.3  # the weight the folds chose for the plain ridge
+# The seasonal ridge's settings (chosen by the rolling folds, docs/predictors.md).
+SEASONAL_LAGS, SEASONAL_ALPHA, SEASONAL_TOD = 4, 0.1, True
+BLEND_KINDS = ("seasonal", "plain")
 
 
 @dataclass
@@ -55,6 +63,7 @@ class RidgeBlend:
                 "intercept": float(r.intercept),
                 "mu": [float(v) for v in r.mu],
                 "sd": [float(v) for v in r.sd],
+                "season_steps": r.season_steps,
             },
             "info": self.info,
         }
@@ -64,14 +73,22 @@ class RidgeBlend:
         """Parse the metadata block; raises KeyError/TypeError/ValueError when it is malformed."""
         r = d["ridge"]
         lags, use_tod = int(r["lags"]), bool(r["use_tod"])
+        season = int(r.get("season_steps", 0))  # absent in files before the seasonal ridge
+        if lags < 1 or season < 0 or season == 1:
+            raise ValueError("ridge blend: lags must be >= 1 and season_steps 0 or >= 2")
         coef, mu, sd = (np.asarray(r[k], dtype=float) for k in ("coef", "mu", "sd"))
-        n = lags + (2 if use_tod else 0)
+        n = lags + (2 if use_tod else 0) + (SEASONAL_FEATURES if season else 0)
         if not (coef.shape == mu.shape == sd.shape == (n,)):
-            raise ValueError(f"ridge blend: coef/mu/sd need {n} entries for {lags} lags")
+            raise ValueError(
+                f"ridge blend: coef/mu/sd need {n} entries for {lags} lags"
+                + (f" and a season of {season} steps" if season else "")
+            )
         vals = [*coef, *mu, *sd, float(r["intercept"]), float(d["weight"])]
         if not all(math.isfinite(v) for v in vals) or np.any(sd <= 0):
             raise ValueError("ridge blend: coefficients must be finite and sd > 0")
-        ridge = RidgeAR(lags, float(r["alpha"]), use_tod, coef, float(r["intercept"]), mu, sd)
+        ridge = RidgeAR(
+            lags, float(r["alpha"]), use_tod, coef, float(r["intercept"]), mu, sd, season
+        )
         return cls(float(d["weight"]), ridge, dict(d.get("info", {})))
 
 
@@ -81,16 +98,36 @@ def fit_blend(
     t_start_s: np.ndarray,
     step_s: float,
     train_end: int,
-    weight: float = DEFAULT_RIDGE_WEIGHT,
+    weight: float | None = None,
     val_frac: float = 0.15,
+    kind: str = "seasonal",
 ) -> RidgeBlend:
-    """Fit the ridge on targets ``[1, train_end)`` of a series at the forecast step: lags,
-    alpha and time of day chosen on the last ``val_frac`` of that range, then refit on all of
-    it (the same procedure as the evaluation's ridge baseline)."""
-    n_val = max(1, round((train_end - 1) * val_frac))
-    val_start = train_end - n_val
-    ridge, sel = fit_ridge_select(
-        total, gap, t_start_s, step_s, np.arange(1, val_start), np.arange(val_start, train_end)
-    )
-    info = {**sel, "train_targets": train_end - 1, "step_s": step_s}
+    """Fit the blend's ridge on targets ``[1, train_end)`` of a series at the forecast step.
+
+    ``kind="seasonal"`` (default): the seasonal ridge with the fixed settings above, season one
+    day (needs at least three days of steps; a shorter range falls back to ``plain``);
+    ``"plain"``: lags, alpha and time of day chosen on the last ``val_frac`` of the range, then
+    refit on all of it (the evaluation's ridge baseline). ``weight`` None: the kind's default.
+    """
+    if kind not in BLEND_KINDS:
+        raise ValueError(f"ridge blend kind must be one of {list(BLEND_KINDS)}, not {kind!r}")
+    season = round(DAY_S / step_s)
+    if kind == "seasonal" and (season < 2 or train_end < 3 * season):
+        kind = "plain"
+    if weight is None:
+        weight = DEFAULT_RIDGE_WEIGHT if kind == "seasonal" else PLAIN_RIDGE_WEIGHT
+    if kind == "seasonal":
+        ridge = RidgeAR(SEASONAL_LAGS, SEASONAL_ALPHA, SEASONAL_TOD, season_steps=season).fit(
+            total, gap, t_start_s, step_s, np.arange(1, train_end)
+        )
+        sel = {"lags": ridge.lags, "alpha": ridge.alpha, "use_tod": ridge.use_tod}
+        info = {"kind": kind, **sel, "season_steps": season}
+    else:
+        n_val = max(1, round((train_end - 1) * val_frac))
+        val_start = train_end - n_val
+        ridge, sel = fit_ridge_select(
+            total, gap, t_start_s, step_s, np.arange(1, val_start), np.arange(val_start, train_end)
+        )
+        info = {"kind": kind, **sel}
+    info.update({"train_targets": train_end - 1, "step_s": step_s})
     return RidgeBlend(weight, ridge, info)

@@ -129,8 +129,11 @@ def evaluate(
     if model is not None:
         alone = lstm_predictions(model, series, te, input_series, blend=False)
         lstm = {"lstm": apply_blend(model, series, te, alone)}
-        if model.blend is not None:  # also the LSTM alone, for transparency
+        if model.blend is not None:  # also each part alone, for transparency
             lstm["lstm_alone"] = alone
+            lstm["blend_ridge"] = model.blend.ridge.predict(
+                series.total_tokens, series.gap, series.t_start_s, series.step_s, te
+            )
         preds = {**lstm, **preds}
     for name, p in preds.items():
         m = mask & (te >= info["season_steps"]) if name == "seasonal_naive" else mask

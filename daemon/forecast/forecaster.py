@@ -368,7 +368,10 @@ class Forecaster:
             if out is not None:
                 why = f"lstm ({self.model_note}; {l_valid} {unit} of history)"
                 blend = self.model.blend if cfg.ridge_blend else None
-                if blend is not None:
+                need = blend.ridge.min_history_steps if blend is not None else 0
+                if blend is not None and len(gap) < need:
+                    why += f", ridge blend waits for {need} steps of history (have {len(gap)})"
+                elif blend is not None:
                     r = self._rollout(blend.ridge, k0, ctx + gen, gap, n_ahead)
                     if r is not None:
                         out = [float(v) for v in blend.combine(out, r)]
