@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from daemon.config import ForecasterConfig
-from daemon.forecast.baselines import RidgeAR
+from daemon.forecast.baselines import RidgeAR, fit_ridge_select
 from daemon.forecast.blend import (
     BLEND_KINDS,
     DEFAULT_RIDGE_WEIGHT,
@@ -153,6 +153,13 @@ def test_seasonal_ridge_reads_only_steps_before_the_target() -> None:
     assert r.predict(earlier, s.gap, s.t_start_s, STEP_S, t[:1])[0] != pytest.approx(want[0])
     with pytest.raises(ValueError, match="season_steps"):
         RidgeAR(4, 0.1, True, season_steps=1)
+    # the validation-tail selection can fit a seasonal ridge too
+    sel, info = fit_ridge_select(
+        s.total_tokens, s.gap, s.t_start_s, STEP_S, np.arange(1, 200), np.arange(200, 250),
+        lags_grid=(2, 4), alpha_grid=(1.0,), season_steps=48,
+    )  # fmt: skip
+    assert sel.season_steps == 48 and info["season_steps"] == 48
+    assert sel.coef.shape == (sel.n_features,)
 
 
 def test_fit_blend_defaults_to_the_seasonal_ridge_and_falls_back_on_short_ranges() -> None:

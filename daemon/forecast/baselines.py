@@ -68,6 +68,7 @@ class RidgeAR:
 
     @property
     def n_features(self) -> int:
+        """Length of the feature vector (lags, time of day, seasonal terms)."""
         return (
             self.lags + (2 if self.use_tod else 0) + (SEASONAL_FEATURES if self.season_steps else 0)
         )

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from daemon.forecast.baselines import SEASONAL_FEATURES, RidgeAR, fit_ridge_select
+from daemon.forecast.baselines import RidgeAR, fit_ridge_select
 
 DAY_S = 86400.0
 DEFAULT_RIDGE_WEIGHT = 0.45  # with the seasonal ridge (the default kind)
@@ -72,23 +72,21 @@ class RidgeBlend:
     def from_json(cls, d: dict[str, Any]) -> RidgeBlend:
         """Parse the metadata block; raises KeyError/TypeError/ValueError when it is malformed."""
         r = d["ridge"]
-        lags, use_tod = int(r["lags"]), bool(r["use_tod"])
         season = int(r.get("season_steps", 0))  # absent in files before the seasonal ridge
-        if lags < 1 or season < 0 or season == 1:
-            raise ValueError("ridge blend: lags must be >= 1 and season_steps 0 or >= 2")
         coef, mu, sd = (np.asarray(r[k], dtype=float) for k in ("coef", "mu", "sd"))
-        n = lags + (2 if use_tod else 0) + (SEASONAL_FEATURES if season else 0)
+        ridge = RidgeAR(  # checks lags and season
+            int(r["lags"]), float(r["alpha"]), bool(r["use_tod"]), coef, float(r["intercept"]),
+            mu, sd, season,
+        )  # fmt: skip
+        n = ridge.n_features
         if not (coef.shape == mu.shape == sd.shape == (n,)):
             raise ValueError(
-                f"ridge blend: coef/mu/sd need {n} entries for {lags} lags"
+                f"ridge blend: coef/mu/sd need {n} entries for {ridge.lags} lags"
                 + (f" and a season of {season} steps" if season else "")
             )
-        vals = [*coef, *mu, *sd, float(r["intercept"]), float(d["weight"])]
+        vals = [*coef, *mu, *sd, ridge.intercept, float(d["weight"])]
         if not all(math.isfinite(v) for v in vals) or np.any(sd <= 0):
             raise ValueError("ridge blend: coefficients must be finite and sd > 0")
-        ridge = RidgeAR(
-            lags, float(r["alpha"]), use_tod, coef, float(r["intercept"]), mu, sd, season
-        )
         return cls(float(d["weight"]), ridge, dict(d.get("info", {})))
 
 
