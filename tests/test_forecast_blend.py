@@ -192,7 +192,7 @@ def test_seasonal_blend_round_trips_and_runs_at_run_time_as_offline(tmp_path: Pa
             fc.observe(i * STEP_S, s.context_tokens[i], s.generated_tokens[i], STEP_S)
         if i + 1 in origins:
             f = fc.forecast_tokens(STEP_S, now_s=(i + 1) * STEP_S)
-            assert f.source == "lstm" and "weight 0.45" in f.reason
+            assert f.source == "lstm" and "seasonal ridge AR (weight 0.45)" in f.reason
             assert f.total_tokens == pytest.approx(offline[origins.index(i + 1)], rel=1e-5)
     # with less than a day of history the seasonal ridge would read repeated first steps:
     # the LSTM runs alone until then, and says so

@@ -375,7 +375,10 @@ class Forecaster:
                     r = self._rollout(blend.ridge, k0, ctx + gen, gap, n_ahead)
                     if r is not None:
                         out = [float(v) for v in blend.combine(out, r)]
-                        why += f", blended with the model's ridge AR (weight {blend.weight:g})"
+                        kind = "seasonal " if blend.ridge.season_steps else ""
+                        why += (
+                            f", blended with the model's {kind}ridge AR (weight {blend.weight:g})"
+                        )
                     else:
                         why += ", ridge blend skipped (ridge output not finite)"
                 return out, "lstm", why
