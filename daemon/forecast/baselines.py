@@ -77,12 +77,8 @@ class RidgeAR:
         self, log_filled: np.ndarray, gap: np.ndarray, tod: np.ndarray, t: int
     ) -> tuple[np.ndarray, float]:
         S = self.season_steps
-        if not S:
-            w = origin_window(log_filled, gap, t, self.lags + 1)
-            x = np.diff(w)
-        else:  # w[-k] is step t-k
-            w = origin_window(log_filled, gap, t, max(self.lags + 1, S + 1))
-            x = np.diff(w[-(self.lags + 1) :])
+        w = origin_window(log_filled, gap, t, self.min_history_steps)  # w[-k] is step t-k
+        x = np.diff(w[-(self.lags + 1) :])
         if self.use_tod:
             x = np.concatenate([x, tod])
         if S:

@@ -128,12 +128,14 @@ def evaluate(
     out: dict[str, object] = {}
     if model is not None:
         alone = lstm_predictions(model, series, te, input_series, blend=False)
-        lstm = {"lstm": apply_blend(model, series, te, alone)}
-        if model.blend is not None:  # also each part alone, for transparency
-            lstm["lstm_alone"] = alone
-            lstm["blend_ridge"] = model.blend.ridge.predict(
+        b = model.blend
+        if b is None:
+            lstm = {"lstm": alone}
+        else:  # the blend, and each part alone for transparency
+            r = b.ridge.predict(
                 series.total_tokens, series.gap, series.t_start_s, series.step_s, te
             )
+            lstm = {"lstm": b.combine(alone, r), "lstm_alone": alone, "blend_ridge": r}
         preds = {**lstm, **preds}
     for name, p in preds.items():
         m = mask & (te >= info["season_steps"]) if name == "seasonal_naive" else mask

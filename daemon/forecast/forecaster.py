@@ -54,6 +54,7 @@ from daemon.forecast.series import DAY_S, interpolate_gaps
 from daemon.forecast.windows import raw_windows
 
 if TYPE_CHECKING:
+    from daemon.forecast.blend import RidgeBlend
     from daemon.forecast.lstm import TrainedLstm
 
 Source = Literal["lstm", "ridge", "persistence", "prior"]
@@ -368,19 +369,8 @@ class Forecaster:
             if out is not None:
                 why = f"lstm ({self.model_note}; {l_valid} {unit} of history)"
                 blend = self.model.blend if cfg.ridge_blend else None
-                need = blend.ridge.min_history_steps if blend is not None else 0
-                if blend is not None and len(gap) < need:
-                    why += f", ridge blend waits for {need} steps of history (have {len(gap)})"
-                elif blend is not None:
-                    r = self._rollout(blend.ridge, k0, ctx + gen, gap, n_ahead)
-                    if r is not None:
-                        out = [float(v) for v in blend.combine(out, r)]
-                        kind = "seasonal " if blend.ridge.season_steps else ""
-                        why += (
-                            f", blended with the model's {kind}ridge AR (weight {blend.weight:g})"
-                        )
-                    else:
-                        why += ", ridge blend skipped (ridge output not finite)"
+                if blend is not None:
+                    out, why = self._blend(blend, out, why, k0, ctx + gen, gap, n_ahead)
                 return out, "lstm", why
             reasons.append("lstm output was not finite and non-negative")
         if cfg.fallback == "ridge":
@@ -402,6 +392,27 @@ class Forecaster:
             return [partial * cfg.step_s] * n_ahead, "persistence", why
         why = "; ".join([*reasons, f"no history: prior {cfg.prior_tokens_per_s:g} tokens/s"])
         return [cfg.prior_tokens_per_s * cfg.step_s] * n_ahead, "prior", why
+
+    def _blend(
+        self,
+        blend: RidgeBlend,
+        lstm: list[float],
+        why: str,
+        k0: int,
+        total: np.ndarray,
+        gap: np.ndarray,
+        n_ahead: int,
+    ) -> tuple[list[float], str]:
+        """The LSTM roll-out blended with the model's ridge, and the reason extended."""
+        need = blend.ridge.min_history_steps
+        if len(gap) < need:
+            return lstm, why + f", ridge blend waits for {need} steps of history (have {len(gap)})"
+        r = self._rollout(blend.ridge, k0, total, gap, n_ahead)
+        if r is None:
+            return lstm, why + ", ridge blend skipped (ridge output not finite)"
+        kind = "seasonal " if blend.ridge.season_steps else ""
+        out = [float(v) for v in blend.combine(lstm, r)]
+        return out, why + f", blended with the model's {kind}ridge AR (weight {blend.weight:g})"
 
     def _partial_rate(self, now: float) -> float | None:
         b = self._buckets.get(math.floor(now / self.cfg.step_s - 1e-9))
