@@ -143,10 +143,15 @@ class SizingConfig(_Section):
 
 
 class MpcConfig(_Section):
-    sample_s: float = Field(30.0, ge=1.0, le=600.0)
+    # Decision period (s). 60 s, the slow end of the paper's 30-60 s: the same energy and
+    # temperatures as 30 s on the default day at half the solves (docs/cooling-control.md);
+    # a switched server triggers a decision at once, and safety runs on telemetry (5 s).
+    sample_s: float = Field(60.0, ge=1.0, le=600.0)
     horizon_steps: int = Field(2, ge=1, le=50)
-    supply_slew_c_per_step: float = Field(2.0, gt=0.0, le=20.0)
-    airflow_slew_m3s_per_step: float = Field(0.5, gt=0.0, le=20.0)
+    # Slew limits per decision step (2 K and 0.5 m^3/s per 30 s as rates); scale them with
+    # sample_s to keep the same actuator rates.
+    supply_slew_c_per_step: float = Field(4.0, gt=0.0, le=20.0)
+    airflow_slew_m3s_per_step: float = Field(1.0, gt=0.0, le=20.0)
     max_iterations: int = Field(100, ge=5, le=10_000)
     # Back-off (K) from the cold, return and GPU limits inside the optimizer (model mismatch).
     temp_margin_c: float = Field(0.5, ge=0.0, le=10.0)

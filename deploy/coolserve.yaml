@@ -80,10 +80,10 @@ sizing:
 
 # --- cooling: MPC (eq. 9), or the PID baseline --------------------------------------------------
 mpc:
-  sample_s: 30.0
+  sample_s: 60.0             # the paper's 30-60 s; a switched server re-decides at once
   horizon_steps: 2
-  supply_slew_c_per_step: 2.0
-  airflow_slew_m3s_per_step: 0.5
+  supply_slew_c_per_step: 4.0  # per step: 2 K / 30 s
+  airflow_slew_m3s_per_step: 1.0
   temp_margin_c: 0.5
 pid:
   return_setpoint_c: 32.0

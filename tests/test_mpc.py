@@ -12,12 +12,15 @@ from simplant.params import GpuThermalParams, PlantParams, RackGeometry
 from simplant.thermal import ZonalRack
 
 LIM = LimitsConfig()
-CFG = MpcConfig()
+# The controller at a 30 s period (the closed loops below decide every 30 s), with the
+# default actuator rates (2 K and 0.5 m^3/s per 30 s).
+_AT_30_S = {"sample_s": 30.0, "supply_slew_c_per_step": 2.0, "airflow_slew_m3s_per_step": 0.5}
+CFG = MpcConfig(**_AT_30_S)
 N, G = 10, 8
 
 
 def _mpc(**cfg) -> CoolingMpc:
-    return CoolingMpc(ZonalRack(PlantParams()), LIM, MpcConfig(**cfg))
+    return CoolingMpc(ZonalRack(PlantParams()), LIM, MpcConfig(**{**_AT_30_S, **cfg}))
 
 
 def _settled(rack: ZonalRack, supply: float, airflow: float, power: float):
