@@ -188,3 +188,18 @@ def test_daemon_wires_lanes_from_config_and_logs_the_split(tmp_path) -> None:
     assert "lanes" not in res2.decisions_by_layer
     base = run_policy(cfg, BASELINE, tr, SimOptions(seed=0), prof)
     assert "lanes" not in base.decisions_by_layer
+
+
+def test_latency_by_prompt_splits_at_the_lane_threshold() -> None:
+    from daemon.sim.run import _latency_by_prompt
+
+    lat = np.array([1.0, 2.0, 3.0, 10.0, 20.0, np.nan])
+    done = ~np.isnan(lat)
+    ctx = np.array([10, 1023, 500, 1024, 5000, 2000])
+    m = _latency_by_prompt(lat, done, ctx, 1024)
+    assert m["latency_p50_short_prompt_s"] == 2.0
+    assert m["latency_p50_long_prompt_s"] == 15.0  # the unfinished long job is not counted
+    assert m["short_prompt_share"] == m["long_prompt_share"] == 0.5
+    assert 19.0 < m["latency_p99_long_prompt_s"] <= 20.0
+    empty = _latency_by_prompt(lat[:3], done[:3], ctx[:3], 1024)
+    assert np.isnan(empty["latency_p50_long_prompt_s"]) and empty["long_prompt_share"] == 0.0

@@ -131,6 +131,7 @@ def _describe(p) -> dict:
 
 
 def _print_table(s: dict) -> None:
+    nan = float("nan")
     cols = [
         "compute_energy_wh",
         "cooling_energy_wh",
@@ -138,14 +139,16 @@ def _print_table(s: dict) -> None:
         "max_gpu_temp_c",
         "latency_p50_s",
         "latency_p99_s",
+        "latency_p50_short_prompt_s",
+        "latency_p50_long_prompt_s",
         "slo_attainment",
         "thermal_violations",
         "dropped_requests",
     ]
     names = list(s["policies"])
-    print(f"{'metric':<22}" + "".join(f"{n:>14}" for n in names))
+    print(f"{'metric':<28}" + "".join(f"{n:>14}" for n in names))
     for c in cols:
-        print(f"{c:<22}" + "".join(f"{s['policies'][n][c]:>14.4g}" for n in names))
+        print(f"{c:<28}" + "".join(f"{s['policies'][n].get(c, nan):>14.4g}" for n in names))
     for n, sv in s.get("savings_vs_baseline", {}).items():
         if isinstance(sv, dict):
             print(f"savings vs baseline [{n}]: " + ", ".join(f"{k} {v:.1f}" for k, v in sv.items()))

@@ -178,6 +178,12 @@ def savings(result: dict[str, Any], ref: dict[str, Any]) -> dict[str, float]:
         ),
         "mean_gpu_temp_pct": _pct(result["mean_gpu_temp_c"], ref["mean_gpu_temp_c"]),
         "latency_p50_change_pct": -_pct(result["latency_p50_s"], ref["latency_p50_s"]),
+        **{
+            f"latency_p50_{k}_change_pct": -_pct(
+                result.get(f"latency_p50_{k}_s", math.nan), ref.get(f"latency_p50_{k}_s", math.nan)
+            )
+            for k in ("short_prompt", "long_prompt")
+        },
     }
 
 

@@ -207,6 +207,8 @@ def write_report(
         ("Max GPU temperature (°C)", "max_gpu_temp_c"),
         ("Latency p50 (s)", "latency_p50_s"),
         ("Latency p99 (s)", "latency_p99_s"),
+        ("Latency p50, short prompts (s)", "latency_p50_short_prompt_s"),
+        ("Latency p50, long prompts (s)", "latency_p50_long_prompt_s"),
         ("SLO attainment", "slo_attainment"),
         ("Thermal violations (samples)", "thermal_violations"),
         ("Requests", "requests"),

@@ -115,6 +115,22 @@ def _single_thread_torch() -> None:
         torch.set_num_threads(1)
 
 
+def _latency_by_prompt(
+    latency_s: np.ndarray, done: np.ndarray, ctx_tokens: np.ndarray, threshold_tokens: int
+) -> dict[str, float]:
+    """p50 / p99 (s) and share of requests with prompts below / at least ``threshold_tokens``
+    (the lanes' threshold, for every policy): who pays for a lower median (docs/evaluation.md)."""
+    out: dict[str, float] = {}
+    long = ctx_tokens >= threshold_tokens
+    for name, sel in (("short_prompt", ~long), ("long_prompt", long)):
+        lat = latency_s[done & sel]
+        nan = float("nan")
+        out[f"latency_p50_{name}_s"] = float(np.median(lat)) if lat.size else nan
+        out[f"latency_p99_{name}_s"] = float(np.percentile(lat, 99)) if lat.size else nan
+        out[f"{name}_share"] = float(sel.mean()) if sel.size else nan
+    return out
+
+
 def run_policy(
     cfg: CoolserveConfig,
     policy: Policy,
@@ -301,6 +317,7 @@ async def _run(
         "latency_p50_s": float(np.median(lat_done)) if lat_done.size else float("nan"),
         "latency_p99_s": float(np.percentile(lat_done, 99)) if lat_done.size else float("nan"),
         "latency_mean_s": float(lat_done.mean()) if lat_done.size else float("nan"),
+        **_latency_by_prompt(latency, done, ctx_all, cfg.lanes.prompt_threshold_tokens),
         "slo_attainment": float(within.sum() / n) if n else 1.0,
         "thermal_violations": world.violations.total,
         "thermal_violations_by_kind": {
