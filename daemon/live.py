@@ -229,7 +229,7 @@ class WorldStepper:
             ctx_sum += c
             gen_sum += g
             self.finished += 1
-            self.metrics.observe_request(jc.name, pool_id, lat_s)
+            self.metrics.observe_request(jc.name, pool_id, lat_s, prompt_tokens=c)
         d.observe_finished(now, ctx_sum, gen_sum)
 
 
@@ -262,7 +262,9 @@ class LiveRuntime:
         self.policy = policy
         self.composition = composition
         self.dry_run = dry_run
-        self.metrics = metrics or Metrics()
+        self.metrics = metrics or Metrics(
+            prompt_threshold_tokens=self.cfg.lanes.prompt_threshold_tokens
+        )
         self.decisions = MetricsDecisionLog(self.metrics, decision_log_path)
         self.history = DemandHistory(step_s=600.0)
         self.profile = profile or load_default_profile()
@@ -368,7 +370,9 @@ class LiveRuntime:
 
     def _record_request(self, rec: Any) -> None:
         jc = rec.job_class.name if rec.job_class is not None else None
-        self.metrics.observe_request(jc, rec.pool_id, rec.e2e_s, ok=rec.ok)
+        self.metrics.observe_request(
+            jc, rec.pool_id, rec.e2e_s, ok=rec.ok, prompt_tokens=rec.prompt_tokens
+        )
 
     async def stop(self) -> dict[str, Any]:
         """Stop everything (idempotent); returns what was restored and what failed."""

@@ -9,8 +9,10 @@ Two kinds of series (``docs/operations.md`` lists every one with its DCGM equiva
   ``coolserve_telemetry_errors_total{source}``.
 * observed as events happen: ``coolserve_decision_seconds{layer}`` (solver time of each logged
   decision, through :class:`MetricsDecisionLog`), ``coolserve_requests_total{class,pool}`` and
-  ``coolserve_request_latency_seconds{class}`` (each finished request, from the proxy's recorder
-  or the dry run's driver).
+  ``coolserve_request_latency_seconds{class}`` and
+  ``coolserve_request_latency_by_prompt_seconds{prompt}`` (short / long: prompt tokens below or at
+  least the lanes' threshold, lanes on or off) for each finished request, from the proxy's
+  recorder or the dry run's driver.
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ LATENCY_BUCKETS_S = (0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 40.0, 80.0, 160.
 class Metrics:
     """The registry of one daemon process, with the event-driven series."""
 
-    def __init__(self, registry: CollectorRegistry | None = None) -> None:
+    def __init__(
+        self, registry: CollectorRegistry | None = None, prompt_threshold_tokens: int = 1024
+    ) -> None:
         disable_created_metrics()  # no *_created series: dashboards use rate() of the totals
         self.registry = registry or CollectorRegistry(auto_describe=True)
         r = self.registry
@@ -66,6 +70,14 @@ class Metrics:
             "coolserve_request_latency_seconds",
             "End-to-end request latency (arrival to last token) by job class",
             ["class"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=r,
+        )
+        self.prompt_threshold_tokens = prompt_threshold_tokens
+        self.request_latency_by_prompt = Histogram(
+            "coolserve_request_latency_by_prompt_seconds",
+            "End-to-end request latency by prompt length (short / long at the lanes' threshold)",
+            ["prompt"],
             buckets=LATENCY_BUCKETS_S,
             registry=r,
         )
@@ -89,7 +101,12 @@ class Metrics:
         self.registry.register(self._collector)
 
     def observe_request(
-        self, job_class: str | None, pool: str | None, latency_s: float | None, ok: bool = True
+        self,
+        job_class: str | None,
+        pool: str | None,
+        latency_s: float | None,
+        ok: bool = True,
+        prompt_tokens: int | None = None,
     ) -> None:
         pool = pool or "none"
         if not ok:
@@ -99,6 +116,9 @@ class Metrics:
         self.requests.labels(cls, pool).inc()
         if latency_s is not None:
             self.request_latency.labels(cls).observe(max(0.0, latency_s))
+            if prompt_tokens is not None:
+                lane = "long" if prompt_tokens >= self.prompt_threshold_tokens else "short"
+                self.request_latency_by_prompt.labels(lane).observe(max(0.0, latency_s))
 
     def observe_decision(self, d: Decision) -> None:
         if d.solve_ms is not None:

@@ -103,7 +103,12 @@ def test_requests_and_latency_histogram():
     m.observe_request("S", "tp2-a", 3.0)
     m.observe_request("L", "tp8-b", 30.0)
     m.observe_request("S", "tp2-a", None, ok=False)
+    m.observe_request("M", "tp8-b", 4.0, prompt_tokens=1024)
+    m.observe_request("M", "tp8-b", 2.0, prompt_tokens=1023)
     s = _samples(m)
+    by_prompt = "coolserve_request_latency_by_prompt_seconds_sum"
+    assert _value(s, by_prompt, prompt="long") == 4.0
+    assert _value(s, by_prompt, prompt="short") == 2.0
     assert _value(s, "coolserve_requests_total", **{"class": "S", "pool": "tp2-a"}) == 2.0
     assert _value(s, "coolserve_request_failures_total", pool="tp2-a") == 1.0
     assert _value(s, "coolserve_request_latency_seconds_count", **{"class": "S"}) == 2.0
@@ -156,7 +161,7 @@ def test_grafana_dashboard_queries_only_exposed_series(rt):
     import json
 
     dash = json.loads((ROOT / "deploy" / "grafana" / "coolserve.json").read_text())
-    rt.metrics.observe_request("S", "p", 1.0)
+    rt.metrics.observe_request("S", "p", 1.0, prompt_tokens=2000)
     rt.decisions.record(Decision(t_s=0.0, layer="tp_window", output={}, solve_ms=3.0))
     exposed: set[str] = set()
     for fam in text_string_to_metric_families(rt.metrics.render().decode()):
