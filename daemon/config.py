@@ -169,7 +169,13 @@ class MpcConfig(_Section):
     gpu_bias_max_c: float = Field(5.0, ge=0.0, le=30.0)
     # coolserve's own GPU operating target inside the MPC (deg C; None: limits.gpu_max_c). The
     # knob that trades cooling energy for cooler GPUs (docs/cooling-control.md).
-    gpu_target_c: float | None = Field(44.0, ge=20.0, le=95.0)
+    # Default 43.6 C on the mean: the -17 % mean-temperature goal of issue 4 against the
+    # baseline's 51.97 C (43.14 C) plus temp_margin_c.
+    gpu_target_c: float | None = Field(43.6, ge=20.0, le=95.0)
+    # What the target bounds: the mean GPU temperature of the powered-on servers ("mean", the
+    # temperature metric of docs/evaluation.md; every GPU still obeys limits.gpu_max_c), or
+    # every GPU ("hottest", 44 C was the default until 2026-12-12).
+    gpu_target_of: Literal["hottest", "mean"] = "mean"
 
 
 class PidConfig(_Section):

@@ -85,6 +85,8 @@ mpc:
   supply_slew_c_per_step: 4.0  # per step: 2 K / 30 s
   airflow_slew_m3s_per_step: 1.0
   temp_margin_c: 0.5
+  gpu_target_c: 43.6         # coolserve's operating level (docs/cooling-control.md)
+  gpu_target_of: mean        # mean of the powered-on GPUs, or hottest (every GPU)
 pid:
   return_setpoint_c: 32.0
   sample_s: 30.0

@@ -610,6 +610,7 @@ class HorizonPredictor:
     __slots__ = (
         "_d_end",
         "_d_max",
+        "_d_mean_minus_max",
         "_e_off",
         "_keys",
         "_masks",
@@ -618,6 +619,7 @@ class HorizonPredictor:
         "_s_const",
         "_ss_gpu_rise",
         "_ss_gpu_rise_max",
+        "_ss_gpu_rise_mean",
         "_ss_q",
         "_steps",
         "_xs0",
@@ -647,6 +649,7 @@ class HorizonPredictor:
         self._s_const = []
         self._e_off = []
         self._d_max = []
+        self._d_mean_minus_max = []  # per server: mean GPU - hottest GPU (K)
         d = np.array(state.gpu_c, dtype=float)
         for k in range(k_n):
             on, key = self._masks[k], self._keys[k]
@@ -659,10 +662,11 @@ class HorizonPredictor:
             if gpu_offset_c is not None:
                 d = d + t.w_g * gpu_offset_c
             self._d_max.append(d.max(axis=1))
+            self._d_mean_minus_max.append(d.mean(axis=1) - self._d_max[-1])
             self._e_off.append(t.w_g_offset)
         self._d_end = d
         self._xs0 = np.array(state.server_c, dtype=float)
-        self._ss_q = self._ss_gpu_rise = self._ss_gpu_rise_max = None
+        self._ss_q = self._ss_gpu_rise = self._ss_gpu_rise_max = self._ss_gpu_rise_mean = None
         if steady:
             p = power[-1]
             on = self._masks[-1]
@@ -674,6 +678,7 @@ class HorizonPredictor:
                 rise = rise + gpu_offset_c
             self._ss_gpu_rise = rise
             self._ss_gpu_rise_max = rise.max(axis=1)
+            self._ss_gpu_rise_mean = rise.mean(axis=1)
 
     def _run(self, supply_c: np.ndarray, airflow_m3s: np.ndarray) -> tuple:
         """The recurrence over the samples: per sample (B, N+1) zones (cold, then return) at
@@ -731,11 +736,14 @@ class HorizonPredictor:
         airflow_m3s: np.ndarray,
         gpu_on: list[np.ndarray | None],
         ss_gpu_on: np.ndarray | None,
+        gpu_mean: bool = False,
     ) -> np.ndarray:
         """The temperatures an MPC constrains, (B, m) deg C, in this order: cold zones at the
         start of each sample (K*N), at the end (K*N), the return at the start (K) and at the end
         (K), the hottest GPU of the servers ``gpu_on[k]`` (indices; None: all) per sample, then
-        with ``steady`` the steady cold zones (N), return (1) and hottest GPUs of ``ss_gpu_on``."""
+        with ``steady`` the steady cold zones (N), return (1) and hottest GPUs of ``ss_gpu_on``;
+        with ``gpu_mean`` last the mean GPU temperature of those servers at the end of each
+        sample (K) and, with ``steady``, at the steady state (1)."""
         z_start, z_end, g_max, _, z_ss = self._run(supply_c, airflow_m3s)
         n = self._n
         parts = [z[:, :n] for z in z_start] + [z[:, :n] for z in z_end]
@@ -744,6 +752,14 @@ class HorizonPredictor:
         if z_ss is not None:
             ss_gpu = z_ss[:, :n] + self._ss_gpu_rise_max
             parts += [z_ss, ss_gpu if ss_gpu_on is None else ss_gpu[:, ss_gpu_on]]
+        if gpu_mean:  # mean over GPUs of a server = its hottest + (mean - hottest) of its d part
+            for g, dm, sel in zip(g_max, self._d_mean_minus_max, gpu_on, strict=True):
+                m = g + dm
+                parts.append((m if sel is None else m[:, sel]).mean(axis=1, keepdims=True))
+            if z_ss is not None:
+                m = z_ss[:, :n] + self._ss_gpu_rise_mean
+                sel = ss_gpu_on
+                parts.append((m if sel is None else m[:, sel]).mean(axis=1, keepdims=True))
         return np.concatenate(parts, axis=1)
 
     def predict(self, supply_c: np.ndarray, airflow_m3s: np.ndarray) -> HorizonPrediction:

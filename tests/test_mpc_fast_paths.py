@@ -164,3 +164,64 @@ def test_constrained_layout_matches_predict() -> None:
         axis=1,
     )
     np.testing.assert_allclose(flat, ref, rtol=1e-12)
+
+
+def test_mean_gpu_rows_match_step_by_step_simulation() -> None:
+    rng = np.random.default_rng(11)
+    rack = ZonalRack(PlantParams())
+    state = _state(rack, rng)
+    masks = np.ones((2, N), dtype=bool)
+    masks[0, 7:] = False
+    masks[1, 3:6] = False
+    power = rng.uniform(40.0, 260.0, (2, N, G))
+    offset = rng.uniform(-1.0, 1.0, (N, G))
+    pred = rack.horizon_predictor(state, power, masks, 2, 30.0, gpu_offset_c=offset)
+    sup, air = rng.uniform(18.0, 27.0, (3, 2)), rng.uniform(0.9, 3.0, (3, 2))
+    gpu_on = [np.flatnonzero(m) for m in masks]
+    plain = pred.constrained_c(sup, air, gpu_on, gpu_on[-1])
+    flat = pred.constrained_c(sup, air, gpu_on, gpu_on[-1], gpu_mean=True)
+    np.testing.assert_array_equal(flat[:, : plain.shape[1]], plain)  # appended, nothing moved
+    means = flat[:, plain.shape[1] :]
+    assert means.shape == (3, 3)
+    w = 1.0 - np.exp(-30.0 / rack.params.gpu_thermal.tau_s)
+    for b in range(3):
+        x, ref = state, ZonalRack(PlantParams())
+        for k in range(2):
+            x = ref.step(x, sup[b, k], air[b, k], power[k], masks[k], 30.0)
+            x.gpu_c = x.gpu_c + w * offset
+            assert means[b, k] == pytest.approx(x.gpu_c[masks[k]].mean(), rel=1e-10)
+        ss = ref.steady_state(sup[b, -1], air[b, -1], power[-1], masks[-1])
+        assert means[b, 2] == pytest.approx((ss.gpu_c + offset)[masks[-1]].mean(), rel=1e-10)
+
+
+def test_mean_gpu_target_holds_the_mean_not_every_gpu() -> None:
+    """Half the servers hot: a hottest-GPU target cools for them, a mean target does not."""
+    plant = ZonalRack(PlantParams())
+    power = np.full((N, G), 80.0)
+    power[:5] = 125.0
+    lim, cfg, target = LimitsConfig(), MpcConfig(), 44.0
+    hottest = CoolingMpc(
+        ZonalRack(PlantParams()), lim.model_copy(update={"gpu_max_c": target}), cfg
+    )
+    mean = CoolingMpc(ZonalRack(PlantParams()), lim, cfg, gpu_mean_max_c=target)
+    steady = {}
+    for name, mpc in (("hottest", hottest), ("mean", mean)):
+        u = (22.0, 2.0)
+        for _ in range(12):  # the plant settled at each applied setpoint
+            ss = plant.steady_state(*u, power)
+            state = plant.initial_state()
+            state.server_c[:] = ss.exhaust_c
+            state.gpu_c[:] = ss.gpu_c
+            d = mpc.decide(state, power, None, u)
+            assert d.feasible, d.reason
+            u = (d.supply_c, d.airflow_m3s)
+        steady[name] = (plant.steady_state(*u, power), d)
+    ss_h, d_h = steady["hottest"]
+    ss_m, d_m = steady["mean"]
+    level = target - cfg.temp_margin_c
+    assert ss_h.gpu_c.max() <= level + 0.05
+    assert ss_m.gpu_c.mean() <= level + 0.05
+    assert ss_m.gpu_c.max() > level + 1.0  # the hot half runs above the level
+    assert ss_m.gpu_c.max() <= lim.gpu_max_c - cfg.temp_margin_c
+    assert d_m.predicted_cooling_power_w < d_h.predicted_cooling_power_w
+    assert "mean GPU" in d_m.reason

@@ -85,6 +85,12 @@ class _Prediction:
         return self._max(self._ctx.seg_gpu, -np.inf)
 
     @property
+    def gpu_mean_c(self) -> float:
+        """The warmest predicted mean GPU temperature (NaN without a mean constraint)."""
+        seg = self._ctx.seg_gpu_mean
+        return self._max(seg, np.nan) if seg is not None else np.nan
+
+    @property
     def terminal(self) -> tuple[float, ...]:
         """(supply, airflow, GPU max, cold max, return) at the steady state; () without it."""
         c = self._ctx
@@ -120,13 +126,26 @@ class _Context:
     seg_ss_cold: slice | None
     seg_ss_return: slice | None
     seg_ss_gpu: slice | None
+    gpu_mean: bool = False  # the mean-GPU rows (per sample, then steady) come last
+    seg_gpu_mean: slice | None = None
 
 
 class CoolingMpc:
-    """Economic MPC of the RCU; keeps its last plan for the warm start (``reset`` clears it)."""
+    """Economic MPC of the RCU; keeps its last plan for the warm start (``reset`` clears it).
 
-    def __init__(self, model: ZonalRack, limits: LimitsConfig, cfg: MpcConfig) -> None:
+    ``gpu_mean_max_c``: also keep the mean GPU temperature of the powered-on servers at or below
+    this (deg C, less the margin) at the end of each sample and at the steady state.
+    """
+
+    def __init__(
+        self,
+        model: ZonalRack,
+        limits: LimitsConfig,
+        cfg: MpcConfig,
+        gpu_mean_max_c: float | None = None,
+    ) -> None:
         self.model = model
+        self.gpu_mean_max_c = gpu_mean_max_c
         self.limits = limits
         self.cfg = cfg
         self._lo = np.array([limits.supply_min_c, limits.airflow_min_m3s])
@@ -249,6 +268,12 @@ class CoolingMpc:
             sizes += [n, 1, ss_cols.size]
             limits += [cold, ret, gpu]
             biases += [bias_cold, np.array([bias_ret]), np.zeros(ss_cols.size)]
+        gpu_mean = self.gpu_mean_max_c is not None
+        if gpu_mean:
+            k_mean = np_ + (1 if cfg.terminal_steady_state else 0)
+            sizes.append(k_mean)
+            limits.append(float(self.gpu_mean_max_c) - margin)
+            biases.append(np.zeros(k_mean))
         ends = np.cumsum(sizes).tolist()
         seg = [slice(e - z, e) for z, e in zip(sizes, ends, strict=True)]
         steady = cfg.terminal_steady_state
@@ -266,6 +291,8 @@ class CoolingMpc:
             seg_ss_cold=seg[4] if steady else None,
             seg_ss_return=seg[5] if steady else None,
             seg_ss_gpu=seg[6] if steady else None,
+            gpu_mean=gpu_mean,
+            seg_gpu_mean=seg[-1] if gpu_mean else None,
         )
 
     def _predict_batch(
@@ -278,7 +305,10 @@ class CoolingMpc:
         b_n = zb.shape[0]
         u = self._lo + zb.reshape(b_n, -1, 2) * self._span  # (B, Np, 2)
         sup, air = u[:, :, 0], u[:, :, 1]
-        temps = ctx.predictor.constrained_c(sup, air, ctx.gpu_on, ctx.ss_gpu_on) + ctx.bias
+        temps = (
+            ctx.predictor.constrained_c(sup, air, ctx.gpu_on, ctx.ss_gpu_on, ctx.gpu_mean)
+            + ctx.bias
+        )
         r0, r1 = temps[:, ctx.seg_return_start], temps[:, ctx.seg_return_end]
         # Trapezoid of the cooling power over each sample (source + fan), paper eqs. 5-8.
         cop = (cp.cop_a2 * sup + cp.cop_a1) * sup + cp.cop_a0
@@ -555,6 +585,10 @@ class CoolingMpc:
             parts.append(f"cold zone {pred.cold_max_c:.2f} C > {lim.cold_max_c - margin:.2f} C")
         if pred.return_max_c > lim.return_max_c - margin + _FEAS_TOL_C:
             parts.append(f"return {pred.return_max_c:.2f} C > {lim.return_max_c - margin:.2f} C")
+        if self.gpu_mean_max_c is not None:
+            mean_lim = self.gpu_mean_max_c - margin
+            if pred.gpu_mean_c > mean_lim + _FEAS_TOL_C:
+                parts.append(f"mean GPU {pred.gpu_mean_c:.2f} C > {mean_lim:.2f} C")
         if not parts and pred.terminal:
             sup, air, g, c, r = pred.terminal
             parts.append(
@@ -574,4 +608,9 @@ class CoolingMpc:
             parts.append("cold zone")
         if pred.return_max_c > lim.return_max_c - margin - 0.05:
             parts.append("return")
+        if (
+            self.gpu_mean_max_c is not None
+            and pred.gpu_mean_c > self.gpu_mean_max_c - margin - 0.05
+        ):
+            parts.append("mean GPU")
         return ", ".join(parts)

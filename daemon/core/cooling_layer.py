@@ -68,7 +68,10 @@ class MpcLayer:
         self.mpc = CoolingMpc(self.model, cfg.limits, cfg.mpc)
         self.mpc_target = None
         t = cfg.mpc.gpu_target_c
-        if t is not None and t < cfg.limits.gpu_max_c:
+        self.target_of_mean = cfg.mpc.gpu_target_of == "mean"
+        if t is not None and self.target_of_mean:
+            self.mpc_target = CoolingMpc(self.model, cfg.limits, cfg.mpc, gpu_mean_max_c=t)
+        elif t is not None and t < cfg.limits.gpu_max_c:
             lim = cfg.limits.model_copy(update={"gpu_max_c": t})
             self.mpc_target = CoolingMpc(self.model, lim, cfg.mpc)
         self.state = self.model.initial_state()
@@ -100,7 +103,7 @@ class MpcLayer:
                     # move towards the strongest cooling as fast as the slew limits allow
                     u = self._towards_strongest(prev)
                     self.prev = u
-                    why = f"recovering towards the GPU target {self.cfg.mpc.gpu_target_c:g} C"
+                    why = f"recovering towards the {self._target_name()}"
                     return CoolingChoice(u[0], u[1], True, why)
         if d is None:
             d = self.mpc.decide(st, obs.gpu_power_w, obs.server_on, prev, **kw)
@@ -108,19 +111,27 @@ class MpcLayer:
             if self.mpc_target is not None:
                 reason = f"GPU target unattainable at this load; {reason}"
         else:
-            reason = f"GPU target {self.cfg.mpc.gpu_target_c:g} C; {d.reason}"
+            reason = f"{self._target_name()}; {d.reason}"
         self.prev = (d.supply_c, d.airflow_m3s)
         return CoolingChoice(d.supply_c, d.airflow_m3s, d.feasible, reason)
 
+    def _target_name(self) -> str:
+        kind = "mean GPU target" if self.target_of_mean else "GPU target"
+        return f"{kind} {self.cfg.mpc.gpu_target_c:g} C"
+
     def _target_attainable(self, obs: Observation) -> bool:
-        """Would the strongest cooling keep every GPU at the target at the current load?"""
+        """Would the strongest cooling keep every GPU (their mean, for a mean target) at the
+        target at the current load?"""
         lim, m = self.cfg.limits, self.cfg.mpc
         ss = self.model.steady_state(
             lim.supply_min_c, lim.airflow_max_m3s, obs.gpu_power_w, obs.server_on
         )
         on = np.asarray(obs.server_on, dtype=bool)
-        hottest = float(np.max(np.asarray(ss.gpu_c)[on])) if on.any() else -np.inf
-        return hottest <= m.gpu_target_c - m.temp_margin_c
+        if not on.any():
+            return True
+        gpus = np.asarray(ss.gpu_c)[on]
+        level = float(gpus.mean()) if self.target_of_mean else float(gpus.max())
+        return level <= m.gpu_target_c - m.temp_margin_c
 
     def _towards_strongest(self, prev: tuple[float, float]) -> tuple[float, float]:
         lim, m = self.cfg.limits, self.cfg.mpc

@@ -1,0 +1,70 @@
+"""The daemon's MPC layer: the GPU operating target on the mean or on every GPU, its fallbacks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from daemon.config import config_from_mapping
+from daemon.core.cooling_layer import MpcLayer, Observation
+from simplant.params import PlantParams
+from simplant.thermal import ZonalRack
+
+N, G = 10, 8
+
+
+def _settle(layer: MpcLayer, power: np.ndarray, steps: int = 40):
+    """Closed loop: the plant steps 60 s at each decision's setpoint; returns the last
+    decision and the plant's steady state at it."""
+    plant = ZonalRack(PlantParams())
+    on = np.ones(N, dtype=bool)
+    u = (22.0, 2.0)
+    ss = plant.steady_state(*u, power)
+    state = plant.initial_state()
+    state.server_c[:] = ss.exhaust_c
+    state.gpu_c[:] = ss.gpu_c
+    for _ in range(steps):
+        obs = Observation(
+            return_c=float(plant.zones(state, *u, on).return_c),
+            supply_c=u[0],
+            airflow_m3s=u[1],
+            gpu_c=state.gpu_c.copy(),
+            gpu_power_w=power,
+            server_on=on,
+        )
+        d = layer.decide(obs, 60.0)
+        u = (d.supply_c, d.airflow_m3s)
+        state = plant.step(state, *u, power, on, 60.0)
+    return d, plant.steady_state(*u, power)
+
+
+@pytest.mark.parametrize("kind", ["mean", "hottest"])
+def test_target_holds_its_level(kind: str) -> None:
+    cfg = config_from_mapping({"mpc": {"gpu_target_of": kind, "gpu_target_c": 44.0}})
+    power = np.full((N, G), 80.0)
+    power[:4] = 125.0  # four hot servers
+    d, ss = _settle(MpcLayer(cfg), power)
+    level = 44.0 - cfg.mpc.temp_margin_c
+    got = float(np.mean(ss.gpu_c)) if kind == "mean" else float(np.max(ss.gpu_c))
+    assert got == pytest.approx(level, abs=0.3)
+    assert d.reason.startswith("mean GPU target 44 C" if kind == "mean" else "GPU target 44 C")
+
+
+def test_mean_target_cools_less_than_the_hottest_target() -> None:
+    power = np.full((N, G), 80.0)
+    power[:4] = 125.0
+    cooling = {}
+    for kind in ("mean", "hottest"):
+        cfg = config_from_mapping({"mpc": {"gpu_target_of": kind, "gpu_target_c": 44.0}})
+        cooling[kind] = _settle(MpcLayer(cfg), power)[1]
+    assert np.mean(cooling["mean"].gpu_c) > np.mean(cooling["hottest"].gpu_c) + 0.3
+    assert cooling["mean"].cooling_power_w < cooling["hottest"].cooling_power_w
+
+
+def test_unattainable_mean_target_falls_back_to_the_hard_limits() -> None:
+    cfg = config_from_mapping({"mpc": {"gpu_target_of": "mean", "gpu_target_c": 30.0}})
+    power = np.full((N, G), 150.0)
+    d, ss = _settle(MpcLayer(cfg), power, steps=3)
+    assert d.feasible
+    assert np.max(ss.gpu_c) <= cfg.limits.gpu_max_c
+    assert d.reason.startswith("GPU target unattainable at this load")
