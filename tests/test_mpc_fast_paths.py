@@ -225,3 +225,11 @@ def test_mean_gpu_target_holds_the_mean_not_every_gpu() -> None:
     assert ss_m.gpu_c.max() <= lim.gpu_max_c - cfg.temp_margin_c
     assert d_m.predicted_cooling_power_w < d_h.predicted_cooling_power_w
     assert "mean GPU" in d_m.reason
+
+
+def test_mean_gpu_target_with_every_server_off() -> None:
+    rack = ZonalRack(PlantParams())
+    mpc = CoolingMpc(ZonalRack(PlantParams()), LimitsConfig(), MpcConfig(), gpu_mean_max_c=40.0)
+    off = np.zeros(N, dtype=bool)
+    d = mpc.decide(rack.initial_state(), 0.0, off, (24.0, 1.5))
+    assert d.feasible and np.isfinite(d.supply_c), d.reason

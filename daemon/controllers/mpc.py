@@ -268,7 +268,8 @@ class CoolingMpc:
             sizes += [n, 1, ss_cols.size]
             limits += [cold, ret, gpu]
             biases += [bias_cold, np.array([bias_ret]), np.zeros(ss_cols.size)]
-        gpu_mean = self.gpu_mean_max_c is not None
+        # the mean needs a powered-on server at every sample (none on: nothing to bound)
+        gpu_mean = self.gpu_mean_max_c is not None and bool(on.any(axis=1).all())
         if gpu_mean:
             k_mean = np_ + (1 if cfg.terminal_steady_state else 0)
             sizes.append(k_mean)
