@@ -68,3 +68,31 @@ def test_unattainable_mean_target_falls_back_to_the_hard_limits() -> None:
     assert d.feasible
     assert np.max(ss.gpu_c) <= cfg.limits.gpu_max_c
     assert d.reason.startswith("GPU target unattainable at this load")
+
+
+def test_daemon_plans_cooling_for_servers_before_waking_them(tmp_path) -> None:
+    """The air flows change the moment a server wakes: the cooling unit gets setpoints planned
+    for the new set of servers first (same time, logged before the servers are on)."""
+    from daemon.core.decision_log import read_decisions
+    from daemon.core.policy import COOLSERVE
+    from daemon.profile import load_default_profile
+    from daemon.sim.compare import default_workload
+    from daemon.sim.run import SimOptions, run_policy
+
+    cfg = config_from_mapping({"mpc": {"gpu_target_c": None}})  # rides the cold-aisle limit
+    prof = load_default_profile()
+    work = default_workload(cfg, prof, 1.0, 0)
+    log = tmp_path / "d.jsonl"
+    opts = SimOptions(seed=0, decision_log_path=str(log), history=work.history)
+    res = run_policy(cfg, COOLSERVE, work.trace, opts, prof)
+    recs = list(read_decisions(log))
+    pre = [i for i, r in enumerate(recs) if r["reason"].startswith("before waking servers")]
+    assert pre, "no server woke in the first hour"
+    for i in pre:
+        before, now, after = recs[i - 1], recs[i], recs[i + 1]
+        assert now["layer"] == "cooling"
+        assert before["layer"] == "sizing" and before["t_s"] == now["t_s"]
+        # then the servers wake, and the rack change triggers the regular re-decision at once
+        assert after["layer"] == "cooling" and after["t_s"] == now["t_s"]
+        assert not after["reason"].startswith("before waking")
+    assert res.metrics["thermal_violations"] == 0

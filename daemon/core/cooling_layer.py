@@ -25,6 +25,12 @@ class Observation:
     gpu_c: np.ndarray  # (N, G)
     gpu_power_w: np.ndarray  # (N, G)
     server_on: np.ndarray  # (N,)
+    # The servers the decision plans for, when they differ from those on now (about to wake).
+    plan_server_on: np.ndarray | None = None
+
+    @property
+    def planned_on(self) -> np.ndarray:
+        return self.server_on if self.plan_server_on is None else self.plan_server_on
 
 
 @dataclass(frozen=True)
@@ -37,6 +43,7 @@ class CoolingChoice:
 
 class PidLayer:
     name = "pid"
+    plans_for_servers = False  # acts on the return error alone
 
     def __init__(self, cfg: CoolserveConfig) -> None:
         from daemon.controllers.pid import PidController
@@ -55,6 +62,7 @@ class PidLayer:
 
 class MpcLayer:
     name = "mpc"
+    plans_for_servers = True  # predicts the zones for a given set of powered-on servers
 
     def __init__(self, cfg: CoolserveConfig) -> None:
         from daemon.controllers.mpc import CoolingMpc
@@ -91,11 +99,13 @@ class MpcLayer:
         kw = {
             "elapsed_s": dt_s,
             "applied_power_w": obs.gpu_power_w,
-            "measured_return_c": obs.return_c,
+            # the measured return is for the servers on now; planning for servers about to
+            # wake, the model's return for them would not be comparable (no bias this once)
+            "measured_return_c": obs.return_c if obs.plan_server_on is None else None,
         }
         d = None
         if self.mpc_target is not None:
-            d = self.mpc_target.decide(st, obs.gpu_power_w, obs.server_on, prev, **kw)
+            d = self.mpc_target.decide(st, obs.gpu_power_w, obs.planned_on, prev, **kw)
             if not d.feasible or d.safe_mode:
                 d = None
                 if self._target_attainable(obs):
@@ -106,7 +116,7 @@ class MpcLayer:
                     why = f"recovering towards the {self._target_name()}"
                     return CoolingChoice(u[0], u[1], True, why)
         if d is None:
-            d = self.mpc.decide(st, obs.gpu_power_w, obs.server_on, prev, **kw)
+            d = self.mpc.decide(st, obs.gpu_power_w, obs.planned_on, prev, **kw)
             reason = d.reason
             if self.mpc_target is not None:
                 reason = f"GPU target unattainable at this load; {reason}"
@@ -124,9 +134,9 @@ class MpcLayer:
         target at the current load?"""
         lim, m = self.cfg.limits, self.cfg.mpc
         ss = self.model.steady_state(
-            lim.supply_min_c, lim.airflow_max_m3s, obs.gpu_power_w, obs.server_on
+            lim.supply_min_c, lim.airflow_max_m3s, obs.gpu_power_w, obs.planned_on
         )
-        on = np.asarray(obs.server_on, dtype=bool)
+        on = np.asarray(obs.planned_on, dtype=bool)
         if not on.any():
             return True
         gpus = np.asarray(ss.gpu_c)[on]
@@ -142,6 +152,7 @@ class MpcLayer:
 
 class StaticLayer:
     name = "static"
+    plans_for_servers = False
 
     def __init__(self, cfg: CoolserveConfig, supply_c: float, airflow_m3s: float) -> None:
         self.sample_s = cfg.mpc.sample_s

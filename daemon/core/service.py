@@ -179,6 +179,7 @@ class Daemon:
         self._supply_c = cfg.limits.supply_min_c
         self._airflow_m3s = cfg.limits.airflow_max_m3s
         self._cooling_ctl: Any = None
+        self._cooling_last_s: float | None = None  # time of the last cooling decision
         self._last_tp: dict[int, int] = {}
         self._rack_changed = asyncio.Event()
 
@@ -387,9 +388,16 @@ class Daemon:
     def _set_active_servers(self, n: int, initial: bool = False) -> None:
         """Keep the n servers nearest the RCU on (they get the coldest air)."""
         target = [i < n for i in range(self.n_servers)]
-        for i, on in enumerate(target):
-            if on and not self.active_servers[i]:
-                self._server_standby(i, False)
+        waking = [i for i, on in enumerate(target) if on and not self.active_servers[i]]
+        ctl = self._cooling_ctl
+        if waking and not initial and getattr(ctl, "plans_for_servers", False) and self._has_loop():
+            # Thermal limits first: a woken server changes the rack's air flows at once, so
+            # the cooling unit gets setpoints planned for the new set of servers before it.
+            wake_mask = np.array(self.active_servers, dtype=bool)
+            wake_mask[waking] = True
+            self._decide_cooling(server_on=wake_mask, why="before waking servers")
+        for i in waking:
+            self._server_standby(i, False)
         self.active_servers = [a or t for a, t in zip(self.active_servers, target, strict=True)]
         self._target_servers = target
         if initial:
@@ -591,9 +599,8 @@ class Daemon:
         self.status.supply_c, self.status.airflow_m3s = supply_c, airflow_m3s
 
     async def _cooling_loop(self) -> None:
-        ctl = self._cooling_ctl
-        period = ctl.sample_s
-        last = self.clock.now_s()
+        period = self._cooling_ctl.sample_s
+        self._cooling_last_s = self.clock.now_s()
         while True:
             waiter = asyncio.ensure_future(self._rack_changed.wait())
             try:  # the sample period, or earlier when the rack changed
@@ -601,37 +608,44 @@ class Daemon:
             finally:
                 waiter.cancel()
             self._rack_changed.clear()
-            now = self.clock.now_s()
-            elapsed = max(now - last, 1e-3)
-            last = now
-            t0 = time.perf_counter()
-            try:
-                obs = self._observe()
-                d = ctl.decide(obs, elapsed)
-            except (CoolingUnitError, GpuError) as e:
-                self._record("cooling", {}, {}, feasible=False, reason=f"telemetry failed: {e}")
-                self._apply_cooling(
-                    self.cfg.limits.supply_min_c,
-                    self.cfg.limits.airflow_max_m3s,
-                    "telemetry failed",
-                )
-                continue
-            ms = (time.perf_counter() - t0) * 1e3
-            self._apply_cooling(d.supply_c, d.airflow_m3s, d.reason)
-            self._record(
-                "cooling",
-                {"return_c": round(obs.return_c, 3), "max_gpu_c": round(float(obs.gpu_c.max()), 3)},
-                {
-                    "supply_c": self._supply_c,
-                    "airflow_m3s": self._airflow_m3s,
-                    "controller": ctl.name,
-                },
-                solve_ms=ms,
-                feasible=d.feasible,
-                reason=d.reason,
-            )
+            self._decide_cooling()
 
-    def _observe(self):
+    def _decide_cooling(self, server_on: np.ndarray | None = None, why: str | None = None) -> None:
+        """One cooling decision now, for the servers on (``server_on``: about to be on)."""
+        ctl = self._cooling_ctl
+        now = self.clock.now_s()
+        last = self._cooling_last_s if self._cooling_last_s is not None else now
+        elapsed = max(now - last, 1e-3)
+        self._cooling_last_s = now
+        t0 = time.perf_counter()
+        try:
+            obs = self._observe(plan_server_on=server_on)
+            d = ctl.decide(obs, elapsed)
+        except (CoolingUnitError, GpuError) as e:
+            self._record("cooling", {}, {}, feasible=False, reason=f"telemetry failed: {e}")
+            self._apply_cooling(
+                self.cfg.limits.supply_min_c,
+                self.cfg.limits.airflow_max_m3s,
+                "telemetry failed",
+            )
+            return
+        ms = (time.perf_counter() - t0) * 1e3
+        reason = d.reason if why is None else f"{why}: {d.reason}"
+        self._apply_cooling(d.supply_c, d.airflow_m3s, reason)
+        self._record(
+            "cooling",
+            {"return_c": round(obs.return_c, 3), "max_gpu_c": round(float(obs.gpu_c.max()), 3)},
+            {
+                "supply_c": self._supply_c,
+                "airflow_m3s": self._airflow_m3s,
+                "controller": ctl.name,
+            },
+            solve_ms=ms,
+            feasible=d.feasible,
+            reason=reason,
+        )
+
+    def _observe(self, plan_server_on: np.ndarray | None = None):
         from daemon.core.cooling_layer import Observation
 
         temps_fn = getattr(self.a.gpu, "temperatures_c", None)
@@ -652,6 +666,7 @@ class Daemon:
             gpu_c=gpu_c.reshape(n, g),
             gpu_power_w=power.reshape(n, g),
             server_on=np.array(self.active_servers, dtype=bool),
+            plan_server_on=plan_server_on,
         )
 
     # --- telemetry and safety --------------------------------------------------------------
