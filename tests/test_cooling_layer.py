@@ -96,3 +96,46 @@ def test_daemon_plans_cooling_for_servers_before_waking_them(tmp_path) -> None:
         assert after["layer"] == "cooling" and after["t_s"] == now["t_s"]
         assert not after["reason"].startswith("before waking")
     assert res.metrics["thermal_violations"] == 0
+
+
+def test_planning_for_waking_servers_keeps_safe_setpoints_and_replans_unsafe_ones() -> None:
+    cfg = config_from_mapping({"mpc": {"gpu_target_c": None}})
+    power = np.full((N, G), 120.0)
+    power[8:] = 0.0  # two servers in standby
+    on = np.ones(N, dtype=bool)
+    on[8:] = False
+    plant = ZonalRack(PlantParams())
+
+    def observe(u, state, plan):
+        return Observation(
+            return_c=float(plant.zones(state, *u, on).return_c),
+            supply_c=u[0],
+            airflow_m3s=u[1],
+            gpu_c=state.gpu_c.copy(),
+            gpu_power_w=power,
+            server_on=on,
+            plan_server_on=plan,
+        )
+
+    waking = on.copy()
+    waking[8] = True
+    for u, expect_same in (((20.0, 2.5), True), ((26.4, 0.95), False)):
+        layer = MpcLayer(cfg)
+        layer.prev = u
+        ss = plant.steady_state(*u, power, on)
+        state = plant.initial_state()
+        state.server_c[:] = ss.exhaust_c
+        state.gpu_c[:] = ss.gpu_c
+        layer.state = state.copy()
+        z0 = plant.zones(state, *u, waking)
+        unsafe = float(np.max(np.asarray(z0.cold_c)[waking])) > (
+            cfg.limits.cold_max_c - cfg.mpc.temp_margin_c
+        )
+        assert unsafe != expect_same
+        d = layer.decide(observe(u, state, waking), 1.0)
+        z = plant.zones(state, d.supply_c, d.airflow_m3s, waking)
+        assert float(np.max(np.asarray(z.cold_c)[waking])) <= cfg.limits.cold_max_c
+        if expect_same:
+            assert (d.supply_c, d.airflow_m3s) == u and "as they are" in d.reason
+        else:
+            assert (d.supply_c, d.airflow_m3s) != u

@@ -96,6 +96,8 @@ class MpcLayer:
         st.gpu_c = np.array(obs.gpu_c, dtype=float, copy=True)
         self.state = st
         prev = self.prev or (obs.supply_c, obs.airflow_m3s)
+        if obs.plan_server_on is not None and self._zones_within_limits(st, prev, obs):
+            return CoolingChoice(*prev, True, "the setpoints keep the zone limits as they are")
         kw = {
             "elapsed_s": dt_s,
             "applied_power_w": obs.gpu_power_w,
@@ -124,6 +126,15 @@ class MpcLayer:
             reason = f"{self._target_name()}; {d.reason}"
         self.prev = (d.supply_c, d.airflow_m3s)
         return CoolingChoice(d.supply_c, d.airflow_m3s, d.feasible, reason)
+
+    def _zones_within_limits(self, st, u: tuple[float, float], obs: Observation) -> bool:
+        """Cold zones of the planned servers and the return within their limits (less the
+        margin) at setpoints ``u``, by the model at its current state."""
+        lim, margin = self.cfg.limits, self.cfg.mpc.temp_margin_c
+        on = np.asarray(obs.planned_on, dtype=bool)
+        z = self.model.zones(st, u[0], u[1], on)
+        cold = float(np.max(np.asarray(z.cold_c)[on])) if on.any() else -np.inf
+        return cold <= lim.cold_max_c - margin and float(z.return_c) <= lim.return_max_c - margin
 
     def _target_name(self) -> str:
         kind = "mean GPU target" if self.target_of_mean else "GPU target"
