@@ -139,3 +139,35 @@ def test_planning_for_waking_servers_keeps_safe_setpoints_and_replans_unsafe_one
             assert (d.supply_c, d.airflow_m3s) == u and "as they are" in d.reason
         else:
             assert (d.supply_c, d.airflow_m3s) != u
+
+
+def test_planning_for_waking_servers_leaves_the_observer_alone() -> None:
+    cfg = config_from_mapping({"mpc": {"gpu_target_c": None}})
+    power = np.full((N, G), 120.0)
+    on = np.ones(N, dtype=bool)
+    on[8:] = False
+    plant = ZonalRack(PlantParams())
+    u = (26.4, 0.95)  # rides the cold-aisle limit: waking a server needs new setpoints
+    ss = plant.steady_state(*u, power, on)
+    state = plant.initial_state()
+    state.server_c[:] = ss.exhaust_c
+    state.gpu_c[:] = ss.gpu_c
+    layer = MpcLayer(cfg)
+    layer.prev, layer.state = u, state.copy()
+    waking = on.copy()
+    waking[8] = True
+    obs = Observation(
+        return_c=float(plant.zones(state, *u, on).return_c),
+        supply_c=u[0],
+        airflow_m3s=u[1],
+        gpu_c=state.gpu_c.copy(),
+        gpu_power_w=power,
+        server_on=on,
+        plan_server_on=waking,
+    )
+    bias = layer.mpc.gpu_bias_c.copy()
+    d = layer.decide(obs, 30.0)
+    assert (d.supply_c, d.airflow_m3s) != u  # re-planned for the woken server
+    np.testing.assert_array_equal(layer.state.server_c, state.server_c)  # observer not stepped
+    np.testing.assert_array_equal(layer.mpc.gpu_bias_c, bias)
+    assert layer.prev == (d.supply_c, d.airflow_m3s)  # the applied setpoint: origin of slews

@@ -233,3 +233,23 @@ def test_mean_gpu_target_with_every_server_off() -> None:
     off = np.zeros(N, dtype=bool)
     d = mpc.decide(rack.initial_state(), 0.0, off, (24.0, 1.5))
     assert d.feasible and np.isfinite(d.supply_c), d.reason
+
+
+def test_decide_without_commit_has_no_side_effects() -> None:
+    rng = np.random.default_rng(5)
+    plant = ZonalRack(PlantParams())
+    mpc = CoolingMpc(ZonalRack(PlantParams()), LimitsConfig(), MpcConfig())
+    state = _state(plant, rng)
+    p = rng.uniform(80.0, 160.0, (N, G))
+    u = (22.0, 2.0)
+    d0 = mpc.decide(state, p, None, u)
+    state = plant.step(state, d0.supply_c, d0.airflow_m3s, p, None, 60.0)
+    d1 = mpc.decide(state, p, None, (d0.supply_c, d0.airflow_m3s), elapsed_s=60.0)
+    before = (mpc.gpu_bias_c.copy(), mpc._last_obs, mpc._last_plan_z.copy())
+    on = np.ones(N, dtype=bool)
+    on[9] = False
+    extra = mpc.decide(state, p, on, (d1.supply_c, d1.airflow_m3s), elapsed_s=1e-3, commit=False)
+    assert extra.feasible
+    np.testing.assert_array_equal(mpc.gpu_bias_c, before[0])
+    assert mpc._last_obs is before[1]
+    np.testing.assert_array_equal(mpc._last_plan_z, before[2])

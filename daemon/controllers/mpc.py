@@ -393,8 +393,13 @@ class CoolingMpc:
         elapsed_s: float | None = None,
         applied_power_w: ArrayLike | None = None,
         measured_return_c: float | None = None,
+        commit: bool = True,
     ) -> MpcDecision:
         """Setpoints for the next sample.
+
+        ``commit=False`` plans without side effects: the GPU bias estimate, the remembered
+        observation (for the next bias update) and the warm-start plan stay as they were, so an
+        extra decision between two regular ones (e.g. before servers wake) leaves those intact.
 
         ``state``: measured/estimated server and GPU temperatures; ``gpu_power_forecast_w``:
         predicted GPU powers, scalar, (N, G) held over the horizon, or (Np, N, G);
@@ -406,6 +411,26 @@ class CoolingMpc:
         decision, with ``applied_power_w`` (N, G) the mean GPU power over it (default: the
         previous forecast's first step): updates the GPU bias estimate (offset-free MPC).
         """
+        args = (state, gpu_power_forecast_w, server_on, previous_u, measured)
+        if commit:
+            return self._decide(*args, elapsed_s, applied_power_w, measured_return_c)
+        saved = (self._last_plan_z, self._last_obs, self.gpu_bias_c.copy())
+        try:
+            return self._decide(*args, None, applied_power_w, measured_return_c)
+        finally:
+            self._last_plan_z, self._last_obs, self.gpu_bias_c = saved
+
+    def _decide(
+        self,
+        state: RackState,
+        gpu_power_forecast_w: ArrayLike,
+        server_on: ArrayLike | None,
+        previous_u: tuple[float, float] | None,
+        measured: Zones | None,
+        elapsed_s: float | None,
+        applied_power_w: ArrayLike | None,
+        measured_return_c: float | None,
+    ) -> MpcDecision:
         cfg, m = self.cfg, self.model
         np_ = cfg.horizon_steps
         power = self._forecast(gpu_power_forecast_w)

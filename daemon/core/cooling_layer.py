@@ -90,20 +90,27 @@ class MpcLayer:
         return lim.supply_min_c, lim.airflow_max_m3s
 
     def decide(self, obs: Observation, dt_s: float) -> CoolingChoice:
+        """Setpoints now. ``dt_s``: time since the last regular decision. With
+        ``obs.plan_server_on`` (servers about to wake) the decision is an extra one: it plans
+        for those servers and changes no estimate (observer state, GPU bias), so the regular
+        decision that follows the wake sees the same history as without it."""
+        plan_only = obs.plan_server_on is not None
         st = self.model.step(
             self.state, obs.supply_c, obs.airflow_m3s, obs.gpu_power_w, obs.server_on, dt_s
         )
         st.gpu_c = np.array(obs.gpu_c, dtype=float, copy=True)
-        self.state = st
+        if not plan_only:
+            self.state = st
         prev = self.prev or (obs.supply_c, obs.airflow_m3s)
-        if obs.plan_server_on is not None and self._zones_within_limits(st, prev, obs):
+        if plan_only and self._zones_within_limits(st, prev, obs):
             return CoolingChoice(*prev, True, "the setpoints keep the zone limits as they are")
         kw = {
             "elapsed_s": dt_s,
             "applied_power_w": obs.gpu_power_w,
             # the measured return is for the servers on now; planning for servers about to
             # wake, the model's return for them would not be comparable (no bias this once)
-            "measured_return_c": obs.return_c if obs.plan_server_on is None else None,
+            "measured_return_c": None if plan_only else obs.return_c,
+            "commit": not plan_only,
         }
         d = None
         if self.mpc_target is not None:

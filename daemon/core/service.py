@@ -611,12 +611,15 @@ class Daemon:
             self._decide_cooling()
 
     def _decide_cooling(self, server_on: np.ndarray | None = None, why: str | None = None) -> None:
-        """One cooling decision now, for the servers on (``server_on``: about to be on)."""
+        """One cooling decision now, for the servers on; with ``server_on`` (servers about to
+        wake) an extra one, planned for those, that leaves the regular decisions' timing and
+        the controller's estimates alone."""
         ctl = self._cooling_ctl
         now = self.clock.now_s()
         last = self._cooling_last_s if self._cooling_last_s is not None else now
         elapsed = max(now - last, 1e-3)
-        self._cooling_last_s = now
+        if server_on is None:
+            self._cooling_last_s = now
         t0 = time.perf_counter()
         try:
             obs = self._observe(plan_server_on=server_on)
