@@ -86,6 +86,7 @@ def status_of(runtime: LiveRuntime) -> dict[str, Any]:
         },
         "adapters": runtime.names,
         "safe_mode": safe_mode_active(d),
+        "loop_failures": dict(st.loop_failures),
         "switching": st.switching,
         "active_servers": st.active_servers,
         "n_servers": d.n_servers,

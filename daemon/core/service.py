@@ -19,7 +19,7 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -78,6 +78,7 @@ class DaemonStatus:
     forecast_source: str = "none"
     safe_mode: bool = False
     switching: bool = False
+    loop_failures: dict[str, int] = field(default_factory=dict)  # layer loop -> failures
 
 
 class Daemon:
@@ -293,14 +294,40 @@ class Daemon:
         self._set_active_servers(n, initial=True)
         await self._window(initial=True)
         self.status.started = True
-        self._tasks = [
-            asyncio.create_task(self._cooling_loop(), name="cooling"),
-            asyncio.create_task(self._telemetry_loop(), name="telemetry"),
-        ]
+        loops = {"cooling": self._cooling_loop, "telemetry": self._telemetry_loop}
         if self.policy.sizing == "forecast":
-            self._tasks.append(asyncio.create_task(self._sizing_loop(), name="sizing"))
+            loops["sizing"] = self._sizing_loop
         if self.policy.tp == "milp":
-            self._tasks.append(asyncio.create_task(self._window_loop(), name="tp_window"))
+            loops["tp_window"] = self._window_loop
+        self._tasks = [
+            asyncio.create_task(self._supervised(name, fn), name=name) for name, fn in loops.items()
+        ]
+
+    async def _supervised(self, name: str, loop: Callable[[], Awaitable[None]]) -> None:
+        """Run a layer loop; if it fails (a bug, an unexpected adapter error), go to safe mode
+        (safe cooling setpoints, lowest clocks), log it and restart the loop after a backoff
+        (1, 2, 4 … 60 s of the daemon's clock)."""
+        failures = 0
+        while True:
+            try:
+                await loop()
+                return
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:
+                failures += 1
+                backoff_s = min(60.0, 2.0 ** (failures - 1))
+                log.exception("%s loop failed (%d); restarting in %g s", name, failures, backoff_s)
+                self.status.loop_failures[name] = failures
+                self._record(
+                    "safety",
+                    {"loop": name, "failures": failures},
+                    {"safe_mode": True, "restart_in_s": backoff_s},
+                    feasible=False,
+                    reason=f"{name} loop failed: {type(e).__name__}: {e}",
+                )
+                self._enter_safe_mode(self.clock.now_s(), f"{name} loop failed")
+                await self.clock.sleep(backoff_s)
 
     async def stop(self) -> None:
         """Stop the loops and put clocks and cooling back to safe defaults."""
