@@ -65,7 +65,7 @@ def test_healthz_and_status(live):
     assert lim.supply_min_c <= sp["supply_c"] <= lim.supply_max_c
     assert lim.airflow_min_m3s <= sp["airflow_m3s"] <= lim.airflow_max_m3s
     assert s["forecast_source"] == "test-constant"
-    assert s["safe_mode"] is False
+    assert s["safe_mode"] is False and s["loop_failures"] == {}
     assert s["overrides"] == {
         "supply_c": None,
         "airflow_m3s": None,

@@ -43,3 +43,26 @@ def test_a_failing_layer_loop_goes_safe_and_restarts(tmp_path, monkeypatch) -> N
     assert later, "the cooling loop did not restart"
     assert calls["n"] > 3
     assert res.metrics["dropped_requests"] == 0
+
+
+def test_one_off_tasks_do_not_pile_up() -> None:
+    """Re-plans spawned by the queue guard are dropped from the task list once done."""
+    import asyncio
+    import types
+
+    from daemon.core.service import Daemon
+
+    async def supervised(name, fn):
+        await fn()
+
+    async def replan() -> None:
+        await asyncio.sleep(0)
+
+    async def main() -> int:
+        stub = types.SimpleNamespace(_tasks=[], _supervised=supervised)
+        for _ in range(50):
+            Daemon._spawn(stub, "tp_window", replan)
+            await asyncio.sleep(0.001)
+        return len(stub._tasks)
+
+    assert asyncio.run(main()) <= 2

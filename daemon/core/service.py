@@ -814,10 +814,15 @@ class Daemon:
             n = self._size()
             if n > sum(self.active_servers):
                 self._set_active_servers(n)
-                self._tasks.append(asyncio.create_task(self._wake_then_window()))
+                self._spawn("tp_window", self._wake_then_window)
                 return
         if self.policy.tp == "milp":
-            self._tasks.append(asyncio.create_task(self._window()))
+            self._spawn("tp_window", self._window)
+
+    def _spawn(self, name: str, fn: Callable[[], Awaitable[None]]) -> None:
+        """A one-off supervised task (a re-plan), kept until it is done so stop() can cancel it."""
+        self._tasks = [t for t in self._tasks if not t.done()]
+        self._tasks.append(asyncio.create_task(self._supervised(name, fn), name=name))
 
     async def _wake_then_window(self) -> None:
         await self.clock.sleep(self.server_wake_s)
