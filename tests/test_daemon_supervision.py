@@ -66,3 +66,39 @@ def test_one_off_tasks_do_not_pile_up() -> None:
         return len(stub._tasks)
 
     assert asyncio.run(main()) <= 2
+
+
+def test_supervisor_survives_a_failing_safe_mode(monkeypatch, tmp_path) -> None:
+    """If entering safe mode fails too, every control is restored (fail_safe) and the loop
+    still restarts."""
+    from daemon.core.decision_log import read_decisions
+    from daemon.core.policy import COOLSERVE
+    from daemon.core.service import Daemon
+    from daemon.profile import load_default_profile
+    from daemon.sim.compare import default_workload
+    from daemon.sim.run import SimOptions, run_policy
+
+    calls = {"n": 0}
+    real = MpcLayer.decide
+
+    def flaky(self, obs, dt_s):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("boom")
+        return real(self, obs, dt_s)
+
+    def broken_safe_mode(self, now, reason):
+        raise ValueError("safe mode broken")
+
+    monkeypatch.setattr(MpcLayer, "decide", flaky)
+    monkeypatch.setattr(Daemon, "_enter_safe_mode", broken_safe_mode)
+    cfg = config_from_mapping({})
+    prof = load_default_profile()
+    work = default_workload(cfg, prof, 0.25, 0)
+    log = tmp_path / "d.jsonl"
+    opts = SimOptions(seed=0, decision_log_path=str(log), history=work.history)
+    run_policy(cfg, COOLSERVE, work.trace, opts, prof)
+    recs = list(read_decisions(log))
+    restored = [r for r in recs if r["reason"] == "cooling loop failed; safe mode failed"]
+    assert restored and restored[0]["output"]["restored"] is True
+    assert calls["n"] > 3  # the loop ran again

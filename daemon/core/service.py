@@ -326,7 +326,11 @@ class Daemon:
                     feasible=False,
                     reason=f"{name} loop failed: {type(e).__name__}: {e}",
                 )
-                self._enter_safe_mode(self.clock.now_s(), f"{name} loop failed")
+                try:
+                    self._enter_safe_mode(self.clock.now_s(), f"{name} loop failed")
+                except Exception:  # the fault may be in safe mode's own path: restore all
+                    log.exception("safe mode failed; resetting clocks and cooling")
+                    self.fail_safe(f"{name} loop failed; safe mode failed")
                 await self.clock.sleep(backoff_s)
 
     async def stop(self) -> None:
