@@ -32,6 +32,7 @@ from prometheus_client import (
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
+from daemon.controllers.prompt_lanes import prompt_lane
 from daemon.core.decision_log import Decision, DecisionLog
 
 if TYPE_CHECKING:
@@ -117,7 +118,7 @@ class Metrics:
         if latency_s is not None:
             self.request_latency.labels(cls).observe(max(0.0, latency_s))
             if prompt_tokens is not None:
-                lane = "long" if prompt_tokens >= self.prompt_threshold_tokens else "short"
+                lane = prompt_lane(prompt_tokens, self.prompt_threshold_tokens)
                 self.request_latency_by_prompt.labels(lane).observe(max(0.0, latency_s))
 
     def observe_decision(self, d: Decision) -> None:

@@ -9,8 +9,31 @@ from daemon.config import config_from_mapping
 from daemon.core.cooling_layer import MpcLayer, Observation
 from simplant.params import PlantParams
 from simplant.thermal import ZonalRack
+from tests.daemon_day import run_coolserve
 
 N, G = 10, 8
+
+
+def _settled_state(plant: ZonalRack, u: tuple[float, float], power, on=None):
+    """The rack settled at setpoints ``u`` and GPU powers ``power``."""
+    ss = plant.steady_state(*u, power, on)
+    state = plant.initial_state()
+    state.server_c[:] = ss.exhaust_c
+    state.gpu_c[:] = ss.gpu_c
+    return state
+
+
+def _observation(plant: ZonalRack, state, u, power, on, plan=None) -> Observation:
+    """What the daemon observes of ``state`` at applied setpoints ``u``."""
+    return Observation(
+        return_c=float(plant.zones(state, *u, on).return_c),
+        supply_c=u[0],
+        airflow_m3s=u[1],
+        gpu_c=state.gpu_c.copy(),
+        gpu_power_w=power,
+        server_on=on,
+        plan_server_on=plan,
+    )
 
 
 def _settle(layer: MpcLayer, power: np.ndarray, steps: int = 40):
@@ -19,20 +42,9 @@ def _settle(layer: MpcLayer, power: np.ndarray, steps: int = 40):
     plant = ZonalRack(PlantParams())
     on = np.ones(N, dtype=bool)
     u = (22.0, 2.0)
-    ss = plant.steady_state(*u, power)
-    state = plant.initial_state()
-    state.server_c[:] = ss.exhaust_c
-    state.gpu_c[:] = ss.gpu_c
+    state = _settled_state(plant, u, power)
     for _ in range(steps):
-        obs = Observation(
-            return_c=float(plant.zones(state, *u, on).return_c),
-            supply_c=u[0],
-            airflow_m3s=u[1],
-            gpu_c=state.gpu_c.copy(),
-            gpu_power_w=power,
-            server_on=on,
-        )
-        d = layer.decide(obs, 60.0)
+        d = layer.decide(_observation(plant, state, u, power, on), 60.0)
         u = (d.supply_c, d.airflow_m3s)
         state = plant.step(state, *u, power, on, 60.0)
     return d, plant.steady_state(*u, power)
@@ -73,19 +85,8 @@ def test_unattainable_mean_target_falls_back_to_the_hard_limits() -> None:
 def test_daemon_plans_cooling_for_servers_before_waking_them(tmp_path) -> None:
     """The air flows change the moment a server wakes: the cooling unit gets setpoints planned
     for the new set of servers first (same time, logged before the servers are on)."""
-    from daemon.core.decision_log import read_decisions
-    from daemon.core.policy import COOLSERVE
-    from daemon.profile import load_default_profile
-    from daemon.sim.compare import default_workload
-    from daemon.sim.run import SimOptions, run_policy
-
-    cfg = config_from_mapping({"mpc": {"gpu_target_c": None}})  # rides the cold-aisle limit
-    prof = load_default_profile()
-    work = default_workload(cfg, prof, 1.0, 0)
-    log = tmp_path / "d.jsonl"
-    opts = SimOptions(seed=0, decision_log_path=str(log), history=work.history)
-    res = run_policy(cfg, COOLSERVE, work.trace, opts, prof)
-    recs = list(read_decisions(log))
+    # no GPU target: the MPC rides the cold-aisle limit
+    res, recs = run_coolserve(tmp_path, 1.0, {"mpc": {"gpu_target_c": None}})
     pre = [i for i, r in enumerate(recs) if r["reason"].startswith("before waking servers")]
     assert pre, "no server woke in the first hour"
     for i in pre:
@@ -105,34 +106,19 @@ def test_planning_for_waking_servers_keeps_safe_setpoints_and_replans_unsafe_one
     on = np.ones(N, dtype=bool)
     on[8:] = False
     plant = ZonalRack(PlantParams())
-
-    def observe(u, state, plan):
-        return Observation(
-            return_c=float(plant.zones(state, *u, on).return_c),
-            supply_c=u[0],
-            airflow_m3s=u[1],
-            gpu_c=state.gpu_c.copy(),
-            gpu_power_w=power,
-            server_on=on,
-            plan_server_on=plan,
-        )
-
     waking = on.copy()
     waking[8] = True
     for u, expect_same in (((20.0, 2.5), True), ((26.4, 0.95), False)):
         layer = MpcLayer(cfg)
         layer.prev = u
-        ss = plant.steady_state(*u, power, on)
-        state = plant.initial_state()
-        state.server_c[:] = ss.exhaust_c
-        state.gpu_c[:] = ss.gpu_c
+        state = _settled_state(plant, u, power, on)
         layer.state = state.copy()
         z0 = plant.zones(state, *u, waking)
         unsafe = float(np.max(np.asarray(z0.cold_c)[waking])) > (
             cfg.limits.cold_max_c - cfg.mpc.temp_margin_c
         )
         assert unsafe != expect_same
-        d = layer.decide(observe(u, state, waking), 1.0)
+        d = layer.decide(_observation(plant, state, u, power, on, waking), 1.0)
         z = plant.zones(state, d.supply_c, d.airflow_m3s, waking)
         assert float(np.max(np.asarray(z.cold_c)[waking])) <= cfg.limits.cold_max_c
         if expect_same:
@@ -148,23 +134,12 @@ def test_planning_for_waking_servers_leaves_the_observer_alone() -> None:
     on[8:] = False
     plant = ZonalRack(PlantParams())
     u = (26.4, 0.95)  # rides the cold-aisle limit: waking a server needs new setpoints
-    ss = plant.steady_state(*u, power, on)
-    state = plant.initial_state()
-    state.server_c[:] = ss.exhaust_c
-    state.gpu_c[:] = ss.gpu_c
+    state = _settled_state(plant, u, power, on)
     layer = MpcLayer(cfg)
     layer.prev, layer.state = u, state.copy()
     waking = on.copy()
     waking[8] = True
-    obs = Observation(
-        return_c=float(plant.zones(state, *u, on).return_c),
-        supply_c=u[0],
-        airflow_m3s=u[1],
-        gpu_c=state.gpu_c.copy(),
-        gpu_power_w=power,
-        server_on=on,
-        plan_server_on=waking,
-    )
+    obs = _observation(plant, state, u, power, on, waking)
     bias = layer.mpc.gpu_bias_c.copy()
     d = layer.decide(obs, 30.0)
     assert (d.supply_c, d.airflow_m3s) != u  # re-planned for the woken server

@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-from daemon.config import config_from_mapping
+import pytest
+
 from daemon.core.cooling_layer import MpcLayer
+from tests.daemon_day import run_coolserve
 
 
-def test_a_failing_layer_loop_goes_safe_and_restarts(tmp_path, monkeypatch) -> None:
-    """A bug in a loop (here the cooling decision raises once) must not leave the setpoints
-    where they were: safe mode, a logged safety decision, then the loop runs again."""
-    from daemon.core.decision_log import read_decisions
-    from daemon.core.policy import COOLSERVE
-    from daemon.profile import load_default_profile
-    from daemon.sim.compare import default_workload
-    from daemon.sim.run import SimOptions, run_policy
-
+@pytest.fixture
+def third_decision_fails(monkeypatch) -> dict[str, int]:
+    """The MPC layer's third decision raises RuntimeError("boom"); counts the calls."""
     calls = {"n": 0}
     real = MpcLayer.decide
 
@@ -25,13 +21,14 @@ def test_a_failing_layer_loop_goes_safe_and_restarts(tmp_path, monkeypatch) -> N
         return real(self, obs, dt_s)
 
     monkeypatch.setattr(MpcLayer, "decide", flaky)
-    cfg = config_from_mapping({})
-    prof = load_default_profile()
-    work = default_workload(cfg, prof, 0.25, 0)
-    log = tmp_path / "d.jsonl"
-    opts = SimOptions(seed=0, decision_log_path=str(log), history=work.history)
-    res = run_policy(cfg, COOLSERVE, work.trace, opts, prof)
-    recs = list(read_decisions(log))
+    return calls
+
+
+def test_a_failing_layer_loop_goes_safe_and_restarts(tmp_path, third_decision_fails) -> None:
+    """A bug in a loop (here the cooling decision raises once) must not leave the setpoints
+    where they were: safe mode, a logged safety decision, then the loop runs again."""
+    calls = third_decision_fails
+    res, recs = run_coolserve(tmp_path, 0.25)
     failed = [
         i for i, r in enumerate(recs) if r["reason"] == "cooling loop failed: RuntimeError: boom"
     ]
@@ -68,37 +65,19 @@ def test_one_off_tasks_do_not_pile_up() -> None:
     assert asyncio.run(main()) <= 2
 
 
-def test_supervisor_survives_a_failing_safe_mode(monkeypatch, tmp_path) -> None:
+def test_supervisor_survives_a_failing_safe_mode(
+    monkeypatch, tmp_path, third_decision_fails
+) -> None:
     """If entering safe mode fails too, every control is restored (fail_safe) and the loop
     still restarts."""
-    from daemon.core.decision_log import read_decisions
-    from daemon.core.policy import COOLSERVE
     from daemon.core.service import Daemon
-    from daemon.profile import load_default_profile
-    from daemon.sim.compare import default_workload
-    from daemon.sim.run import SimOptions, run_policy
-
-    calls = {"n": 0}
-    real = MpcLayer.decide
-
-    def flaky(self, obs, dt_s):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise RuntimeError("boom")
-        return real(self, obs, dt_s)
 
     def broken_safe_mode(self, now, reason):
         raise ValueError("safe mode broken")
 
-    monkeypatch.setattr(MpcLayer, "decide", flaky)
+    calls = third_decision_fails
     monkeypatch.setattr(Daemon, "_enter_safe_mode", broken_safe_mode)
-    cfg = config_from_mapping({})
-    prof = load_default_profile()
-    work = default_workload(cfg, prof, 0.25, 0)
-    log = tmp_path / "d.jsonl"
-    opts = SimOptions(seed=0, decision_log_path=str(log), history=work.history)
-    run_policy(cfg, COOLSERVE, work.trace, opts, prof)
-    recs = list(read_decisions(log))
+    _, recs = run_coolserve(tmp_path, 0.25)
     restored = [r for r in recs if r["reason"] == "cooling loop failed; safe mode failed"]
     assert restored and restored[0]["output"]["restored"] is True
     assert calls["n"] > 3  # the loop ran again
