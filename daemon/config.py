@@ -109,6 +109,9 @@ class TpConfig(_Section):
     # Host-side power of one pool's server process, per pool in the MILP objective (breaks
     # near-ties between e.g. one TP8 and two TP4 pools toward fewer processes).
     pool_overhead_w: float = Field(1.0, ge=0.0, le=1000.0)
+    # A window plans for the highest demand planned over this many seconds, so pools are
+    # stopped only after demand stayed lower that long (0: plan each window for its own demand).
+    scale_in_stabilization_s: float = Field(1800.0, ge=0.0, le=86400.0)
 
 
 class LanesConfig(_Section):
@@ -132,14 +135,21 @@ class LanesConfig(_Section):
 
 class SizingConfig(_Section):
     period_s: float = Field(1800.0, ge=60.0, le=86400.0)
-    # N = ceil((1 + headroom) * L30 / C8): 1.0 plans servers at <= 50 % of TP8 saturation
-    # throughput, where the serving model's latency tail stays bounded (docs/evaluation.md).
-    headroom_frac: float = Field(1.0, ge=0.0, le=4.0)
+    # N = ceil((1 + headroom) * L30 / C8): 0.45 plans servers at <= 69 % of TP8 saturation
+    # throughput at the profile's clock; the queue guard adds servers when queues build and the
+    # scale-in stabilisation keeps them (chosen on the seed-1 day, docs/evaluation.md).
+    headroom_frac: float = Field(0.45, ge=0.0, le=4.0)
     min_servers: int = Field(1, ge=0, le=64)
     # Queue guard: this many waiting jobs per pool on two telemetry ticks re-plans at once.
     queue_guard_waiting_per_pool: float = Field(8.0, gt=0.0, le=10_000.0)
+    # ... and plans for (1 + this) x the demand until the next window.
+    queue_guard_boost_frac: float = Field(0.5, ge=0.0, le=10.0)
     # Scale down only if the forecast still fits with this extra fraction (0 disables).
     scale_down_hysteresis_frac: float = Field(0.05, ge=0.0, le=1.0)
+    # Size for the highest demand planned over this many seconds (the periodic decision and
+    # the queue guard's re-sizes), so servers go to standby only after demand stayed lower
+    # that long (0: each decision sizes for its own forecast).
+    scale_in_stabilization_s: float = Field(1800.0, ge=0.0, le=86400.0)
 
 
 class MpcConfig(_Section):

@@ -62,6 +62,7 @@ tp:
   reconfig_cost_s: 60.0     # time a vLLM server needs to start, charged against a switch
   capacity_headroom_frac: 0.5   # keep half of each pool's profiled capacity free (latency tail)
   min_pools: 1
+  scale_in_stabilization_s: 1800.0  # plan for the highest demand of the last 30 min (no flapping)
 
 # --- prompt lanes: long and short prompts on separate pools (coolserve policy) -----------------
 lanes:
@@ -75,8 +76,11 @@ lanes:
 # --- sizing: servers kept on, every period ---------------------------------------------------------
 sizing:
   period_s: 1800.0
-  headroom_frac: 1.0         # plan servers at <= 50 % of TP8 saturation (docs/evaluation.md)
+  headroom_frac: 0.45        # plan servers at <= 69 % of TP8 saturation (docs/evaluation.md)
   min_servers: 1
+  queue_guard_waiting_per_pool: 8.0  # this many waiting jobs per pool re-plan at once ...
+  queue_guard_boost_frac: 0.5        # ... for 1.5 x the demand
+  scale_in_stabilization_s: 1800.0   # servers go to standby only after 30 min of lower demand
 
 # --- cooling: MPC (eq. 9), or the PID baseline --------------------------------------------------
 mpc:

@@ -37,6 +37,7 @@ from daemon.controllers.queue_boost import (
     decide_boost,
     expected_wait_s,
 )
+from daemon.controllers.scale_in import remember_demand, stabilized_demand
 from daemon.core.clock import Clock
 from daemon.core.decision_log import Decision, DecisionLog
 from daemon.core.demand import DemandHistory
@@ -110,7 +111,10 @@ class Daemon:
         self._recent: deque[tuple[float, float]] = deque()
         self._pressure_until_s = -math.inf
         self._pressure_ticks = 0
-        self.pressure_boost_frac = 0.5
+        self.pressure_boost_frac = cfg.sizing.queue_guard_boost_frac
+        # (t_s, tokens) demands the TP window planned for, for scale-in stabilisation
+        self.tp_demand_recent: deque[tuple[float, float]] = deque()
+        self.sizing_demand_recent: deque[tuple[float, float]] = deque()  # the same for sizing
         r = cfg.plant.rack
         self.n_servers = r.n_servers
         self.gpus_per_server = r.gpus_per_server
@@ -394,6 +398,11 @@ class Daemon:
             )
         )
         planned = self.demand_tokens(now, period, tokens)
+        stab_s = self.cfg.sizing.scale_in_stabilization_s
+        own = planned
+        if stab_s > 0:
+            planned = stabilized_demand(self.sizing_demand_recent, now, planned, stab_s)
+            remember_demand(self.sizing_demand_recent, now, own, stab_s)
         d = size_cluster(
             forecast_tokens_30min=planned,
             c8_tokens_per_30min=c8,
@@ -409,7 +418,13 @@ class Daemon:
             n = max(1, min(self.n_servers, self.overrides.servers))
         self._record(
             "sizing",
-            {"forecast_tokens": tokens, "source": source, "c8_tokens": c8},
+            {
+                "forecast_tokens": tokens,
+                "source": source,
+                "c8_tokens": c8,
+                "own_tokens": own,
+                "planned_tokens": planned,
+            },
             {"n_servers": n, "gpu_budget": n * self.gpus_per_server},
             solve_ms=(time.perf_counter() - t0) * 1e3,
             reason=d.reason,

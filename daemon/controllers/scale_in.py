@@ -1,0 +1,42 @@
+"""Scale-in stabilisation of the TP window (pure): plan for the highest recent demand.
+
+Planned window by window, the pool mix follows every dip of the forecast: a pool is stopped
+when a window's demand fits one pool fewer, queues build, the queue guard re-plans with boosted
+demand, and a pool is started again, which serves nothing for ``tp.reconfig_cost_s``. On the
+default day that saw-tooth ran ~540 pool starts and stops a day (docs/tp-and-sizing.md). As in
+the Kubernetes HPA's scale-down stabilisation window, the demand a window plans for is the
+highest demand planned over the last ``stabilization_s`` seconds (the current one included), so
+capacity is released only once demand has stayed lower for that long; scale-out is never
+delayed, since a higher demand always wins the maximum.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable
+
+
+def stabilized_demand(
+    recent: Iterable[tuple[float, float]],
+    now_s: float,
+    demand_tokens: float,
+    stabilization_s: float,
+) -> float:
+    """The demand (tokens) to plan for at ``now_s``: the highest of ``demand_tokens`` and the
+    demands of ``recent`` ``(t_s, tokens)`` planned within ``stabilization_s`` seconds before
+    ``now_s``. Non-finite past demands are ignored (a failed forecast is sized separately)."""
+    best = demand_tokens
+    for t_s, tokens in recent:
+        if now_s - stabilization_s <= t_s <= now_s and math.isfinite(tokens) and tokens > best:
+            best = tokens
+    return best
+
+
+def remember_demand(
+    recent: deque[tuple[float, float]], now_s: float, demand_tokens: float, stabilization_s: float
+) -> None:
+    """Append ``(now_s, demand_tokens)`` and drop entries older than ``stabilization_s``."""
+    recent.append((now_s, demand_tokens))
+    while recent and recent[0][0] < now_s - stabilization_s:
+        recent.popleft()

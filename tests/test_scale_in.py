@@ -1,0 +1,56 @@
+"""Scale-in stabilisation of the TP window (daemon/controllers/scale_in.py)."""
+
+import math
+from collections import deque
+
+from daemon.controllers.scale_in import remember_demand, stabilized_demand
+
+
+def test_plans_for_the_highest_demand_within_the_window():
+    recent = [(0.0, 50.0), (300.0, 80.0), (600.0, 60.0)]
+    assert stabilized_demand(recent, 900.0, 40.0, 900.0) == 80.0
+    # the 80 planned at 300 s leaves the window after 1200 s; 60 (at 600 s) is the highest left
+    assert stabilized_demand(recent, 1201.0, 40.0, 900.0) == 60.0
+    assert stabilized_demand(recent, 1501.0, 40.0, 900.0) == 40.0
+
+
+def test_scale_out_is_never_delayed():
+    recent = [(0.0, 50.0), (300.0, 80.0)]
+    assert stabilized_demand(recent, 600.0, 120.0, 900.0) == 120.0
+
+
+def test_ignores_non_finite_and_future_entries():
+    recent = [(0.0, math.nan), (100.0, math.inf), (900.0, 500.0)]
+    assert stabilized_demand(recent, 600.0, 10.0, 900.0) == 10.0
+
+
+def test_remember_drops_old_entries():
+    q: deque = deque()
+    for t in (0.0, 300.0, 600.0, 900.0, 1200.0):
+        remember_demand(q, t, t, 600.0)
+    assert [t for t, _ in q] == [600.0, 900.0, 1200.0]
+
+
+def test_daemon_plans_each_window_for_the_stabilised_demand(tmp_path):
+    from tests.daemon_day import run_coolserve
+
+    stab = 1800.0
+    _, records = run_coolserve(tmp_path, 2.0, {"tp": {"scale_in_stabilization_s": stab}})
+    windows = [r for r in records if r["layer"] == "tp_window" and "window_tokens" in r["inputs"]]
+    assert len(windows) >= 20
+    seen: list[tuple[float, float]] = []
+    for r in windows:
+        t, own = r["t_s"], r["inputs"]["window_tokens"]
+        seen.append((t, own))
+        expect = max(x for ts, x in seen if t - stab <= ts <= t)
+        assert r["inputs"]["planned_tokens"] == expect
+    # some window's own demand was below what it planned for, i.e. the rule did hold pools
+    assert any(r["inputs"]["planned_tokens"] > r["inputs"]["window_tokens"] for r in windows)
+
+
+def test_stabilisation_off_by_zero(tmp_path):
+    from tests.daemon_day import run_coolserve
+
+    _, records = run_coolserve(tmp_path, 0.5, {"tp": {"scale_in_stabilization_s": 0}})
+    windows = [r for r in records if r["layer"] == "tp_window" and "planned_tokens" in r["inputs"]]
+    assert windows and all("window_tokens" not in r["inputs"] for r in windows)
