@@ -44,6 +44,7 @@ class DvfsRuntime:
                 b = min(b, (1.0 + max_slowdown_frac) * min(t.latency_s))
             self.tp_bounds[(tp, c)] = b
         self._cache: dict[tuple[int, JobClass, int], int] = {}
+        self._ref_temp_c: dict[tuple[int, float], float] = {}  # (tp, clock) -> profile temp
         self.decisions = 0
         self.infeasible = 0
 
@@ -93,5 +94,11 @@ class DvfsRuntime:
 
     def temp_offset_k(self, tp: int, clock_mhz: float, measured_max_c: float) -> float:
         """Measured pool temperature minus the profile's (class M rows) at the current clock."""
-        t = self.tables[(tp, JobClass.M)]
-        return temperature_offset_c(measured_max_c, t.clocks_mhz, t.temp_c, clock_mhz)
+        key = (tp, float(clock_mhz))
+        ref = self._ref_temp_c.get(key)
+        if ref is None:  # the profile's temperature at this clock, interpolated once
+            t = self.tables[(tp, JobClass.M)]
+            ref = self._ref_temp_c[key] = -temperature_offset_c(
+                0.0, t.clocks_mhz, t.temp_c, clock_mhz
+            )
+        return float(measured_max_c) - ref

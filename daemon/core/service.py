@@ -742,8 +742,9 @@ class Daemon:
                 )
                 self._enter_safe_mode(now, "GPU telemetry failed")
                 continue
+            temps_list = temps.tolist()
             for p in self.jobs.pools.values():
-                t_max = float(temps[list(p.gpu_indices)].max())
+                t_max = max(temps_list[g] for g in p.gpu_indices)
                 p.temp_offset_k = self.dvfs.temp_offset_k(p.tp, p.clock_mhz, t_max)
             if self.status.safe_mode and now >= self._safe_until_s:
                 self.status.safe_mode = False
