@@ -51,6 +51,26 @@ def test_daemon_plans_each_window_for_the_stabilised_demand(tmp_path):
 def test_stabilisation_off_by_zero(tmp_path):
     from tests.daemon_day import run_coolserve
 
-    _, records = run_coolserve(tmp_path, 0.5, {"tp": {"scale_in_stabilization_s": 0}})
+    off = {"tp": {"scale_in_stabilization_s": 0}, "sizing": {"scale_in_stabilization_s": 0}}
+    _, records = run_coolserve(tmp_path, 0.5, off)
     windows = [r for r in records if r["layer"] == "tp_window" and "planned_tokens" in r["inputs"]]
     assert windows and all("window_tokens" not in r["inputs"] for r in windows)
+    sizing = [r for r in records if r["layer"] == "sizing" and "own_tokens" in r["inputs"]]
+    assert sizing and all(
+        r["inputs"]["planned_tokens"] == r["inputs"]["own_tokens"] for r in sizing
+    )
+
+
+def test_sizing_sizes_for_the_stabilised_demand(tmp_path):
+    from tests.daemon_day import run_coolserve
+
+    stab = 1800.0
+    _, records = run_coolserve(tmp_path, 2.0, {"sizing": {"scale_in_stabilization_s": stab}})
+    sizing = [r for r in records if r["layer"] == "sizing" and "own_tokens" in r["inputs"]]
+    assert len(sizing) >= 4
+    seen: list[tuple[float, float]] = []
+    for r in sizing:
+        t, own = r["t_s"], r["inputs"]["own_tokens"]
+        seen.append((t, own))
+        assert r["inputs"]["planned_tokens"] == max(x for ts, x in seen if t - stab <= ts <= t)
+    assert any(r["inputs"]["planned_tokens"] > r["inputs"]["own_tokens"] for r in sizing)

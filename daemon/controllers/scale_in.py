@@ -1,4 +1,4 @@
-"""Scale-in stabilisation of the TP window (pure): plan for the highest recent demand.
+"""Scale-in stabilisation of the TP window and of sizing (pure): plan for the highest recent demand.
 
 Planned window by window, the pool mix follows every dip of the forecast: a pool is stopped
 when a window's demand fits one pool fewer, queues build, the queue guard re-plans with boosted
@@ -7,7 +7,9 @@ default day that saw-tooth ran ~540 pool starts and stops a day (docs/tp-and-siz
 the Kubernetes HPA's scale-down stabilisation window, the demand a window plans for is the
 highest demand planned over the last ``stabilization_s`` seconds (the current one included), so
 capacity is released only once demand has stayed lower for that long; scale-out is never
-delayed, since a higher demand always wins the maximum.
+delayed, since a higher demand always wins the maximum. Sizing uses the same rule for servers
+(the forecast sized the cluster down at each 30-min boundary and the guard woke the servers
+again within minutes, 62 server-count changes a day).
 """
 
 from __future__ import annotations
