@@ -45,7 +45,8 @@ def test_daemon_plans_each_window_for_the_stabilised_demand(tmp_path):
         expect = max(x for ts, x in seen if t - stab <= ts <= t)
         assert r["inputs"]["planned_tokens"] == expect
     # some window's own demand was below what it planned for, i.e. the rule did hold pools
-    assert any(r["inputs"]["planned_tokens"] > r["inputs"]["window_tokens"] for r in windows)
+    held = [r for r in windows if r["inputs"]["planned_tokens"] > r["inputs"]["window_tokens"]]
+    assert held and all("scale-in stabilisation" in r["reason"] for r in held)
 
 
 def test_stabilisation_off_by_zero(tmp_path):
@@ -73,4 +74,5 @@ def test_sizing_sizes_for_the_stabilised_demand(tmp_path):
         t, own = r["t_s"], r["inputs"]["own_tokens"]
         seen.append((t, own))
         assert r["inputs"]["planned_tokens"] == max(x for ts, x in seen if t - stab <= ts <= t)
-    assert any(r["inputs"]["planned_tokens"] > r["inputs"]["own_tokens"] for r in sizing)
+    held = [r for r in sizing if r["inputs"]["planned_tokens"] > r["inputs"]["own_tokens"]]
+    assert held and all("scale-in stabilisation" in r["reason"] for r in held)

@@ -42,3 +42,11 @@ def remember_demand(
     recent.append((now_s, demand_tokens))
     while recent and recent[0][0] < now_s - stabilization_s:
         recent.popleft()
+
+
+def stabilisation_note(planned_tokens: float, own_tokens: float, stabilization_s: float) -> str:
+    """Reason suffix for a decision that planned above its own demand (for the decision log)."""
+    return (
+        f"; planning for {planned_tokens:.3g} tokens, the highest demand of the last "
+        f"{stabilization_s:.0f} s (scale-in stabilisation; this decision's own: {own_tokens:.3g})"
+    )

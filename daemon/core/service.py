@@ -37,7 +37,7 @@ from daemon.controllers.queue_boost import (
     decide_boost,
     expected_wait_s,
 )
-from daemon.controllers.scale_in import remember_demand, stabilized_demand
+from daemon.controllers.scale_in import remember_demand, stabilisation_note, stabilized_demand
 from daemon.core.clock import Clock
 from daemon.core.decision_log import Decision, DecisionLog
 from daemon.core.demand import DemandHistory
@@ -427,7 +427,7 @@ class Daemon:
             },
             {"n_servers": n, "gpu_budget": n * self.gpus_per_server},
             solve_ms=(time.perf_counter() - t0) * 1e3,
-            reason=d.reason,
+            reason=d.reason + (stabilisation_note(planned, own, stab_s) if planned > own else ""),
         )
         return n
 

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from adapters.serving.base import PoolSpec
-from daemon.controllers.scale_in import remember_demand, stabilized_demand
+from daemon.controllers.scale_in import remember_demand, stabilisation_note, stabilized_demand
 from daemon.controllers.smart_switch import plan_switch
 from daemon.controllers.tp_select import decide_tp_window_from_config, modes_from_profile
 from daemon.controllers.tp_thermal import clocked_gpu_power, thermal_modes
@@ -75,11 +75,14 @@ def decide_window(
         tokens, source = d.forecast(now_s, window)
         demand = d.demand_tokens(now_s, window, tokens)
         stab_s = d.cfg.tp.scale_in_stabilization_s
+        held = ""
         if stab_s > 0 and math.isfinite(demand):
             window_demand = demand
             demand = stabilized_demand(d.tp_demand_recent, now_s, demand, stab_s)
             remember_demand(d.tp_demand_recent, now_s, window_demand, stab_s)
             inputs["window_tokens"] = window_demand
+            if demand > window_demand:
+                held = stabilisation_note(demand, window_demand, stab_s)
         inputs.update(forecast_tokens=tokens, planned_tokens=demand, source=source)
         modes = _thermal_modes(d, servers)
         inputs["u_max"] = {m.tp: round(m.u_max, 4) for m in modes}
@@ -96,7 +99,7 @@ def decide_window(
         target = dict(dec.counts)
         feasible = dec.target.feasible
         info = {
-            "reason": dec.reason,
+            "reason": dec.reason + held,
             "switch": dec.switch,
             "target": dict(dec.target.counts),
             "saving_j": dec.saving_j,
