@@ -9,7 +9,7 @@ highest demand planned over the last ``stabilization_s`` seconds (the current on
 capacity is released only once demand has stayed lower for that long; scale-out is never
 delayed, since a higher demand always wins the maximum. Sizing uses the same rule for servers
 (the forecast sized the cluster down at each 30-min boundary and the guard woke the servers
-again within minutes, 62 server-count changes a day).
+again within minutes, 43 server-count changes a day).
 """
 
 from __future__ import annotations
