@@ -1,4 +1,4 @@
-"""Scale-in stabilisation of the TP window (daemon/controllers/scale_in.py)."""
+"""Scale-in stabilisation of the TP window and of sizing (daemon/controllers/scale_in.py)."""
 
 import math
 from collections import deque
