@@ -31,22 +31,31 @@ def test_remember_drops_old_entries():
     assert [t for t, _ in q] == [600.0, 900.0, 1200.0]
 
 
-def test_daemon_plans_each_window_for_the_stabilised_demand(tmp_path):
+def _assert_stabilised(tmp_path, section: str, layer: str, own_key: str, min_records: int) -> None:
+    """A 2-h day with ``section.scale_in_stabilization_s`` 1800: every ``layer`` record plans
+    for the highest ``own_key`` of the last 1800 s, and the held ones say so in their reason."""
     from tests.daemon_day import run_coolserve
 
     stab = 1800.0
-    _, records = run_coolserve(tmp_path, 2.0, {"tp": {"scale_in_stabilization_s": stab}})
-    windows = [r for r in records if r["layer"] == "tp_window" and "window_tokens" in r["inputs"]]
-    assert len(windows) >= 20
+    _, records = run_coolserve(tmp_path, 2.0, {section: {"scale_in_stabilization_s": stab}})
+    rows = [r for r in records if r["layer"] == layer and own_key in r["inputs"]]
+    assert len(rows) >= min_records
     seen: list[tuple[float, float]] = []
-    for r in windows:
-        t, own = r["t_s"], r["inputs"]["window_tokens"]
+    for r in rows:
+        t, own = r["t_s"], r["inputs"][own_key]
         seen.append((t, own))
-        expect = max(x for ts, x in seen if t - stab <= ts <= t)
-        assert r["inputs"]["planned_tokens"] == expect
-    # some window's own demand was below what it planned for, i.e. the rule did hold pools
-    held = [r for r in windows if r["inputs"]["planned_tokens"] > r["inputs"]["window_tokens"]]
+        assert r["inputs"]["planned_tokens"] == max(x for ts, x in seen if t - stab <= ts <= t)
+    # some decision's own demand was below what it planned for, i.e. the rule did hold capacity
+    held = [r for r in rows if r["inputs"]["planned_tokens"] > r["inputs"][own_key]]
     assert held and all("scale-in stabilisation" in r["reason"] for r in held)
+
+
+def test_daemon_plans_each_window_for_the_stabilised_demand(tmp_path):
+    _assert_stabilised(tmp_path, "tp", "tp_window", "window_tokens", 20)
+
+
+def test_sizing_sizes_for_the_stabilised_demand(tmp_path):
+    _assert_stabilised(tmp_path, "sizing", "sizing", "own_tokens", 4)
 
 
 def test_stabilisation_off_by_zero(tmp_path):
@@ -60,19 +69,3 @@ def test_stabilisation_off_by_zero(tmp_path):
     assert sizing and all(
         r["inputs"]["planned_tokens"] == r["inputs"]["own_tokens"] for r in sizing
     )
-
-
-def test_sizing_sizes_for_the_stabilised_demand(tmp_path):
-    from tests.daemon_day import run_coolserve
-
-    stab = 1800.0
-    _, records = run_coolserve(tmp_path, 2.0, {"sizing": {"scale_in_stabilization_s": stab}})
-    sizing = [r for r in records if r["layer"] == "sizing" and "own_tokens" in r["inputs"]]
-    assert len(sizing) >= 4
-    seen: list[tuple[float, float]] = []
-    for r in sizing:
-        t, own = r["t_s"], r["inputs"]["own_tokens"]
-        seen.append((t, own))
-        assert r["inputs"]["planned_tokens"] == max(x for ts, x in seen if t - stab <= ts <= t)
-    held = [r for r in sizing if r["inputs"]["planned_tokens"] > r["inputs"]["own_tokens"]]
-    assert held and all("scale-in stabilisation" in r["reason"] for r in held)

@@ -44,9 +44,30 @@ def remember_demand(
         recent.popleft()
 
 
-def stabilisation_note(planned_tokens: float, own_tokens: float, stabilization_s: float) -> str:
-    """Reason suffix for a decision that planned above its own demand (for the decision log)."""
+def _note(planned_tokens: float, own_tokens: float, stabilization_s: float) -> str:
     return (
         f"; planning for {planned_tokens:.3g} tokens, the highest demand of the last "
         f"{stabilization_s:.0f} s (scale-in stabilisation; this decision's own: {own_tokens:.3g})"
     )
+
+
+class ScaleInStabiliser:
+    """One layer's recent demands and the demand it plans for (0 s: each decision its own)."""
+
+    def __init__(self, stabilization_s: float) -> None:
+        self.stabilization_s = float(stabilization_s)
+        self._recent: deque[tuple[float, float]] = deque()
+
+    @property
+    def enabled(self) -> bool:
+        return self.stabilization_s > 0
+
+    def plan(self, now_s: float, demand_tokens: float) -> tuple[float, str]:
+        """(tokens to plan for, a reason suffix for the decision log: empty unless the plan is
+        held above ``demand_tokens``). A non-finite demand passes through, not remembered."""
+        if not self.enabled or not math.isfinite(demand_tokens):
+            return demand_tokens, ""
+        s = self.stabilization_s
+        planned = stabilized_demand(self._recent, now_s, demand_tokens, s)
+        remember_demand(self._recent, now_s, demand_tokens, s)
+        return planned, _note(planned, demand_tokens, s) if planned > demand_tokens else ""

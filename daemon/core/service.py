@@ -37,7 +37,7 @@ from daemon.controllers.queue_boost import (
     decide_boost,
     expected_wait_s,
 )
-from daemon.controllers.scale_in import remember_demand, stabilisation_note, stabilized_demand
+from daemon.controllers.scale_in import ScaleInStabiliser
 from daemon.core.clock import Clock
 from daemon.core.decision_log import Decision, DecisionLog
 from daemon.core.demand import DemandHistory
@@ -112,9 +112,8 @@ class Daemon:
         self._pressure_until_s = -math.inf
         self._pressure_ticks = 0
         self.pressure_boost_frac = cfg.sizing.queue_guard_boost_frac
-        # (t_s, tokens) demands the TP window planned for, for scale-in stabilisation
-        self.tp_demand_recent: deque[tuple[float, float]] = deque()
-        self.sizing_demand_recent: deque[tuple[float, float]] = deque()  # the same for sizing
+        self.tp_scale_in = ScaleInStabiliser(cfg.tp.scale_in_stabilization_s)
+        self.sizing_scale_in = ScaleInStabiliser(cfg.sizing.scale_in_stabilization_s)
         r = cfg.plant.rack
         self.n_servers = r.n_servers
         self.gpus_per_server = r.gpus_per_server
@@ -397,12 +396,8 @@ class Daemon:
                 * period
             )
         )
-        planned = self.demand_tokens(now, period, tokens)
-        stab_s = self.cfg.sizing.scale_in_stabilization_s
-        own = planned
-        if stab_s > 0:
-            planned = stabilized_demand(self.sizing_demand_recent, now, planned, stab_s)
-            remember_demand(self.sizing_demand_recent, now, own, stab_s)
+        own = self.demand_tokens(now, period, tokens)
+        planned, held = self.sizing_scale_in.plan(now, own)
         d = size_cluster(
             forecast_tokens_30min=planned,
             c8_tokens_per_30min=c8,
@@ -427,7 +422,7 @@ class Daemon:
             },
             {"n_servers": n, "gpu_budget": n * self.gpus_per_server},
             solve_ms=(time.perf_counter() - t0) * 1e3,
-            reason=d.reason + (stabilisation_note(planned, own, stab_s) if planned > own else ""),
+            reason=d.reason + held,
         )
         return n
 

@@ -16,7 +16,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from adapters.serving.base import PoolSpec
-from daemon.controllers.scale_in import remember_demand, stabilisation_note, stabilized_demand
 from daemon.controllers.smart_switch import plan_switch
 from daemon.controllers.tp_select import decide_tp_window_from_config, modes_from_profile
 from daemon.controllers.tp_thermal import clocked_gpu_power, thermal_modes
@@ -74,15 +73,9 @@ def decide_window(
         window = d.cfg.tp.window_s
         tokens, source = d.forecast(now_s, window)
         demand = d.demand_tokens(now_s, window, tokens)
-        stab_s = d.cfg.tp.scale_in_stabilization_s
-        held = ""
-        if stab_s > 0 and math.isfinite(demand):
-            window_demand = demand
-            demand = stabilized_demand(d.tp_demand_recent, now_s, demand, stab_s)
-            remember_demand(d.tp_demand_recent, now_s, window_demand, stab_s)
-            inputs["window_tokens"] = window_demand
-            if demand > window_demand:
-                held = stabilisation_note(demand, window_demand, stab_s)
+        if d.tp_scale_in.enabled and math.isfinite(demand):
+            inputs["window_tokens"] = demand
+        demand, held = d.tp_scale_in.plan(now_s, demand)
         inputs.update(forecast_tokens=tokens, planned_tokens=demand, source=source)
         modes = _thermal_modes(d, servers)
         inputs["u_max"] = {m.tp: round(m.u_max, 4) for m in modes}
