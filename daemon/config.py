@@ -133,6 +133,18 @@ class LanesConfig(_Section):
     overflow_ratio: float | None = Field(4.0, gt=0.0, le=100.0)
 
 
+class PriorityConfig(_Section):
+    """Job priority (daemon/controllers/job_priority.py, docs/dvfs-and-dispatch.md): the order
+    in which a pool starts its waiting jobs, sent to vLLM as the request's ``priority`` (vLLM
+    runs with ``--scheduling-policy priority``), under the policies that enable it (coolserve,
+    coolserve-pid, oracle). ``fcfs``: vLLM's default order, no priority sent."""
+
+    mode: Literal["fcfs", "shortest_prompt", "class", "class_then_prompt"] = "shortest_prompt"
+    # A ``priority`` the client sets itself is forwarded unchanged when true (it then competes
+    # with coolserve's values: a client's 0 starts before every prompt); false replaces it.
+    honor_client_priority: bool = True
+
+
 class SizingConfig(_Section):
     period_s: float = Field(1800.0, ge=60.0, le=86400.0)
     # N = ceil((1 + headroom) * L30 / C8): 0.45 plans servers at <= 69 % of TP8 saturation
@@ -431,6 +443,7 @@ class CoolserveConfig(_Section):
     dvfs: DvfsConfig = DvfsConfig()
     tp: TpConfig = TpConfig()
     lanes: LanesConfig = LanesConfig()
+    priority: PriorityConfig = PriorityConfig()
     sizing: SizingConfig = SizingConfig()
     mpc: MpcConfig = MpcConfig()
     pid: PidConfig = PidConfig()

@@ -85,7 +85,8 @@ class DaemonJobRouter:
             raise NoPoolAvailable(f"pool {adm.pool_id} has no server")
         st.in_flight += 1
         self._ids[job.job_id] = jid
-        return Admission(job.job_id, adm.pool_id, st.base_url, jc, float(adm.clock_mhz))
+        prio = None if d.jobs.priority_mode == "fcfs" else adm.priority
+        return Admission(job.job_id, adm.pool_id, st.base_url, jc, float(adm.clock_mhz), prio)
 
     def ready_pools(self) -> int:
         """Pools a new request could be dispatched to now (the proxy's readiness)."""
@@ -361,6 +362,7 @@ class LiveRuntime:
             classifier=self.classifier,
             recorder=recorder,
             config=p,
+            honor_client_priority=self.cfg.priority.honor_client_priority,
         )
         try:
             self._proxy_server = await ServerHandle(self._proxy_app, p.host, p.port).start()

@@ -331,8 +331,9 @@ def _seg_cumsum(x: np.ndarray, first: np.ndarray) -> np.ndarray:
     return c - np.maximum.accumulate(np.where(first, excl, 0.0))
 
 
-# waiting-queue columns: pool, job id, arrival, ctx, gen, KV reserve
-_WP, _WJ, _WA, _WC, _WG, _WR = range(6)
+# waiting-queue columns: pool, job id, arrival, ctx, gen, KV reserve, priority
+_WP, _WJ, _WA, _WC, _WG, _WR, _WQ = range(7)
+_PENDING_COLS = 6  # admitted since the last step: pool, id, arrival, ctx, gen, priority
 # running-job columns: pool, job id, arrival, ctx + gen, KV reserve, finish step, first token
 _RP, _RJ, _RA, _RT, _RR, _RS, _RF = range(7)
 
@@ -340,12 +341,14 @@ _RP, _RJ, _RA, _RT, _RR, _RS, _RF = range(7)
 class PoolBank:
     """All vLLM pools of a rack in flat numpy arrays, advanced in fixed time steps.
 
-    Per step each pool admits its waiting jobs in arrival order (FCFS, head-of-line blocking)
-    while their KV reserve fits its cache and fewer than ``max_num_seqs`` run, prefills them
-    (prompts share an engine step up to ``max_num_batched_tokens``; decodes stall meanwhile, as
-    in vLLM without chunked prefill), and decodes for the rest of the interval. Work that
-    overruns the interval carries over (``busy_until``): overload shows up as queueing delay,
-    never as extra throughput. Jobs are simulated in whichever pool holds them, active or not.
+    Per step each pool admits its waiting jobs in arrival order (FCFS, head-of-line blocking;
+    lower ``priority`` first when jobs carry one, as vLLM's ``--scheduling-policy priority``)
+    while their KV reserve fits its cache and fewer than ``max_num_seqs`` run, prefills them in
+    that order (prompts share an engine step up to ``max_num_batched_tokens``; decodes stall
+    meanwhile, as in vLLM without chunked prefill), and decodes for the rest of the interval.
+    Work that overruns the interval carries over (``busy_until``): overload shows up as queueing
+    delay, never as extra throughput. Jobs are simulated in whichever pool holds them, active or
+    not.
 
     Every running job of a pool advances one token per decode step, so each pool keeps a step
     counter ``S`` and each job the counter value at which it finishes: a step is O(pools) plus
@@ -380,9 +383,10 @@ class PoolBank:
         self._sum_s = np.zeros(n)  # sum of finish-step targets over running jobs
         self._n_in = [0] * n
         self._active = [False] * n
-        self._pending = array("d")  # admitted since the last step: pool, id, arrival, ctx, gen
+        self._pending = array("d")  # admitted since the last step (_PENDING_COLS per job)
+        self._prioritized = False  # a job with a nonzero priority was ever admitted
         cap = max(16, int(capacity_jobs))
-        self._w = np.zeros((cap, 6))  # waiting, FIFO per pool
+        self._w = np.zeros((cap, 7))  # waiting, FIFO per pool (and priority)
         self._nw = 0
         self._r = np.zeros((cap, 7))  # running, unordered
         self._rp = np.zeros(cap, dtype=np.int64)  # running pool index (int copy of _RP)
@@ -419,17 +423,26 @@ class PoolBank:
         return self._n_in[int(pool_idx)]
 
     def admit(
-        self, pool_idx: int, job_id: int, now_s: float, ctx_tokens: int, gen_tokens: int
+        self,
+        pool_idx: int,
+        job_id: int,
+        now_s: float,
+        ctx_tokens: int,
+        gen_tokens: int,
+        priority: float = 0.0,
     ) -> None:
-        """Queue a job arriving at ``now_s`` on an active pool (FIFO behind earlier arrivals).
+        """Queue a job arriving at ``now_s`` on an active pool.
 
-        Admit in arrival order. A job is eligible from ``now_s`` on; a request larger than the
-        pool's whole KV cache is clamped to it and runs alone.
+        Admit in arrival order. A pool's waiting jobs start in order of ``priority`` (lower
+        first, vLLM's ``--scheduling-policy priority``), in arrival order among equal
+        priorities; all 0 is vLLM's default FCFS. A job is eligible from ``now_s`` on; a request
+        larger than the pool's whole KV cache is clamped to it and runs alone.
         """
         i = int(pool_idx)
         if not 0 <= i < self.n_pools or not self._active[i]:
             raise ValueError(f"pool {i} is not an active pool")
-        self._pending.extend((i, job_id, now_s, ctx_tokens, gen_tokens))
+        self._pending.extend((i, job_id, now_s, ctx_tokens, gen_tokens, priority))
+        self._prioritized = self._prioritized or priority != 0.0
         self._n_in[i] += 1
 
     def admit_many(
@@ -439,14 +452,21 @@ class PoolBank:
         arrival_s: np.ndarray,
         ctx_tokens: np.ndarray,
         gen_tokens: np.ndarray,
+        priority: np.ndarray | None = None,
     ) -> None:
         """:meth:`admit` for many jobs at once, in array order (same queue as per-job calls).
 
-        ``job_ids``, ``arrival_s`` (each job's eligibility time, s), ``ctx_tokens`` and
-        ``gen_tokens`` are aligned 1-D arrays; ``pool_idx`` is one pool for all or an aligned
-        integer array. Every pool must be active; nothing is queued otherwise.
+        ``job_ids``, ``arrival_s`` (each job's eligibility time, s), ``ctx_tokens``,
+        ``gen_tokens`` and ``priority`` (None: all 0) are aligned 1-D arrays; ``pool_idx`` is
+        one pool for all or an aligned integer array. Every pool must be active; nothing is
+        queued otherwise.
         """
-        cols = [np.asarray(c, dtype=float) for c in (job_ids, arrival_s, ctx_tokens, gen_tokens)]
+        if priority is None:
+            priority = np.zeros(np.shape(job_ids))
+        cols = [
+            np.asarray(c, dtype=float)
+            for c in (job_ids, arrival_s, ctx_tokens, gen_tokens, priority)
+        ]
         k = cols[0].shape[0] if cols[0].ndim == 1 else -1
         if k < 0 or any(c.shape != (k,) for c in cols):
             raise ValueError("admit_many needs aligned 1-D arrays of one length")
@@ -458,7 +478,7 @@ class PoolBank:
                 raise ValueError(f"pool {i} is not an active pool")
             if k == 0:
                 return
-            block = np.empty((k, 5))
+            block = np.empty((k, _PENDING_COLS))
             block[:, 0] = i
             self._n_in[i] += k
         else:
@@ -478,23 +498,24 @@ class PoolBank:
                 if bad.size == 0:
                     bad = pi[~self.active[pi]]
                 raise ValueError(f"pool {int(bad[0])} is not an active pool")
-            block = np.empty((k, 5))
+            block = np.empty((k, _PENDING_COLS))
             block[:, 0] = pi
             n_in = self._n_in
             for j, c in enumerate(cnt.tolist(), start=lo):
                 n_in[j] += c
         for j, c in enumerate(cols, start=1):
             block[:, j] = c
+        self._prioritized = self._prioritized or bool(np.any(cols[4]))
         self._pending.frombytes(block.tobytes())
 
     def _take_pending(self) -> None:
         """Move the jobs admitted since the last step into the waiting queue (vectorized)."""
-        new = np.frombuffer(self._pending, dtype=float).reshape(-1, 5).copy()
+        new = np.frombuffer(self._pending, dtype=float).reshape(-1, _PENDING_COLS).copy()
         self._pending = array("d")
         k = new.shape[0]
         need = self._nw + k
         if need > self._w.shape[0]:
-            self._w = np.concatenate([self._w, np.zeros((need, 6))])
+            self._w = np.concatenate([self._w, np.zeros((need, 7))])
         ctx = np.maximum(1.0, new[:, 3])
         gen = np.maximum(1.0, new[:, 4])
         w = self._w[self._nw : need]
@@ -502,6 +523,7 @@ class PoolBank:
         w[:, _WC] = ctx
         w[:, _WG] = gen
         w[:, _WR] = np.minimum(ctx + self._gen_frac * gen, self.kv_cap[new[:, 0].astype(np.int64)])
+        w[:, _WQ] = new[:, 5]
         self._nw = need
 
     # -- simulation --------------------------------------------------------------------------
@@ -525,7 +547,10 @@ class PoolBank:
         k = 0
         if nw:
             w = self._w[:nw]
-            order = np.argsort(w[:, _WP], kind="stable")
+            if self._prioritized:  # by pool, then priority; stable: FCFS among equals
+                order = np.lexsort((w[:, _WQ], w[:, _WP]))
+            else:
+                order = np.argsort(w[:, _WP], kind="stable")
             ws = w.take(order, axis=0)
             wp = ws[:, _WP].astype(np.int64)
             cnt = np.bincount(wp, minlength=n)

@@ -118,12 +118,14 @@ class SimServingBackend(ServingBackend):
         return PoolStats(running=float(w.slot_running[slot]), waiting=float(w.slot_waiting[slot]))
 
     # --- the dry run's request path -------------------------------------------------------
-    def submit(self, pool_id: str, job_id: int, now_s: float, ctx: int, gen: int) -> None:
+    def submit(
+        self, pool_id: str, job_id: int, now_s: float, ctx: int, gen: int, priority: int = 0
+    ) -> None:
         st = self._status[pool_id]
         if st.state not in (PoolState.READY, PoolState.DRAINING):
             raise ServingError(f"pool {pool_id} is {st.state.value}, cannot take jobs")
         st.in_flight += 1
-        self._world.bank.admit(self._slot[pool_id], job_id, now_s, ctx, gen)
+        self._world.bank.admit(self._slot[pool_id], job_id, now_s, ctx, gen, priority)
 
     def submit_many(
         self,
@@ -133,14 +135,16 @@ class SimServingBackend(ServingBackend):
         arrival_s: np.ndarray,
         ctx: np.ndarray,
         gen: np.ndarray,
+        priority: np.ndarray | None = None,
     ) -> None:
-        """Jobs of several pools at once (``slots`` from :meth:`slot_of`), in arrival order."""
+        """Jobs of several pools at once (``slots`` from :meth:`slot_of`), in arrival order;
+        ``priority``: vLLM's request priority of each job (None: all 0, FCFS)."""
         for pool_id, n in counts.items():
             st = self._status[pool_id]
             if st.state not in (PoolState.READY, PoolState.DRAINING):
                 raise ServingError(f"pool {pool_id} is {st.state.value}, cannot take jobs")
             st.in_flight += n
-        self._world.bank.admit_many(slots, job_ids, arrival_s, ctx, gen)
+        self._world.bank.admit_many(slots, job_ids, arrival_s, ctx, gen, priority)
 
     def jobs_done(self, pool_id: str, n: int) -> None:
         st = self._status.get(pool_id)

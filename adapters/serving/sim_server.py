@@ -31,7 +31,7 @@ from adapters.serving.base import (
     ServingError,
 )
 from adapters.serving.metrics_scrape import parse_vllm_metrics
-from daemon.proxy.errors import ProxyError, not_found
+from daemon.proxy.errors import ProxyError, bad_request, not_found
 from daemon.proxy.parse import CHAT, COMPLETIONS, parse_request
 from daemon.proxy.server import ServerHandle
 
@@ -88,6 +88,7 @@ class SimCounters:
     prompt_tokens_total: int = 0
     generation_tokens_total: int = 0
     stream_events_sent: int = 0  # SSE token events handed to the server (backpressure tests)
+    last_priority: int | None = None  # the ``priority`` of the last request (None: not sent)
 
 
 @dataclass(slots=True)
@@ -99,6 +100,9 @@ class SimPoolConfig:
     max_model_len: int = 4096
     engine: str = "0"
     token_pad_bytes: int = 0  # extra characters per token text (large-stream tests)
+    # vLLM's --scheduling-policy: with "fcfs" a request priority other than 0 is refused, as
+    # vLLM documents; timing does not depend on it (the pool has no queue).
+    scheduling_policy: str = "fcfs"
 
 
 _JSON = [(b"content-type", b"application/json")]
@@ -173,6 +177,17 @@ class SimPoolApp:
         req = parse_request(raw, endpoint)
         if req.model != cfg.model:
             raise not_found(f"The model `{req.model}` does not exist.")
+        prio = req.body.get("priority")
+        if prio is not None:
+            if not isinstance(prio, int) or isinstance(prio, bool):
+                raise bad_request("'priority' must be an integer", param="priority")
+            if prio != 0 and cfg.scheduling_policy != "priority":
+                raise bad_request(
+                    f"Got priority {prio} but priority scheduling is not enabled "
+                    "(start the server with --scheduling-policy priority)",
+                    param="priority",
+                )
+        self.counters.last_priority = prio
         fault = self._faults.popleft() if self._faults else None
         if fault == "status_500":
             self.counters.failed_total += 1
@@ -364,8 +379,10 @@ class SimServerBackend(ServingBackend):
         time_scale: float = 1.0,
         timing_for: Callable[[PoolSpec], SimTiming] | None = None,
         host: str = "127.0.0.1",
+        scheduling_policy: str = "fcfs",
     ) -> None:
         self.model = model
+        self.scheduling_policy = scheduling_policy
         self.startup_s = startup_s
         self.time_scale = time_scale
         self.timing_for = timing_for or (lambda spec: ModelTiming(tp=spec.tp))
@@ -388,7 +405,10 @@ class SimServerBackend(ServingBackend):
             raise ServingError(f"pool {spec.pool_id!r} already exists")
         app = SimPoolApp(
             SimPoolConfig(
-                model=self.model, timing=self.timing_for(spec), time_scale=self.time_scale
+                model=self.model,
+                timing=self.timing_for(spec),
+                time_scale=self.time_scale,
+                scheduling_policy=self.scheduling_policy,
             )
         )
         handle = ServerHandle(app, self.host, 0)  # bound now: the URL is known at once

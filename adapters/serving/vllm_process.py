@@ -84,6 +84,7 @@ class VllmProcessBackend(ServingBackend):
         base_port: int = 8100,
         log_dir: str | os.PathLike[str] = "runs/vllm-logs",
         append_standard_args: bool = True,
+        scheduling_policy: str | None = None,
         health_timeout_s: float = 300.0,
         health_interval_s: float = 2.0,
         health_failures: int = 3,
@@ -105,6 +106,7 @@ class VllmProcessBackend(ServingBackend):
         self.base_port = base_port
         self.log_dir = Path(log_dir)
         self.append_standard_args = append_standard_args
+        self.scheduling_policy = scheduling_policy
         self.health_timeout_s = health_timeout_s
         self.health_interval_s = health_interval_s
         self.health_failures = health_failures
@@ -177,6 +179,10 @@ class VllmProcessBackend(ServingBackend):
                     "--tensor-parallel-size", str(p.spec.tp),
                 ]  # fmt: skip
             cmd += [a.format(**sub) for a in self.extra_args]
+            if self.scheduling_policy is not None and not any(
+                a == "--scheduling-policy" or a.startswith("--scheduling-policy=") for a in cmd
+            ):
+                cmd += ["--scheduling-policy", self.scheduling_policy]
         except (KeyError, IndexError, ValueError) as e:
             raise ServingError(f"bad placeholder in serving.launch_command/extra_args: {e}") from e
         return cmd

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from daemon.controllers.dispatch import NoEligiblePoolError, OnlineDispatcher
+from daemon.controllers.job_priority import PriorityMode, job_priorities, job_priority
 from daemon.controllers.pool_clock import PoolClockArbiter
 from daemon.controllers.prompt_lanes import (
     LONG,
@@ -61,6 +62,7 @@ class Admission:
     pool_id: str
     job_class: JobClass
     clock_mhz: int
+    priority: int = 0  # vLLM's request priority (lower starts first; 0 with "fcfs")
 
 
 @dataclass(slots=True)
@@ -103,6 +105,8 @@ class JobPath:
     # Long jobs overflow to the short lane while the long lane holds more than this many times
     # the short lane's jobs in flight per unit of capacity (None: never).
     lane_overflow_ratio: float | None = None
+    # Order in which pools start their waiting jobs (daemon/controllers/job_priority.py).
+    priority_mode: PriorityMode = "fcfs"
     # Lowest clock of every pool (the queue boost, daemon/controllers/queue_boost.py), or None.
     clock_floor_mhz: int | None = None
     split: LaneSplit | None = None
@@ -291,7 +295,12 @@ class JobPath:
         self._jobs[job_id] = _Job(pool.pool_id, job_class, clock)
         self._apply(pool, pool.arbiter.job_started(job_id, clock, now_s))
         self.admitted += 1
-        return Admission(job_id, pool.pool_id, job_class, max(clock, pool.clock_mhz))
+        prio = job_priority(int(prompt_tokens or 0), int(job_class), self.priority_mode)
+        return Admission(job_id, pool.pool_id, job_class, max(clock, pool.clock_mhz), prio)
+
+    def priorities(self, prompt_tokens: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        """The vLLM priority of each job (aligned arrays), as :meth:`admit` gives it."""
+        return job_priorities(prompt_tokens, classes, self.priority_mode)
 
     def reclassify(self, job_id: int, job_class: JobClass, now_s: float) -> int | None:
         """A streaming job outgrew its class: raise its clock at once. Returns the new clock."""

@@ -33,19 +33,21 @@ class Policy:
     oracle: bool = False
     # prompt lanes (long and short prompts on separate pools) when config lanes.enabled
     prompt_lanes: bool = False
+    # job priority (config priority.mode) sent to vLLM instead of first come, first served
+    job_priority: bool = False
 
     def with_(self, **kw: object) -> Policy:
         return replace(self, **kw)  # type: ignore[arg-type]
 
 
 BASELINE = Policy("baseline", sizing="all", tp="static", dvfs="fixed", cooling="pid")
-COOLSERVE = Policy("coolserve", prompt_lanes=True)
+COOLSERVE = Policy("coolserve", prompt_lanes=True, job_priority=True)
 DVFS_ONLY = Policy("dvfs-only", sizing="all", tp="static", dvfs="per_job", cooling="pid")
 TP_ONLY = Policy("tp-only", sizing="forecast", tp="milp", dvfs="fixed", cooling="pid")
 MPC_ONLY = Policy("mpc-only", sizing="all", tp="static", dvfs="fixed", cooling="mpc")
-ORACLE = Policy("oracle", oracle=True, prompt_lanes=True)
+ORACLE = Policy("oracle", oracle=True, prompt_lanes=True, job_priority=True)
 # The paper's MPC-vs-PID comparison: the same hierarchy (same workload, IT power profile), PID.
-COOLSERVE_PID = Policy("coolserve-pid", cooling="pid", prompt_lanes=True)
+COOLSERVE_PID = Policy("coolserve-pid", cooling="pid", prompt_lanes=True, job_priority=True)
 
 NAMED: dict[str, Policy] = {
     p.name: p for p in (BASELINE, COOLSERVE, DVFS_ONLY, TP_ONLY, MPC_ONLY, ORACLE, COOLSERVE_PID)

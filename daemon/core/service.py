@@ -165,6 +165,8 @@ class Daemon:
             self.jobs.lane_tau_s = lanes.share_tau_s
             self.jobs.lane_gen_token_weight = lanes.gen_token_weight
             self.jobs.lane_overflow_ratio = lanes.overflow_ratio
+        if policy.job_priority:
+            self.jobs.priority_mode = cfg.priority.mode
         # profiled pool capacity at the clock each TP degree will run at (tokens/s)
         self.capacity_tokens_per_s: dict[int, float] = {}
         for tp in profile.tps:

@@ -132,6 +132,7 @@ class ProxyApp:
         connect_timeout_s: float = 5.0,
         retry_after_s: int = 5,
         progress_every: int = 16,
+        honor_client_priority: bool = True,
         now_s: Callable[[], float] = time.monotonic,
     ) -> None:
         self.router = router
@@ -144,6 +145,7 @@ class ProxyApp:
         self.connect_timeout_s = connect_timeout_s
         self.retry_after_s = retry_after_s
         self.progress_every = max(1, progress_every)
+        self.honor_client_priority = honor_client_priority
         self._now_s = now_s
         self._session: aiohttp.ClientSession | None = None
         self._ids = itertools.count(1)
@@ -355,7 +357,7 @@ class ProxyApp:
             await self.startup()
         session = self._session
         assert session is not None
-        body = upstream_body(st.req)
+        bodies: dict[int | None, bytes] = {}  # by the admission's priority
         path = "/v1/chat/completions" if st.req.endpoint == CHAT else "/v1/completions"
         first_failure: Exception | None = None
         job = st.job
@@ -370,6 +372,11 @@ class ProxyApp:
             st.adm = adm
             st.job = job
             st.admitted = True
+            body = bodies.get(adm.priority)
+            if body is None:
+                body = bodies[adm.priority] = upstream_body(
+                    st.req, adm.priority, self.honor_client_priority
+                )
             try:
                 async with session.post(adm.base_url + path, data=body, headers=headers) as resp:
                     if resp.status != 200:

@@ -111,8 +111,14 @@ class JobPathRouter:
             self.path.finish(iid, now)
             raise NoPoolAvailable("no other serving pool is up")
         self._jobs[job.job_id] = _Job(iid, job.prompt_tokens, jc)
+        prio = None if getattr(self.path, "priority_mode", "fcfs") == "fcfs" else adm.priority
         return Admission(
-            job.job_id, adm.pool_id, self._urls[adm.pool_id], adm.job_class, float(adm.clock_mhz)
+            job.job_id,
+            adm.pool_id,
+            self._urls[adm.pool_id],
+            adm.job_class,
+            float(adm.clock_mhz),
+            prio,
         )
 
     def first_token(self, job_id: str, now_s: float) -> None:

@@ -121,12 +121,26 @@ def parse_request(raw: bytes, endpoint: str) -> ParsedRequest:
     )
 
 
-def upstream_body(req: ParsedRequest) -> bytes:
-    """The body sent upstream: unchanged, except that streams always ask for the usage chunk."""
-    if not req.stream or req.client_wants_usage:
+def upstream_body(
+    req: ParsedRequest, priority: int | None = None, honor_client_priority: bool = True
+) -> bytes:
+    """The body sent upstream: unchanged, except that streams always ask for the usage chunk
+    and that ``priority`` (vLLM's request priority, an int) is set when given, unless the
+    client set one and ``honor_client_priority``."""
+    if priority is not None and honor_client_priority and "priority" in req.body:
+        priority = None
+    usage = req.stream and not req.client_wants_usage
+    if not usage and priority is None:
         return req.raw
+    if not usage and "priority" not in req.body:
+        # the common case: splice the key in front instead of re-encoding the whole body
+        raw = req.raw.lstrip()
+        return b'{"priority":%d,' % int(priority) + raw[1:]  # type: ignore[arg-type]
     body = dict(req.body)
-    opts = dict(body.get("stream_options") or {})
-    opts["include_usage"] = True
-    body["stream_options"] = opts
+    if usage:
+        opts = dict(body.get("stream_options") or {})
+        opts["include_usage"] = True
+        body["stream_options"] = opts
+    if priority is not None:
+        body["priority"] = int(priority)
     return json.dumps(body, separators=(",", ":")).encode()

@@ -61,6 +61,7 @@ class Admission:
     base_url: str  # e.g. "http://127.0.0.1:8101" (no trailing slash)
     job_class: JobClass
     clock_mhz: float | None  # None: no clock request (no DVFS configured)
+    priority: int | None = None  # vLLM request priority to send (None: send none, FCFS)
 
 
 @runtime_checkable

@@ -253,7 +253,13 @@ async def _run(
                     ]
                 )[pidx]
                 serving.submit_many(
-                    counts, slots, todo, np.maximum(arr[todo], t), ctx_all[todo], gen_all[todo]
+                    counts,
+                    slots,
+                    todo,
+                    np.maximum(arr[todo], t),
+                    ctx_all[todo],
+                    gen_all[todo],
+                    jobs.priorities(ctx_all[todo], job_cls[todo]),
                 )
         res = world.step(dt)
         t_after = t + dt
