@@ -283,8 +283,10 @@ class ForecasterConfig(_Section):
     # Blend the LSTM with the ridge AR stored in its model file, if it has one (the shipped
     # model does: weight 0.3; docs/predictors.md). False: the LSTM alone.
     ridge_blend: bool = True
-    # Forecast rate before anything has been observed.
-    prior_tokens_per_s: float = Field(1000.0, ge=0.0, le=1e9)
+    # Forecast rate before anything has been observed (tokens/s). None: unknown, and the
+    # planning layers keep every server and pool on until demand has been observed (fail safe;
+    # a daemon started cold under load must not size the rack for a guess).
+    prior_tokens_per_s: float | None = Field(None, ge=0.0, le=1e9)
     max_history_steps: int = Field(672, ge=8, le=100_000)
     # Local time of day = (t_s + tod_offset_s) mod 86400 (t_s = 0 is local midnight by default).
     tod_offset_s: float = Field(0.0, ge=-86400.0, le=86400.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +25,11 @@ def feed(fc: Forecaster, totals: list[float], step_s: float = STEP_S, t0_s: floa
 def test_prior_then_persistence_then_ridge_without_a_model() -> None:
     fc = Forecaster.from_config(NO_MODEL)
     f = fc.forecast_tokens(1800.0, now_s=0.0)
-    assert f.source == "prior" and f.total_tokens == pytest.approx(1000.0 * 1800)
+    assert f.source == "prior" and math.isnan(f.total_tokens)  # unknown: plan for everything
     assert "no model configured" in fc.status(0.0)["reason"]
+    assert "no prior" in fc.status(0.0)["reason"]
+    told = Forecaster.from_config(NO_MODEL.model_copy(update={"prior_tokens_per_s": 1000.0}))
+    assert told.forecast_tokens(1800.0, now_s=0.0).total_tokens == pytest.approx(1000.0 * 1800)
     feed(fc, [5000.0])
     f = fc.forecast_tokens(1800.0)
     assert f.source == "persistence" and f.total_tokens == pytest.approx(5000.0)

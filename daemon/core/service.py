@@ -47,6 +47,7 @@ from daemon.core.policy import Policy
 from daemon.profile import Profile
 
 log = logging.getLogger("coolserve.daemon")
+_MIN_RATE_SPAN_S = 10.0  # shortest span the observed demand rate is averaged over (s)
 
 ForecastFn = Callable[[float, float], tuple[float, str]]
 """(now_s, horizon_s) -> (forecast total tokens over the horizon, source name)."""
@@ -109,6 +110,7 @@ class Daemon:
         self.status = DaemonStatus()
         self.history = history
         self._recent: deque[tuple[float, float]] = deque()
+        self._observed_from_s: float | None = None  # first observed arrival or finish
         self._pressure_until_s = -math.inf
         self._pressure_ticks = 0
         self.pressure_boost_frac = cfg.sizing.queue_guard_boost_frac
@@ -192,10 +194,14 @@ class Daemon:
     # --- demand the front end reports -------------------------------------------------------
     def observe_arrivals(self, t_s: float, context_tokens: float) -> None:
         """Context tokens of jobs that arrived (known at once), for the demand guard."""
+        if self._observed_from_s is None:
+            self._observed_from_s = t_s
         self._recent.append((t_s, context_tokens))
 
     def observe_finished(self, t_s: float, context_tokens: float, generated_tokens: float) -> None:
         """A finished job's (or a batch's) tokens, for the forecaster and the demand guard."""
+        if self._observed_from_s is None:
+            self._observed_from_s = t_s
         self._recent.append((t_s, generated_tokens))
         if self.history is not None:
             self.history.observe(t_s, context_tokens, generated_tokens)
@@ -203,7 +209,10 @@ class Daemon:
     def demand_tokens(self, now_s: float, horizon_s: float, forecast_tokens: float) -> float:
         """Demand a layer plans for: the forecast, never below the observed recent rate, raised
         while the queue guard is active."""
-        rate = self.recent_tokens(now_s, self.cfg.tp.window_s) / self.cfg.tp.window_s
+        span = self.cfg.tp.window_s
+        if self._observed_from_s is not None:  # observed for less than a window: that span
+            span = min(span, max(now_s - self._observed_from_s, _MIN_RATE_SPAN_S))
+        rate = self.recent_tokens(now_s, span) / span
         demand = max(forecast_tokens, rate * horizon_s)
         if now_s < self._pressure_until_s:
             demand *= 1.0 + self.pressure_boost_frac

@@ -20,7 +20,9 @@ and why):
    history, once ``ridge_min_history_steps`` valid steps exist;
 3. ``persistence``: the last complete valid step, or the rate of the current partial step when
    no step is complete yet;
-4. ``prior``: ``prior_tokens_per_s`` × horizon, before anything was observed.
+4. ``prior``: ``prior_tokens_per_s`` × horizon, before anything was observed; with no prior
+   configured (the default) the forecast is NaN: demand unknown, and the daemon plans for every
+   server and pool (docs/tp-and-sizing.md).
 
 Sub-step horizons (the 5-minute forecast): the model forecasts whole steps; a window covering
 part of a step gets that step's forecast × the covered fraction (uniform within the step — the
@@ -390,6 +392,9 @@ class Forecaster:
         if partial is not None:
             why = "; ".join([*reasons, "persistence of the current partial step's rate"])
             return [partial * cfg.step_s] * n_ahead, "persistence", why
+        if cfg.prior_tokens_per_s is None:
+            why = "; ".join([*reasons, "no history and no prior: demand unknown"])
+            return [math.nan] * n_ahead, "prior", why
         why = "; ".join([*reasons, f"no history: prior {cfg.prior_tokens_per_s:g} tokens/s"])
         return [cfg.prior_tokens_per_s * cfg.step_s] * n_ahead, "prior", why
 

@@ -1,0 +1,35 @@
+"""A daemon started without any demand history (a first live start under load)."""
+
+from __future__ import annotations
+
+from daemon.config import config_from_mapping
+from daemon.core.decision_log import read_decisions
+from daemon.core.policy import COOLSERVE
+from daemon.profile import load_default_profile
+from daemon.sim.compare import default_workload
+from daemon.sim.run import SimOptions, run_policy
+
+
+def test_cold_start_keeps_every_server_until_demand_is_observed(tmp_path):
+    cfg = config_from_mapping({})
+    prof = load_default_profile()
+    tr = default_workload(cfg, prof, 0.25, 0).trace  # no history given to the daemon
+    log = tmp_path / "d.jsonl"
+    res = run_policy(cfg, COOLSERVE, tr, SimOptions(seed=0, decision_log_path=str(log)), prof)
+    first = next(iter(read_decisions(log, "sizing")))
+    assert first["output"]["n_servers"] == cfg.plant.rack.n_servers
+    assert "no forecast yet" in first["reason"] and first["inputs"]["source"] == "prior"
+    m = res.metrics
+    # (with the old 1000 tokens/s prior: 1 server for 30 min, 38,947 of 40,213 requests
+    # unfinished and p50 184 s)
+    assert m["dropped_requests"] == 0 and m["latency_p50_s"] < 10.0
+
+
+def test_a_configured_prior_is_planned_for():
+    from daemon.core.demand import DemandHistory
+    from daemon.core.forecast_source import HistoryForecaster
+
+    cfg = config_from_mapping({"forecaster": {"prior_tokens_per_s": 5000.0}})
+    f = HistoryForecaster(cfg, DemandHistory(step_s=600.0))
+    tokens, source = f(0.0, 1800.0)
+    assert source == "prior" and tokens == 5000.0 * 1800.0
