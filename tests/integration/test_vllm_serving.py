@@ -8,6 +8,7 @@ is the real ``openai`` client with its own retries off, so every failure shows.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import os
 import signal
 import socket
@@ -97,6 +98,7 @@ async def stack(vllm_python, tiny_model, tmp_path_factory):
         restart_backoff_s=0.5,
         max_restarts=3,
         stop_timeout_s=20.0,
+        scheduling_policy="priority",  # what coolserve's default priority.mode launches
     )
     router = DispatchRouter(exclude_for_s=2.0)
     manager = PoolManager(backend, router, health_timeout_s=START_TIMEOUT_S, drain_timeout_s=120)
@@ -174,6 +176,48 @@ async def test_completions_and_chat_through_the_proxy(stack: Stack):
         await c.completions.create(model=MODEL, prompt="x " * 5000, max_tokens=1)
     assert "context" in str(e.value).lower() or "length" in str(e.value).lower()
     assert stack.records[n].status == 400 and not stack.records[n].retried
+
+
+class _PriorityRouter:
+    """The stack's router with a request priority on every admission, as the daemon's job path
+    gives it (daemon/controllers/job_priority.py)."""
+
+    def __init__(self, inner: DispatchRouter, priority: int) -> None:
+        self.inner, self.priority = inner, priority
+
+    def admit(self, job):
+        return dataclasses.replace(self.inner.admit(job), priority=self.priority)
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
+
+
+async def test_priority_requests_are_served_by_vllm_with_priority_scheduling(stack: Stack):
+    app = create_app(_PriorityRouter(stack.router, 37), [MODEL])
+    h = await ServerHandle(app).start()
+    client = openai.AsyncOpenAI(base_url=h.url + "/v1", api_key="x", max_retries=0, timeout=120)
+    try:
+        for stream in (False, True):
+            r = await client.completions.create(
+                model=MODEL, prompt="def f", max_tokens=4, stream=stream,
+                extra_body={"ignore_eos": True},
+            )  # fmt: skip
+            if stream:
+                n = 0
+                async for ch in r:
+                    n += len(ch.choices)
+                assert n >= 1
+            else:
+                assert r.usage.completion_tokens == 4
+        # a client's own priority is kept (priority.honor_client_priority) and accepted too
+        r = await client.completions.create(
+            model=MODEL, prompt="x", max_tokens=2, extra_body={"ignore_eos": True, "priority": -1}
+        )
+        assert r.usage.completion_tokens == 2
+    finally:
+        await client.close()
+        await h.stop(force=True)
+        await app.shutdown()
 
 
 async def _generated_total(stack: Stack) -> float:
