@@ -73,6 +73,12 @@ lanes:
   share_tau_s: 1800.0
   overflow_ratio: 4.0             # long jobs spill to the short lane while its load is 4x lower
 
+# --- job priority: the order a pool starts its waiting requests (coolserve policy) --------------
+priority:
+  mode: shortest_prompt       # shortest_prompt | class | class_then_prompt | fcfs (vLLM default)
+  honor_client_priority: true # a request's own "priority" field is kept
+  # any mode but fcfs launches vLLM with --scheduling-policy priority (unless extra_args has one)
+
 # --- sizing: servers kept on, every period ---------------------------------------------------------
 sizing:
   period_s: 1800.0
@@ -123,7 +129,7 @@ forecaster:
   model_path: null          # null: the shipped LSTM (use_default_model) with fallbacks
   use_default_model: true
   fallback: ridge           # ridge | persistence
-  prior_tokens_per_s: 1000.0  # assumed demand before anything has been observed
+  prior_tokens_per_s: null  # demand assumed before any is observed; null: unknown, all servers on
 
 # --- classifier: predicted job class of a request ------------------------------------------------
 classifier:
