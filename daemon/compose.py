@@ -255,8 +255,9 @@ def _serving(cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool) -> Ser
         policy = "fcfs" if cfg.priority.mode == "fcfs" else "priority"
         if name == "sim":
             return factory(model=cfg.serving.served_model_name, scheduling_policy=policy)
-        # coolserve's job priority needs vLLM's priority scheduling (a priority other than 0
-        # is refused otherwise); a policy named in extra_args or launch_command is kept
+        # coolserve's job priority needs vLLM's priority scheduling (without it vLLM ignores
+        # the priority, or refuses it as its API documents); a policy named in extra_args or
+        # launch_command is kept
         return factory.from_config(cfg.serving, scheduling_policy=policy)
     except ServingError as e:
         raise StartupError(f"serving.backend {name}", _one_line(e)) from e

@@ -33,3 +33,16 @@ def test_a_configured_prior_is_planned_for():
     f = HistoryForecaster(cfg, DemandHistory(step_s=600.0))
     tokens, source = f(0.0, 1800.0)
     assert source == "prior" and tokens == 5000.0 * 1800.0
+
+
+def test_queue_guard_reads_the_rate_over_the_span_observed(tmp_path):
+    # A configured prior far below the load sizes one server; the guard's re-plan 10 s later
+    # must see the observed rate, not that rate diluted over a whole 5-min window (0.91 servers).
+    cfg = config_from_mapping({"forecaster": {"prior_tokens_per_s": 1000.0}})
+    prof = load_default_profile()
+    tr = default_workload(cfg, prof, 0.25, 0).trace
+    log = tmp_path / "d.jsonl"
+    run_policy(cfg, COOLSERVE, tr, SimOptions(seed=0, decision_log_path=str(log)), prof)
+    sizing = list(read_decisions(log, "sizing"))
+    assert sizing[0]["output"]["n_servers"] == 1
+    assert sizing[1]["t_s"] <= 30.0 and sizing[1]["output"]["n_servers"] >= 8

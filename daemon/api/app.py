@@ -104,6 +104,7 @@ def status_of(runtime: LiveRuntime) -> dict[str, Any]:
             "long_pools": list(d.jobs.split.long_pools) if d.jobs.split else [],
             "short_pools": list(d.jobs.split.short_pools) if d.jobs.split else [],
         },
+        "job_priority": d.jobs.priority_mode,
         "clock_floor_mhz": d.jobs.clock_floor_mhz,
         "proxy_url": runtime.proxy_url,
         "uptime_s": runtime.uptime_s(),

@@ -39,12 +39,12 @@ def job_priorities(
     prompt_tokens: np.ndarray, job_classes: np.ndarray, mode: PriorityMode
 ) -> np.ndarray:
     """:func:`job_priority` of many jobs (aligned int arrays; classes 0/1/2 for S/M/L)."""
-    p = np.clip(np.asarray(prompt_tokens, dtype=np.int64), 0, _PROMPT_SPAN - 1)
-    c = np.clip(np.asarray(job_classes, dtype=np.int64), 0, 2)
     if mode == "fcfs":
-        return np.zeros(p.shape, dtype=np.int64)
+        return np.zeros(np.shape(prompt_tokens), dtype=np.int64)
+    p = np.minimum(np.maximum(np.asarray(prompt_tokens, dtype=np.int64), 0), _PROMPT_SPAN - 1)
     if mode == "shortest_prompt":
         return p
+    c = np.minimum(np.maximum(np.asarray(job_classes, dtype=np.int64), 0), 2)
     if mode == "class":
         return c
     if mode == "class_then_prompt":

@@ -212,6 +212,8 @@ class Daemon:
         span = self.cfg.tp.window_s
         if self._observed_from_s is not None:  # observed for less than a window: that span
             span = min(span, max(now_s - self._observed_from_s, _MIN_RATE_SPAN_S))
+        if math.isnan(forecast_tokens):  # demand unknown (cold start): the layers plan for all
+            return forecast_tokens
         rate = self.recent_tokens(now_s, span) / span
         demand = max(forecast_tokens, rate * horizon_s)
         if now_s < self._pressure_until_s:
