@@ -35,10 +35,11 @@ def gpu_power_w(
 ) -> np.ndarray:
     """Per-GPU power (W), vectorized; clamped to [min_power_w, max_power_w] unless not ``clamp``."""
     f = np.asarray(clock_mhz, dtype=float)
-    u = np.clip(np.asarray(utilization, dtype=float), 0.0, 1.0)
+    # np.minimum/np.maximum rather than np.clip: the same values, less call overhead per step
+    u = np.minimum(np.maximum(np.asarray(utilization, dtype=float), 0.0), 1.0)
     out = p.a3_w_per_mhz * f * u + p.a2_w_per_mhz * f + p.a1_w * u + p.a0_w
     if clamp:
-        out = np.clip(out, p.min_power_w, p.max_power_w)
+        out = np.minimum(np.maximum(out, p.min_power_w), p.max_power_w)
     return out
 
 

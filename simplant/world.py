@@ -148,10 +148,8 @@ class SimWorld:
         util = np.asarray(res.utilization, dtype=float)
         util = np.where(self.slot_starting, self.starting_pool_utilization, util)
         self.slot_util = util
-        g_util = np.where(self.gpu_slot >= 0, util[np.clip(self.gpu_slot, 0, None)], 0.0)
-        gp = self.params.gpu_power
-        p = gpu_power_w(self.gpu_clock_mhz, g_util, gp)
-        p = np.clip(p, gp.min_power_w, gp.max_power_w)
+        g_util = np.where(self.gpu_slot >= 0, util[np.maximum(self.gpu_slot, 0)], 0.0)
+        p = gpu_power_w(self.gpu_clock_mhz, g_util, self.params.gpu_power)  # clamped there
         on_gpu = np.repeat(self.server_on, self.gpus_per_server)
         p = np.where(on_gpu, p, 0.0)
         self.gpu_power_w = p

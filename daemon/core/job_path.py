@@ -409,14 +409,13 @@ class JobPath:
         clk = self._b_clock[job_ids]
         self._b_pool[job_ids] = -1
         self.finished += len(job_ids)
-        order = np.lexsort((clk, pidx))
-        ps, cs = pidx[order], clk[order]
-        brk = np.flatnonzero((np.diff(ps) != 0) | (np.diff(cs) != 0)) + 1
-        starts = np.concatenate([[0], brk])
-        counts = np.diff(np.concatenate([starts, [ps.size]]))
+        # jobs per (pool, clock): one sort of a combined key (clocks are < 2^16 MHz)
+        keys, counts = np.unique(
+            (pidx.astype(np.int64) << 16) | clk.astype(np.int64), return_counts=True
+        )
         groups: dict[int, dict[int, int]] = {}
-        for st, cnt in zip(starts.tolist(), counts.tolist(), strict=True):
-            groups.setdefault(int(ps[st]), {})[int(cs[st])] = cnt
+        for key, cnt in zip(keys.tolist(), counts.tolist(), strict=True):
+            groups.setdefault(key >> 16, {})[key & 0xFFFF] = cnt
         for pi, levels in groups.items():
             p = self.by_index[pi] if pi >= 0 else None
             if p is None:

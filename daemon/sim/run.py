@@ -268,8 +268,9 @@ async def _run(
             finish_s[fin] = res.finish_s
             fp = job_pidx[fin]
             jobs.finish_batch(fin, t_after)
-            for pi, cnt in zip(*np.unique(fp, return_counts=True), strict=True):
-                serving.jobs_done(pool_ids[pi], int(cnt))
+            per_pool = np.bincount(fp)  # admitted jobs have a pool index >= 0
+            for pi in np.flatnonzero(per_pool).tolist():
+                serving.jobs_done(pool_ids[pi], int(per_pool[pi]))
             in_flight -= fin.size
             daemon.observe_finished(t_after, float(ctx_all[fin].sum()), float(gen_all[fin].sum()))
             if lane_thr is not None:
