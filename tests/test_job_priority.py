@@ -117,7 +117,7 @@ def test_job_path_gives_each_admission_its_priority():
     assert _path("fcfs").admit(1, JobClass.S, 0.0, prompt_tokens=321).priority == 0
 
 
-def test_policies_and_daemon_mode():
+def test_policies_and_config():
     on = {n for n, p in NAMED.items() if p.job_priority}
     assert on == {"coolserve", "oracle", "coolserve-pid"}  # the paper's baselines stay FCFS
     assert config_from_mapping({}).priority.mode == "shortest_prompt"
@@ -161,7 +161,7 @@ async def test_proxy_sends_the_priority_to_the_pool(policy):
         st, body = await _post(h.url + "/v1/completions", {"model": "tiny", "prompt": "x" * 400})
         if policy == "priority":
             assert st == 200 and pool.counters.last_priority == 100  # ~400 chars / 4 per token
-        else:  # a server without priority scheduling refuses it, as vLLM does: a clear 400
+        else:  # without priority scheduling: refused, as vLLM's API documents; a clear 400
             assert st == 400 and b"--scheduling-policy priority" in body
     finally:
         await h.stop(force=True)
