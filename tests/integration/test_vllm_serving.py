@@ -115,6 +115,11 @@ async def stack(vllm_python, tiny_model, tmp_path_factory):
                 f"--- {st.spec.pool_id} log ---\n"
                 + backend.log_path(st.spec.pool_id).read_text()[-3000:]
             )
+        # stop the servers that did start: nothing may outlive a failed fixture
+        await proxy.stop(force=True)
+        await app.shutdown()
+        await manager.close()
+        await s.client.close()
         raise
     yield s
     await proxy.stop(force=True)
