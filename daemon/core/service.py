@@ -840,10 +840,14 @@ class Daemon:
             return
         if self.policy.sizing == "forecast":
             n = self._size()
-            if n > sum(self.active_servers):
+            if n > sum(self._target_servers):
+                # raise the target even when those servers are still on (being released): the
+                # window that follows plans for the target, and would otherwise stop their pools
+                grow = n > sum(self.active_servers)
                 self._set_active_servers(n)
-                self._spawn("tp_window", self._wake_then_window)
-                return
+                if grow:
+                    self._spawn("tp_window", self._wake_then_window)
+                    return
         if self.policy.tp == "milp":
             self._spawn("tp_window", self._window)
 

@@ -1,0 +1,76 @@
+"""The queue guard's re-plan (Daemon._queue_guard) with servers still on that sizing released."""
+
+from __future__ import annotations
+
+import asyncio
+
+from daemon.config import config_from_mapping
+from daemon.core.policy import COOLSERVE
+from daemon.core.service import Daemon
+
+
+class _Guarded:
+    """Just what _queue_guard touches: 10 servers, sizing released 6 -> 4 a few minutes ago
+    (servers 4 and 5 still on, draining), jobs queueing now and the guard sizing for 6."""
+
+    _queue_guard = Daemon._queue_guard
+
+    def __init__(self, sized: int) -> None:
+        self.cfg = config_from_mapping({})
+        self.policy = COOLSERVE
+        self.n_servers = 10
+        self.active_servers = [i < 6 for i in range(10)]
+        self._target_servers = [i < 4 for i in range(10)]
+        self._pressure_ticks = 1
+        self._pressure_until_s = -1.0
+        self.pressure_boost_frac = 0.5
+        self._switch_lock = asyncio.Lock()
+        self._sized = sized
+        self.calls: list[tuple] = []
+
+    async def _pool_waiting(self):
+        return 400.0, 4
+
+    def _queue_boost(self, now, waiting, n_pools):
+        return None
+
+    def _record(self, *a, **k):
+        return None
+
+    def _size(self):
+        return self._sized
+
+    def _set_active_servers(self, n: int) -> None:
+        self.calls.append(("servers", n))
+        self.active_servers = [a or i < n for i, a in enumerate(self.active_servers)]
+        self._target_servers = [i < n for i in range(10)]
+
+    def _spawn(self, name, fn):
+        self.calls.append(("spawn", fn.__name__))
+
+    async def _window(self):  # pragma: no cover - only spawned
+        return None
+
+    async def _wake_then_window(self):  # pragma: no cover - only spawned
+        return None
+
+
+def test_guard_raises_the_target_of_servers_that_are_still_on():
+    g = _Guarded(sized=6)
+    asyncio.run(g._queue_guard(100.0))
+    # the re-plan keeps servers 4-5 (still on, no wake needed) instead of letting the window
+    # stop their pools for the stale target of 4 (seed-2 day, 02:03: 6 pools cut to 4)
+    assert g.calls == [("servers", 6), ("spawn", "_window")]
+    assert sum(g._target_servers) == 6
+
+
+def test_guard_wakes_servers_when_more_are_needed_than_are_on():
+    g = _Guarded(sized=8)
+    asyncio.run(g._queue_guard(100.0))
+    assert g.calls == [("servers", 8), ("spawn", "_wake_then_window")]
+
+
+def test_guard_never_lowers_the_target():
+    g = _Guarded(sized=3)
+    asyncio.run(g._queue_guard(100.0))
+    assert g.calls == [("spawn", "_window")] and sum(g._target_servers) == 4
