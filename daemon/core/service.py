@@ -111,6 +111,7 @@ class Daemon:
         self.history = history
         self._recent: deque[tuple[float, float]] = deque()
         self._observed_from_s: float | None = None  # first observed arrival or finish
+        self._window_pending = False  # a TP re-plan was asked for while a switch ran
         self._pressure_until_s = -math.inf
         self._pressure_ticks = 0
         self.pressure_boost_frac = cfg.sizing.queue_guard_boost_frac
@@ -493,9 +494,15 @@ class Daemon:
         from daemon.core.tp_layer import decide_window
 
         if self._switch_lock.locked():
-            self._record("tp_window", {}, {}, reason="skipped: previous switch still running")
+            # a re-plan asked for during a switch (sizing's, the guard's) is not lost: it runs
+            # once the switch is done, with the target servers of then
+            self._window_pending = True
+            self._record(
+                "tp_window", {}, {}, reason="deferred: a switch is running; re-plans when it ends"
+            )
             return
         async with self._switch_lock:
+            self._window_pending = False
             now = self.clock.now_s()
             servers = [i for i in range(self.n_servers) if self._target_servers[i]]
             current = [
@@ -543,6 +550,8 @@ class Daemon:
                 }
                 for p in self.jobs.pools.values()
             ]
+        if self._window_pending:  # asked for while this switch ran: plan again now
+            await self._window()
 
     def _update_lanes(self, now_s: float) -> None:
         """Re-split the pools into prompt lanes from the measured work shares (per window)."""
