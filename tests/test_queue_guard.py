@@ -1,4 +1,4 @@
-"""The queue guard's re-plan (Daemon._queue_guard) with servers still on that sizing released."""
+"""The queue guard's re-plan and deferred TP re-plans (Daemon._queue_guard, Daemon._window)."""
 
 from __future__ import annotations
 
@@ -74,3 +74,53 @@ def test_guard_never_lowers_the_target():
     g = _Guarded(sized=3)
     asyncio.run(g._queue_guard(100.0))
     assert g.calls == [("spawn", "_window")] and sum(g._target_servers) == 4
+
+
+class _Windowed:
+    """Just what Daemon._window touches; ``_execute`` asks for another re-plan mid-switch, as
+    sizing does when its 30-min decision lands while the window loop's switch runs."""
+
+    _window = Daemon._window
+
+    def __init__(self) -> None:
+        self._switch_lock = asyncio.Lock()
+        self._window_pending = False
+        self.n_servers = 2
+        self.gpus_per_server = 8
+        self._target_servers = [True, True]
+        self.active_servers = [True, True]
+        self.jobs = type("J", (), {"pools": {}})()
+        self.status = type("S", (), {"switching": False, "active_servers": 2, "pools": []})()
+        self.clock = type("C", (), {"now_s": staticmethod(lambda: 0.0)})()
+        self.records: list[str] = []
+        self.executed = 0
+
+    def _record(self, layer, inputs, output, **kw):
+        self.records.append(kw.get("reason", ""))
+
+    async def _execute(self, plan, initial):
+        self.executed += 1
+        if self.executed == 1:
+            await self._window()  # arrives while this switch holds the lock
+
+    def _server_standby(self, i, standby):  # pragma: no cover - no server loses its pools here
+        return None
+
+    def _update_lanes(self, now):
+        return None
+
+
+def test_a_re_plan_asked_for_during_a_switch_runs_when_it_ends(monkeypatch):
+    import daemon.core.tp_layer as tp_layer
+
+    calls: list[int] = []
+
+    def decide(d, now, servers, current, initial):
+        calls.append(len(servers))
+        return object(), {"inputs": {}, "output": {}, "reason": "plan"}
+
+    monkeypatch.setattr(tp_layer, "decide_window", decide)
+    w = _Windowed()
+    asyncio.run(w._window())
+    assert calls == [2, 2] and w.executed == 2  # the deferred one ran after the first switch
+    assert any(r.startswith("deferred") for r in w.records) and not w._window_pending
