@@ -22,6 +22,7 @@ from daemon.proxy.parse import COMPLETIONS, parse_request, upstream_body
 from daemon.proxy.server import ServerHandle
 from simplant.params import ServingParams
 from simplant.serving_model import PoolBank, ServingModel
+from tests.job_paths import ready_path
 
 
 def test_priority_modes():
@@ -97,17 +98,7 @@ def test_short_prompt_prefilled_first_in_a_shared_step():
 
 
 def _path(mode: str) -> JobPath:
-    p = JobPath(
-        decide_clock=lambda tp, c, off: 1000,
-        set_pool_clock=lambda entry, mhz: None,
-        min_hold_s=0.0,
-        hysteresis_mhz=0.0,
-        idle_clock_mhz=600,
-    )
-    p.priority_mode = mode  # type: ignore[assignment]
-    p.add_pool("a", 8, tuple(range(8)), 1.0)
-    p.set_ready("a", 0.0)
-    return p
+    return ready_path({"a": tuple(range(8))}, 1000, 1.0, priority_mode=mode)[0]
 
 
 def test_job_path_gives_each_admission_its_priority():

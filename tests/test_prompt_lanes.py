@@ -12,6 +12,7 @@ from daemon.controllers.prompt_lanes import LONG, SHORT, job_work, prompt_lane, 
 from daemon.core.job_path import JobPath
 from daemon.core.policy import BASELINE, COOLSERVE, COOLSERVE_PID, DVFS_ONLY, ORACLE, TP_ONLY
 from daemon.job_classes import JobClass
+from tests.job_paths import ready_path
 
 
 def test_split_equal_pools_follows_the_work_share() -> None:
@@ -63,19 +64,8 @@ def test_lane_of_a_prompt_and_job_work() -> None:
 
 
 def _path(threshold: int | None = 1024, n: int = 4) -> JobPath:
-    jp = JobPath(
-        decide_clock=lambda tp, c, off: 997,
-        set_pool_clock=lambda p, mhz: None,
-        min_hold_s=0.0,
-        hysteresis_mhz=0.0,
-        idle_clock_mhz=997,
-        lane_threshold_tokens=threshold,
-        lane_long_share=0.75,
-    )
-    for i in range(n):
-        jp.add_pool(f"p{i}", 8, tuple(range(8 * i, 8 * i + 8)), 100.0)
-        jp.set_ready(f"p{i}", 0.0)
-    return jp
+    pools = {f"p{i}": tuple(range(8 * i, 8 * i + 8)) for i in range(n)}
+    return ready_path(pools, lane_threshold_tokens=threshold, lane_long_share=0.75)[0]
 
 
 def test_jobs_go_to_their_lane() -> None:

@@ -13,6 +13,7 @@ from daemon.controllers.queue_boost import (
 )
 from daemon.core.job_path import JobPath
 from daemon.job_classes import JobClass
+from tests.job_paths import ready_path
 
 LEVELS = (997, 1200, 1395, 1530)
 P = QueueBoostParams(up_waiting_per_pool=8.0, down_waiting_per_pool=2.0, up_ticks=2, hold_s=60.0)
@@ -74,18 +75,7 @@ def test_expected_wait_is_jobs_ahead_over_the_completion_rate() -> None:
 
 
 def _path() -> tuple[JobPath, list]:
-    applied: list = []
-    jp = JobPath(
-        decide_clock=lambda tp, c, off: 997,
-        set_pool_clock=lambda p, mhz: applied.append((p.pool_id, mhz)),
-        min_hold_s=0.0,
-        hysteresis_mhz=0.0,
-        idle_clock_mhz=997,
-    )
-    for name in ("a", "b"):
-        jp.add_pool(name, 8, (0,) if name == "a" else (1,), 100.0)
-        jp.set_ready(name, 0.0)
-    return jp, applied
+    return ready_path({"a": (0,), "b": (1,)})
 
 
 def test_floor_raises_every_pool_now_and_jobs_keep_their_own_clock() -> None:

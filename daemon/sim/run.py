@@ -216,6 +216,7 @@ async def _run(
     jobs = daemon.jobs
     lane_thr = jobs.lane_threshold_tokens
     lane_gen_w = jobs.lane_gen_token_weight
+    prio_of = jobs.priorities if jobs.priority_mode != "fcfs" else None  # FCFS: none to send
     pool_ids = _PoolIds(jobs)
     t = 0.0
     end_t = horizon + opts.drain_grace_s
@@ -259,7 +260,7 @@ async def _run(
                     np.maximum(arr[todo], t),
                     ctx_all[todo],
                     gen_all[todo],
-                    jobs.priorities(ctx_all[todo], job_cls[todo]),
+                    prio_of(ctx_all[todo], job_cls[todo]) if prio_of else None,
                 )
         res = world.step(dt)
         t_after = t + dt
