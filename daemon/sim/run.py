@@ -43,6 +43,9 @@ class SimOptions:
     decision_log_path: str | None = None
     history: Trace | None = None  # the previous day, so forecasters start with history
     progress: Callable[[float], None] | None = None  # fraction done
+    # Called with the simulated world just before each sample is taken (benchmarks that need
+    # per-GPU state, e.g. bench/cooling_bound.py --along); must not change the world.
+    on_sample: Callable[[SimWorld], None] | None = None
 
 
 @dataclass
@@ -279,6 +282,8 @@ async def _run(
                 w_long = float(w[ctx_all[fin] >= lane_thr].sum())
                 jobs.record_lane_work(w_long, float(w.sum()) - w_long, t_after)
         if t_after >= next_sample and t_after <= horizon + 1e-9:
+            if opts.on_sample is not None:
+                opts.on_sample(world)
             samples.append(world.sample())
             next_sample += opts.sample_s
         if opts.progress is not None and t_after >= next_progress:
