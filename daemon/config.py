@@ -143,6 +143,11 @@ class PriorityConfig(_Section):
     # A ``priority`` the client sets itself is forwarded unchanged when true (it then competes
     # with coolserve's values: a client's 0 starts before every prompt); false replaces it.
     honor_client_priority: bool = True
+    # Aging: a job's priority grows by this much per second of its arrival time, so a job is
+    # overtaken only by jobs arriving within (its priority - theirs) / aging_per_s seconds
+    # after it (prompt tokens per s under shortest_prompt; 0: no aging, a long prompt can wait
+    # as long as shorter ones keep arriving).
+    aging_per_s: float = Field(0.0, ge=0.0, le=1e6)
 
 
 class SizingConfig(_Section):

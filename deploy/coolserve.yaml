@@ -77,6 +77,7 @@ lanes:
 priority:
   mode: shortest_prompt       # shortest_prompt | class | class_then_prompt | fcfs (vLLM default)
   honor_client_priority: true # a request's own "priority" field is kept
+  aging_per_s: 0.0            # > 0: later arrivals overtake a job only for (its prompt - theirs) / this s
   # any mode but fcfs launches vLLM with --scheduling-policy priority (unless extra_args has one)
 
 # --- sizing: servers kept on, every period ---------------------------------------------------------

@@ -171,6 +171,7 @@ def test_dry_run_clients_flow_through_the_job_path(live):
     assert s["jobs"]["admitted"] >= st.admitted
     assert "coolserve_requests_total{" in c.get("/metrics").text
     assert s["job_priority"] == "shortest_prompt"  # the coolserve policy sends priorities
+    assert s["job_priority_aging_per_s"] == 0.0
     lanes = s["lanes"]
     assert set(lanes) >= {"enabled", "threshold_tokens", "long_pools", "short_pools"}
     if lanes["long_pools"]:  # every pool of a lane is listed with its lane

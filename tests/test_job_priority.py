@@ -108,10 +108,34 @@ def test_job_path_gives_each_admission_its_priority():
     assert _path("fcfs").admit(1, JobClass.S, 0.0, prompt_tokens=321).priority == 0
 
 
+def test_aging_bounds_how_long_later_jobs_overtake():
+    # a = 100 tokens/s: a 4,000-token prompt at t = 0 is overtaken by a 10-token prompt that
+    # arrives within (4000 - 10) / 100 = 39.9 s, not by one that arrives later
+    prompts, classes = np.array([4000, 10, 10]), np.zeros(3, dtype=int)
+    pr = job_priorities(prompts, classes, "shortest_prompt", np.array([0.0, 39.0, 40.5]), 100.0)
+    assert pr.tolist() == [4000, 3910, 4060]
+    assert np.argsort(pr, kind="stable").tolist() == [1, 0, 2]
+    # without aging the arrival time plays no part; with it every mode but FCFS moves
+    late = np.array([0.0, 1e6, 2e6])
+    assert job_priorities(prompts, classes, "shortest_prompt", late).tolist() == [4000, 10, 10]
+    assert job_priority(3, 2, "class", 2.0, 0.5) == 3
+    assert job_priority(3, 2, "fcfs", 2.0, 0.5) == 0
+    with pytest.raises(ValueError, match="arrival times"):
+        job_priorities(prompts, classes, "shortest_prompt", None, 1.0)
+    # the path ages by its clock's time of admission
+    p = _path("shortest_prompt")
+    p.priority_aging_per_s = 10.0
+    assert p.admit(1, JobClass.S, 100.0, prompt_tokens=321).priority == 1321
+    assert p.priorities(np.array([5]), np.array([0]), np.array([2.0])).tolist() == [25]
+
+
 def test_policies_and_config():
     on = {n for n, p in NAMED.items() if p.job_priority}
     assert on == {"coolserve", "oracle", "coolserve-pid"}  # the paper's baselines stay FCFS
     assert config_from_mapping({}).priority.mode == "shortest_prompt"
+    assert config_from_mapping({}).priority.aging_per_s == 0.0
+    with pytest.raises(Exception, match="aging_per_s"):
+        config_from_mapping({"priority": {"aging_per_s": -1}})
     with pytest.raises(Exception, match="priority"):
         config_from_mapping({"priority": {"mode": "random"}})
 
@@ -197,10 +221,12 @@ def test_dry_run_sends_coolserves_priorities_to_the_pools(monkeypatch):
     from daemon.sim.run import SimOptions, run_policy
 
     seen: list[np.ndarray] = []
+    when: list[tuple[np.ndarray, np.ndarray]] = []  # (arrival seen, prompt tokens)
     orig = PoolBank.admit_many
 
     def spy(self, pool_idx, job_ids, arrival_s, ctx, gen, priority=None):
         seen.append(np.zeros(len(job_ids)) if priority is None else np.asarray(priority))
+        when.append((np.asarray(arrival_s, dtype=float), np.asarray(ctx)))
         return orig(self, pool_idx, job_ids, arrival_s, ctx, gen, priority)
 
     monkeypatch.setattr(PoolBank, "admit_many", spy)
@@ -213,3 +239,12 @@ def test_dry_run_sends_coolserves_priorities_to_the_pools(monkeypatch):
     seen.clear()
     run_policy(cfg, BASELINE, tr, SimOptions(seed=0), prof)
     assert not np.concatenate(seen).any()  # the baseline is vLLM's FCFS
+    # with aging, each job's priority is its prompt plus the aging of when it was seen
+    seen.clear()
+    when.clear()
+    aged = config_from_mapping({"priority": {"aging_per_s": 1000.0}})
+    run_policy(aged, COOLSERVE, tr, SimOptions(seed=0), prof)
+    got = np.concatenate(seen)
+    arrival, ctx = (np.concatenate(x) for x in zip(*when, strict=True))
+    assert np.array_equal(got, ctx + np.rint(1000.0 * arrival))
+    assert arrival.max() > 0.2 * 3600  # jobs of the whole quarter hour, aged by their arrival

@@ -105,6 +105,7 @@ def status_of(runtime: LiveRuntime) -> dict[str, Any]:
             "short_pools": list(d.jobs.split.short_pools) if d.jobs.split else [],
         },
         "job_priority": d.jobs.priority_mode,
+        "job_priority_aging_per_s": d.jobs.priority_aging_per_s,
         "clock_floor_mhz": d.jobs.clock_floor_mhz,
         "proxy_url": runtime.proxy_url,
         "uptime_s": runtime.uptime_s(),

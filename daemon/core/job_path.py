@@ -107,6 +107,7 @@ class JobPath:
     lane_overflow_ratio: float | None = None
     # Order in which pools start their waiting jobs (daemon/controllers/job_priority.py).
     priority_mode: PriorityMode = "fcfs"
+    priority_aging_per_s: float = 0.0  # priority units a later arrival costs per second
     # Lowest clock of every pool (the queue boost, daemon/controllers/queue_boost.py), or None.
     clock_floor_mhz: int | None = None
     split: LaneSplit | None = None
@@ -295,12 +296,23 @@ class JobPath:
         self._jobs[job_id] = _Job(pool.pool_id, job_class, clock)
         self._apply(pool, pool.arbiter.job_started(job_id, clock, now_s))
         self.admitted += 1
-        prio = job_priority(int(prompt_tokens or 0), int(job_class), self.priority_mode)
+        prio = job_priority(
+            int(prompt_tokens or 0),
+            int(job_class),
+            self.priority_mode,
+            now_s,
+            self.priority_aging_per_s,
+        )
         return Admission(job_id, pool.pool_id, job_class, max(clock, pool.clock_mhz), prio)
 
-    def priorities(self, prompt_tokens: np.ndarray, classes: np.ndarray) -> np.ndarray:
-        """The vLLM priority of each job (aligned arrays), as :meth:`admit` gives it."""
-        return job_priorities(prompt_tokens, classes, self.priority_mode)
+    def priorities(
+        self, prompt_tokens: np.ndarray, classes: np.ndarray, arrival_s: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The vLLM priority of each job (aligned arrays; arrival times in s of the daemon's
+        clock, needed with aging), as :meth:`admit` gives it."""
+        return job_priorities(
+            prompt_tokens, classes, self.priority_mode, arrival_s, self.priority_aging_per_s
+        )
 
     def reclassify(self, job_id: int, job_class: JobClass, now_s: float) -> int | None:
         """A streaming job outgrew its class: raise its clock at once. Returns the new clock."""

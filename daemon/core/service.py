@@ -170,6 +170,7 @@ class Daemon:
             self.jobs.lane_overflow_ratio = lanes.overflow_ratio
         if policy.job_priority:
             self.jobs.priority_mode = cfg.priority.mode
+            self.jobs.priority_aging_per_s = cfg.priority.aging_per_s
         # profiled pool capacity at the clock each TP degree will run at (tokens/s)
         self.capacity_tokens_per_s: dict[int, float] = {}
         for tp in profile.tps:

@@ -256,14 +256,15 @@ async def _run(
                         for pi, c in enumerate(cnt.tolist())
                     ]
                 )[pidx]
+                seen_s = np.maximum(arr[todo], t)  # when the proxy would have seen it
                 serving.submit_many(
                     counts,
                     slots,
                     todo,
-                    np.maximum(arr[todo], t),
+                    seen_s,
                     ctx_all[todo],
                     gen_all[todo],
-                    prio_of(ctx_all[todo], job_cls[todo]) if prio_of else None,
+                    prio_of(ctx_all[todo], job_cls[todo], seen_s) if prio_of else None,
                 )
         res = world.step(dt)
         t_after = t + dt
