@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import os
+import random
 import signal
 import socket
 import time
@@ -32,14 +33,23 @@ MODEL = "tiny"
 START_TIMEOUT_S = 420.0
 
 
+def _ephemeral_low() -> int:
+    """Lowest port of the kernel's ephemeral range (where bind(0) and connect() draw from)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def _free_base_port(n: int = 4) -> int:
-    for _ in range(50):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        base = s.getsockname()[1]
-        s.close()
-        if base + n >= 65000:
-            continue
+    """n consecutive free ports below the ephemeral range: vLLM opens its own internal ports
+    (engine-core sockets) from that range, and one landed on a port probed free for the next
+    pool ("Address already in use" at its start) when the range was drawn from there too."""
+    hi = _ephemeral_low() - n
+    lo = max(1024, hi - 12000)
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randrange(lo, hi)
         ok = True
         for p in range(base, base + n):
             t = socket.socket()
@@ -49,9 +59,11 @@ def _free_base_port(n: int = 4) -> int:
                 ok = False
             finally:
                 t.close()
+            if not ok:
+                break
         if ok:
             return base
-    raise RuntimeError("no free port range")
+    raise RuntimeError(f"no {n} free consecutive ports in {lo}..{hi + n}")
 
 
 class Stack:
