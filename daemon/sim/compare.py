@@ -91,7 +91,11 @@ def run_policies(
     workers: int | None = None,
     progress: bool = False,
     log_dir: str | None = None,
+    start_method: str | None = None,
 ) -> list[PolicyResult]:
+    """Each policy in its own process (``workers`` at a time, default one per core), or in
+    this process when one worker or one policy. ``start_method``: multiprocessing's, default
+    :func:`default_start_method`."""
     workers = workers or min(len(policies), os.cpu_count() or 1)
     opts = []
     for p in policies:
@@ -109,7 +113,7 @@ def run_policies(
         if bar:
             bar.close()
         return out
-    ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
+    ctx = mp.get_context(start_method or default_start_method())
     manager = ctx.Manager() if progress else None
     queue = manager.Queue() if manager else None
     bar = _Bar([p.name for p in policies]) if progress else None
@@ -134,6 +138,13 @@ def run_policies(
     if manager:
         manager.shutdown()
     return results
+
+
+def default_start_method(platform: str = sys.platform) -> str:
+    """``fork`` on Linux (the workers start at once, sharing the parent's imports); ``spawn``
+    elsewhere: Python documents fork as unsafe on macOS, whose system libraries may start
+    threads, and Windows has no fork."""
+    return "fork" if platform.startswith("linux") else "spawn"
 
 
 class _Bar:
