@@ -76,6 +76,9 @@ def resolve_policies(
 def _worker(args: tuple) -> PolicyResult:
     cfg, policy, trace, opts, queue = args
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from daemon.highs_banner import silence_highs_banner
+
+    silence_highs_banner()  # a spawned worker is a fresh process: its banner would reach stdout
     if queue is not None:
         opts.progress = lambda f, name=policy.name: queue.put((name, f))
     return run_policy(cfg, policy, trace, opts)
