@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -27,11 +29,10 @@ def test_highs_prints_its_banner_unless_silenced():
     assert quiet.returncode == 0 and quiet.stdout == "before\nafter\n", quiet.stdout
 
 
-def test_simulate_json_stdout_is_one_json_object():
-    r = _run(
-        "import sys; from daemon.cli import main;"
-        "sys.exit(main(['simulate', '--hours', '0.05', '--json', '--quiet']))"
-    )
+@pytest.mark.parametrize("workers", ["1", "2"])  # in the CLI's process / forked workers
+def test_simulate_json_stdout_is_one_json_object(workers):
+    argv = ["simulate", "--hours", "0.05", "--json", "--quiet", "--workers", workers]
+    r = _run(f"import sys; from daemon.cli import main; sys.exit(main({argv!r}))")
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout)  # the whole of stdout, not only its last line
     assert set(out["policies"]) == {"baseline", "coolserve"}
