@@ -43,12 +43,10 @@ def job_priority(
     aging_per_s: float = 0.0,
 ) -> int:
     """The vLLM ``priority`` of one job (lower starts first)."""
-    return int(
-        job_priorities(
-            np.array([prompt_tokens]), np.array([job_class]), mode, np.array([arrival_s]),
-            aging_per_s,
-        )[0]
-    )  # fmt: skip
+    one = job_priorities(
+        np.array([prompt_tokens]), np.array([job_class]), mode, np.array([arrival_s]), aging_per_s
+    )
+    return int(one[0])
 
 
 def job_priorities(
