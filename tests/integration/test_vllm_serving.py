@@ -42,9 +42,10 @@ def _ephemeral_low() -> int:
 
 
 def _free_base_port(n: int = 4) -> int:
-    """n consecutive free ports below the ephemeral range: vLLM opens its own internal ports
-    (engine-core sockets) from that range, and one landed on a port probed free for the next
-    pool ("Address already in use" at its start) when the range was drawn from there too."""
+    """n consecutive free ports below the ephemeral range. vLLM opens its own internal ports
+    (engine-core sockets) from that range; the likely cause of a seventh-session flake (pool b:
+    "Address already in use" at its start) is one of them landing on a port probed free for the
+    next pool while the range was drawn from there too (not reproduced)."""
     hi = _ephemeral_low() - n
     lo = max(1024, hi - 12000)
     rng = random.Random()
