@@ -27,10 +27,17 @@ class Observation:
     server_on: np.ndarray  # (N,)
     # The servers the decision plans for, when they differ from those on now (about to wake).
     plan_server_on: np.ndarray | None = None
+    # (N, G) GPU power the MPC plans with over its horizon (None: the measured power held):
+    # known load ahead, e.g. GPUs of pools still starting (daemon/core/power_ahead.py).
+    gpu_power_ahead_w: np.ndarray | None = None
 
     @property
     def planned_on(self) -> np.ndarray:
         return self.server_on if self.plan_server_on is None else self.plan_server_on
+
+    @property
+    def planned_power_w(self) -> np.ndarray:
+        return self.gpu_power_w if self.gpu_power_ahead_w is None else self.gpu_power_ahead_w
 
 
 @dataclass(frozen=True)
@@ -114,7 +121,7 @@ class MpcLayer:
         }
         d = None
         if self.mpc_target is not None:
-            d = self.mpc_target.decide(st, obs.gpu_power_w, obs.planned_on, prev, **kw)
+            d = self.mpc_target.decide(st, obs.planned_power_w, obs.planned_on, prev, **kw)
             if not d.feasible or d.safe_mode:
                 d = None
                 if self._target_attainable(obs):
@@ -125,7 +132,7 @@ class MpcLayer:
                     why = f"recovering towards the {self._target_name()}"
                     return CoolingChoice(u[0], u[1], True, why)
         if d is None:
-            d = self.mpc.decide(st, obs.gpu_power_w, obs.planned_on, prev, **kw)
+            d = self.mpc.decide(st, obs.planned_power_w, obs.planned_on, prev, **kw)
             reason = d.reason
             if self.mpc_target is not None:
                 reason = f"GPU target unattainable at this load; {reason}"
@@ -152,7 +159,7 @@ class MpcLayer:
         target at the current load?"""
         lim, m = self.cfg.limits, self.cfg.mpc
         ss = self.model.steady_state(
-            lim.supply_min_c, lim.airflow_max_m3s, obs.gpu_power_w, obs.planned_on
+            lim.supply_min_c, lim.airflow_max_m3s, obs.planned_power_w, obs.planned_on
         )
         on = np.asarray(obs.planned_on, dtype=bool)
         if not on.any():

@@ -714,6 +714,7 @@ class Daemon:
 
     def _observe(self, plan_server_on: np.ndarray | None = None):
         from daemon.core.cooling_layer import Observation
+        from daemon.core.power_ahead import power_ahead_w
 
         temps_fn = getattr(self.a.gpu, "temperatures_c", None)
         powers_fn = getattr(self.a.gpu, "powers_w", None)
@@ -726,6 +727,12 @@ class Daemon:
             power = np.array([r.power_w for r in readings])
         reading = self.a.cooling.read()
         n, g = self.n_servers, self.gpus_per_server
+        pools = self.jobs.pools.values()
+        ahead = power_ahead_w(
+            power.reshape(n, g),
+            [p.gpu_indices for p in pools if not p.ready and not p.draining],
+            [p.gpu_indices for p in pools if p.ready and not p.draining],
+        )
         return Observation(
             return_c=reading.return_c,
             supply_c=reading.supply_c,
@@ -734,6 +741,7 @@ class Daemon:
             gpu_power_w=power.reshape(n, g),
             server_on=np.array(self.active_servers, dtype=bool),
             plan_server_on=plan_server_on,
+            gpu_power_ahead_w=ahead,
         )
 
     # --- telemetry and safety --------------------------------------------------------------
