@@ -18,7 +18,7 @@ def test_cold_start_keeps_every_server_until_demand_is_observed(tmp_path):
     res = run_policy(cfg, COOLSERVE, tr, SimOptions(seed=0, decision_log_path=str(log)), prof)
     first = next(iter(read_decisions(log, "sizing")))
     assert first["output"]["n_servers"] == cfg.plant.rack.n_servers
-    assert "no forecast yet" in first["reason"] and first["inputs"]["source"] == "prior"
+    assert "no forecast yet" in first["reason"] and first["inputs"]["source"] == "unknown"
     m = res.metrics
     # (with the old 1000 tokens/s prior: 1 server for 30 min, 38,947 of 40,213 requests
     # unfinished and p50 184 s)

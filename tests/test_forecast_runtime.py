@@ -25,7 +25,7 @@ def feed(fc: Forecaster, totals: list[float], step_s: float = STEP_S, t0_s: floa
 def test_prior_then_persistence_then_ridge_without_a_model() -> None:
     fc = Forecaster.from_config(NO_MODEL)
     f = fc.forecast_tokens(1800.0, now_s=0.0)
-    assert f.source == "prior" and math.isnan(f.total_tokens)  # unknown: plan for everything
+    assert f.source == "unknown" and math.isnan(f.total_tokens)  # plan for everything
     assert "no model configured" in fc.status(0.0)["reason"]
     assert "no prior" in fc.status(0.0)["reason"]
     told = Forecaster.from_config(NO_MODEL.model_copy(update={"prior_tokens_per_s": 1000.0}))
@@ -94,7 +94,7 @@ def test_mismatched_or_missing_model_falls_back_and_says_why(tmp_path: Path) -> 
     fc = Forecaster.from_config(ForecasterConfig(model_path=str(path), lookback_steps=48))
     assert fc.model is None
     st = fc.status(0.0)
-    assert st["active"] == "prior"
+    assert st["active"] == "unknown"
     assert (
         "model refused" in st["reason"] and "lookback_steps is 8 in the model, 48" in st["reason"]
     )

@@ -21,8 +21,8 @@ and why):
 3. ``persistence``: the last complete valid step, or the rate of the current partial step when
    no step is complete yet;
 4. ``prior``: ``prior_tokens_per_s`` × horizon, before anything was observed; with no prior
-   configured (the default) the forecast is NaN: demand unknown, and the daemon plans for every
-   server and pool (docs/tp-and-sizing.md).
+   configured (the default) the source is ``unknown`` and the forecast NaN: the daemon plans
+   for every server and pool (docs/tp-and-sizing.md).
 
 Sub-step horizons (the 5-minute forecast): the model forecasts whole steps; a window covering
 part of a step gets that step's forecast × the covered fraction (uniform within the step — the
@@ -59,7 +59,7 @@ if TYPE_CHECKING:
     from daemon.forecast.blend import RidgeBlend
     from daemon.forecast.lstm import TrainedLstm
 
-Source = Literal["lstm", "ridge", "persistence", "prior"]
+Source = Literal["lstm", "ridge", "persistence", "prior", "unknown"]
 
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "servegen_m_small_30min.json"
 DEFAULT_SUBSTEP_MODEL = Path(__file__).resolve().parent / "models" / "servegen_m_small_10min.json"
@@ -394,7 +394,7 @@ class Forecaster:
             return [partial * cfg.step_s] * n_ahead, "persistence", why
         if cfg.prior_tokens_per_s is None:
             why = "; ".join([*reasons, "no history and no prior: demand unknown"])
-            return [math.nan] * n_ahead, "prior", why
+            return [math.nan] * n_ahead, "unknown", why
         why = "; ".join([*reasons, f"no history: prior {cfg.prior_tokens_per_s:g} tokens/s"])
         return [cfg.prior_tokens_per_s * cfg.step_s] * n_ahead, "prior", why
 
