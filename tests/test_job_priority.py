@@ -184,6 +184,28 @@ async def test_proxy_sends_the_priority_to_the_pool(policy):
         await ph.stop(force=True)
 
 
+async def test_proxy_sends_the_aged_priority():
+    # wall-clock seconds, as the live proxy's clock gives them: priority = tokens + a x now
+    pool = SimPoolApp(
+        SimPoolConfig(model="tiny", timing=FixedTiming(0.0, 0.0), scheduling_policy="priority")
+    )
+    ph = await ServerHandle(pool).start()
+    path = _path("shortest_prompt")
+    path.priority_aging_per_s = 100.0
+    router = JobPathRouter(path, now_s=lambda: 1_797_000_000.25)
+    router.path.remove_pool("a")
+    router.add_pool(PoolRoute("a", ph.url, 8, 1.0, tuple(range(8))))
+    app = create_app(router, ["tiny"])
+    h = await ServerHandle(app).start()
+    try:
+        st, _ = await _post(h.url + "/v1/completions", {"model": "tiny", "prompt": "x" * 400})
+        assert st == 200 and pool.counters.last_priority == 100 + 179_700_000_025
+    finally:
+        await h.stop(force=True)
+        await app.shutdown()
+        await ph.stop(force=True)
+
+
 def test_vllm_command_asks_for_priority_scheduling(tmp_path):
     p = _Pool(PoolSpec("p1", 2, (0, 1)), 9003, 3, None, tmp_path / "p1.log")  # type: ignore[arg-type]
     be = VllmProcessBackend(
