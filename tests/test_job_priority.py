@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 
 import aiohttp
@@ -161,49 +162,44 @@ async def _post(url: str, body: dict) -> tuple[int, bytes]:
         return r.status, await r.read()
 
 
-@pytest.mark.parametrize("policy", ["priority", "fcfs"])
-async def test_proxy_sends_the_priority_to_the_pool(policy):
+@contextlib.asynccontextmanager
+async def _proxy_to_sim_pool(path: JobPath, policy: str, now_s: float):
+    """The proxy over ``path`` in front of one simulated pool with vLLM's ``policy``; yields
+    (the pool app, the proxy's URL)."""
     pool = SimPoolApp(
         SimPoolConfig(model="tiny", timing=FixedTiming(0.0, 0.0), scheduling_policy=policy)
     )
     ph = await ServerHandle(pool).start()
-    router = JobPathRouter(_path("shortest_prompt"), now_s=lambda: 0.0)
+    router = JobPathRouter(path, now_s=lambda: now_s)
     router.path.remove_pool("a")
     router.add_pool(PoolRoute("a", ph.url, 8, 1.0, tuple(range(8))))
     app = create_app(router, ["tiny"])
     h = await ServerHandle(app).start()
     try:
-        st, body = await _post(h.url + "/v1/completions", {"model": "tiny", "prompt": "x" * 400})
+        yield pool, h.url
+    finally:
+        await h.stop(force=True)
+        await app.shutdown()
+        await ph.stop(force=True)
+
+
+@pytest.mark.parametrize("policy", ["priority", "fcfs"])
+async def test_proxy_sends_the_priority_to_the_pool(policy):
+    async with _proxy_to_sim_pool(_path("shortest_prompt"), policy, 0.0) as (pool, url):
+        st, body = await _post(url + "/v1/completions", {"model": "tiny", "prompt": "x" * 400})
         if policy == "priority":
             assert st == 200 and pool.counters.last_priority == 100  # ~400 chars / 4 per token
         else:  # without priority scheduling: refused, as vLLM's API documents; a clear 400
             assert st == 400 and b"--scheduling-policy priority" in body
-    finally:
-        await h.stop(force=True)
-        await app.shutdown()
-        await ph.stop(force=True)
 
 
 async def test_proxy_sends_the_aged_priority():
     # wall-clock seconds, as the live proxy's clock gives them: priority = tokens + a x now
-    pool = SimPoolApp(
-        SimPoolConfig(model="tiny", timing=FixedTiming(0.0, 0.0), scheduling_policy="priority")
-    )
-    ph = await ServerHandle(pool).start()
     path = _path("shortest_prompt")
     path.priority_aging_per_s = 100.0
-    router = JobPathRouter(path, now_s=lambda: 1_797_000_000.25)
-    router.path.remove_pool("a")
-    router.add_pool(PoolRoute("a", ph.url, 8, 1.0, tuple(range(8))))
-    app = create_app(router, ["tiny"])
-    h = await ServerHandle(app).start()
-    try:
-        st, _ = await _post(h.url + "/v1/completions", {"model": "tiny", "prompt": "x" * 400})
+    async with _proxy_to_sim_pool(path, "priority", 1_797_000_000.25) as (pool, url):
+        st, _ = await _post(url + "/v1/completions", {"model": "tiny", "prompt": "x" * 400})
         assert st == 200 and pool.counters.last_priority == 100 + 179_700_000_025
-    finally:
-        await h.stop(force=True)
-        await app.shutdown()
-        await ph.stop(force=True)
 
 
 def test_vllm_command_asks_for_priority_scheduling(tmp_path):

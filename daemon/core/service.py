@@ -44,6 +44,7 @@ from daemon.core.demand import DemandHistory
 from daemon.core.dvfs_runtime import DvfsRuntime
 from daemon.core.job_path import JobPath, PoolEntry
 from daemon.core.policy import Policy
+from daemon.core.power_ahead import power_ahead_w
 from daemon.profile import Profile
 
 log = logging.getLogger("coolserve.daemon")
@@ -714,7 +715,6 @@ class Daemon:
 
     def _observe(self, plan_server_on: np.ndarray | None = None):
         from daemon.core.cooling_layer import Observation
-        from daemon.core.power_ahead import power_ahead_w
 
         temps_fn = getattr(self.a.gpu, "temperatures_c", None)
         powers_fn = getattr(self.a.gpu, "powers_w", None)
