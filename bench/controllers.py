@@ -112,6 +112,9 @@ def bench_mpc(n: int, rng: np.random.Generator) -> dict[str, float]:
 
 
 def main() -> int:
+    from daemon.highs_banner import silence_highs_banner
+
+    silence_highs_banner()  # HiGHS's banner would come before the JSON line
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--n", type=int, default=20000, help="DVFS fast-path decisions")

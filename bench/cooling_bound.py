@@ -19,9 +19,15 @@ every powered-on GPU; no GPU operating target), with the cold zones up to the po
 hottest cold zone of the day (equal inlet safety), and without the margin. Compared with the
 policy's own cooling power at the same samples, it bounds what any cooling controller could save
 under that IT power: ``--along coolserve-pid`` is the MPC-vs-PID comparison inside the hierarchy.
+``--gpu-mean-max-c T`` adds the joint bound: the cheapest choice of one grid setpoint per sample
+(the grid as given, not refined) whose time mean of the mean powered-on GPU temperature stays
+<= T (e.g. 17 % below the baseline's day mean: issue 4 asks for both that and the MPC-vs-PID
+saving), found by bisecting a price per kelvin of that mean; the Lagrangian at that price is a
+lower bound on the cooling of any choice on the grid that meets T (``dual_cooling_w``).
 
     .venv/bin/python bench/cooling_bound.py --json
     .venv/bin/python bench/cooling_bound.py --along coolserve-pid --json
+    .venv/bin/python bench/cooling_bound.py --along coolserve-pid --gpu-mean-max-c 43.14 --json
 """
 
 from __future__ import annotations
@@ -78,6 +84,83 @@ def _cheapest_w(rack, lim, power_w, on, cold_c: float, margin_c: float, coarse) 
     return min(best[0], min(ok_w(float(s), float(a)) for a in fa for s in fs))
 
 
+def _grid_table(rack, power_w, on, coarse) -> np.ndarray:
+    """(K, 5) steady state at every coarse-grid point: cooling power (W), mean and max
+    powered-on GPU (deg C), hottest powered-on cold zone (deg C), return air (deg C)."""
+    sup, air = coarse
+    rows = []
+    for a in air:
+        for s in sup:
+            g = rack.steady_state(float(s), float(a), power_w, on)
+            gon = g.gpu_c[on]
+            rows.append((g.cooling_power_w, gon.mean(), gon.max(), g.cold_c[on].max(), g.return_c))
+    return np.array(rows)
+
+
+def _joint_bound(
+    tables: list[np.ndarray], lim, cold_c: float, margin_c: float, gpu_mean_max_c: float
+) -> dict:
+    """Cheapest setpoints, one coarse-grid point per sample, under the limits and with the
+    time mean of the mean GPU temperature <= ``gpu_mean_max_c``.
+
+    Lagrangian: per sample the point minimising cooling W + price x mean GPU degC, the price
+    bisected to the lowest that meets the mean; then, at that price, samples whose choice flips
+    between the two sides are moved to the cheaper side as long as the mean stays met (a
+    feasible choice: ``mean_cooling_w``). ``dual_cooling_w`` = the Lagrangian at that price,
+    a lower bound on the mean cooling of *any* choice on the grid that meets the mean."""
+    feas = []
+    for t in tables:
+        ok = (
+            (t[:, 3] <= cold_c)
+            & (t[:, 2] <= lim.gpu_max_c - margin_c)
+            & (t[:, 4] <= lim.return_max_c - margin_c)
+        )
+        feas.append(t[ok][:, :2])
+    if any(len(f) == 0 for f in feas):
+        return {"infeasible_samples": sum(len(f) == 0 for f in feas)}
+    target = gpu_mean_max_c
+
+    def choose(price: float) -> np.ndarray:
+        return np.array([f[int(np.argmin(f[:, 0] + price * f[:, 1]))] for f in feas])
+
+    coolest = float(np.mean([f[:, 1].min() for f in feas]))
+    if coolest > target:
+        return {"infeasible_samples": 0, "gpu_mean_unreachable_c": coolest}
+    lo, hi = 0.0, 1.0
+    c_hi = choose(0.0)
+    if c_hi[:, 1].mean() <= target:
+        hi = 0.0
+    else:
+        while choose(hi)[:, 1].mean() > target:
+            hi *= 2.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if choose(mid)[:, 1].mean() > target:
+                lo = mid
+            else:
+                hi = mid
+        c_hi, c_lo = choose(hi), choose(lo)
+        # move flipping samples to their cheaper (warmer) side while the mean stays met
+        n = len(feas)
+        slack = (target - c_hi[:, 1].mean()) * n
+        flip = np.flatnonzero(c_lo[:, 0] < c_hi[:, 0])
+        per_k = (c_hi[flip, 0] - c_lo[flip, 0]) / np.maximum(c_lo[flip, 1] - c_hi[flip, 1], 1e-12)
+        for i in flip[np.argsort(-per_k)]:
+            dg = c_lo[i, 1] - c_hi[i, 1]
+            if dg <= slack:
+                c_hi[i] = c_lo[i]
+                slack -= dg
+    chosen = choose(hi)
+    dual = float(chosen[:, 0].mean() + hi * (chosen[:, 1].mean() - target))
+    return {
+        "infeasible_samples": 0,
+        "mean_cooling_w": float(c_hi[:, 0].mean()),
+        "gpu_mean_c": float(c_hi[:, 1].mean()),
+        "dual_cooling_w": dual if hi > 0 else float(c_hi[:, 0].mean()),
+        "price_w_per_k": hi,
+    }
+
+
 def _along(args) -> dict:
     """The per-sample steady-state bound along one policy's simulated day."""
     from daemon.classify.confusion import measured_confusion
@@ -92,6 +175,8 @@ def _along(args) -> dict:
     work = default_workload(cfg, profile, args.hours, args.seed)
     (policy,) = resolve_policies([args.along], cfg, profile, work.trace)
     seen: list[tuple[np.ndarray, np.ndarray, float]] = []
+    # the policy's own setpoint and mean powered-on GPU temperature at each recorded sample
+    own_state: list[tuple[float, float, float]] = []
     count = [0]
 
     def record(world) -> None:
@@ -99,6 +184,8 @@ def _along(args) -> dict:
             n, g = world.n_servers, world.gpus_per_server
             p = world.gpu_power_w.reshape(n, g).copy()
             seen.append((p, world.server_on.copy(), float(world.cooling_power_w)))
+            t = world.gpu_temps_c().reshape(n, g)[world.server_on]
+            own_state.append((float(world.supply_c), float(world.airflow_m3s), float(t.mean())))
         count[0] += 1
 
     t0 = time.monotonic()
@@ -133,6 +220,36 @@ def _along(args) -> dict:
             "mean_cooling_w": float(best[ok].mean()),
             "max_saving_pct": 100.0 * (1.0 - best[ok].sum() / own[ok].sum()),
         }
+    joint = None
+    if args.gpu_mean_max_c is not None:
+        tables = [_grid_table(rack, p, on, coarse) for p, on, _ in seen]
+        joint = {}
+        for label, cold_c in (
+            ("margin", lim.cold_max_c - margin),
+            ("policy_peak_cold", peak_cold_c),
+        ):
+            j = _joint_bound(tables, lim, cold_c, margin, args.gpu_mean_max_c)
+            if "mean_cooling_w" in j:
+                # upper bound on the saving (dual), and the saving of the feasible choice
+                j["max_saving_pct"] = 100.0 * (1.0 - j["dual_cooling_w"] / own.mean())
+                j["feasible_choice_saving_pct"] = 100.0 * (1.0 - j["mean_cooling_w"] / own.mean())
+            # the same tables without the GPU mean: how much the coarse grid alone gives away
+            j["coarse_grid_no_gpu_mean_w"] = _joint_bound(tables, lim, cold_c, margin, 1e9).get(
+                "mean_cooling_w"
+            )
+            joint[label] = {"cold_bound_c": cold_c, **j}
+        joint["gpu_mean_max_c"] = args.gpu_mean_max_c
+        # the steady-state model at the policy's own setpoints, against what the run measured
+        ss = [
+            rack.steady_state(s, a, p, on)
+            for (p, on, _), (s, a, _) in zip(seen, own_state, strict=True)
+        ]
+        joint["policy_gpu_mean_c_at_samples"] = float(np.mean([g for _, _, g in own_state]))
+        joint["policy_gpu_mean_c_steady_state"] = float(
+            np.mean([x.gpu_c[on].mean() for x, (_, on, _) in zip(ss, seen, strict=True)])
+        )
+        joint["policy_cooling_w_steady_state"] = float(np.mean([x.cooling_power_w for x in ss]))
+        joint["grid"] = "coarse only (no refinement); compare coarse_grid_no_gpu_mean_w with bound"
     return {
         "along": args.along,
         "samples": len(seen),
@@ -145,12 +262,16 @@ def _along(args) -> dict:
         "max_saving_vs_policy_pct": rows["margin"]["max_saving_pct"],
         "max_saving_at_policy_peak_cold_pct": rows["policy_peak_cold"]["max_saving_pct"],
         "max_saving_at_hard_limit_pct": rows["hard_limit"]["max_saving_pct"],
+        "joint_gpu_mean": joint,
         "sim_s": sim_s,
         "wall_s": time.monotonic() - t0,
     }
 
 
 def main(argv: list[str] | None = None) -> int:
+    from daemon.highs_banner import silence_highs_banner
+
+    silence_highs_banner()  # HiGHS's banner would come before the JSON line
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--gpu-power-w", type=float, default=150.3)
     ap.add_argument("--supply-step-c", type=float, default=None, help="0.1 (0.25 with --along)")
@@ -159,6 +280,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stride", type=int, default=8, help="--along: every n-th 30-s sample")
     ap.add_argument("--hours", type=float, default=24.0, help="--along: simulated hours")
     ap.add_argument("--seed", type=int, default=0, help="--along: workload seed")
+    ap.add_argument(
+        "--gpu-mean-max-c",
+        type=float,
+        default=None,
+        help="--along: also the joint bound with the day's mean GPU temperature <= this",
+    )
     ap.add_argument("--json", action="store_true", help="one JSON object as the last line")
     args = ap.parse_args(argv)
     if args.along is not None:

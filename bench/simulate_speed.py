@@ -27,6 +27,9 @@ TARGET_WALL_S_PER_DAY = 30.0
 
 
 def main(argv: list[str] | None = None) -> int:
+    from daemon.highs_banner import silence_highs_banner
+
+    silence_highs_banner()  # HiGHS's banner would come before the JSON line
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--hours", type=float, default=24.0, help="simulated hours (default 24)")
     ap.add_argument("--policies", default="baseline,coolserve", help="comma-separated names")

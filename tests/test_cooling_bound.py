@@ -56,3 +56,57 @@ def test_cheapest_setpoint_meets_the_bound_and_a_looser_bound_costs_less():
     assert pid.cooling_power_w > tight
     # a cold-zone bound below the coldest supply cannot be met
     assert cooling_bound._cheapest_w(rack, lim, p, on, 10.0, 0.5, coarse) == float("inf")
+
+
+def _table(*points):
+    """Grid-table rows (cooling W, GPU mean, GPU max, cold max, return) of feasible points."""
+    return np.array([(w, g, g + 1.0, 25.0, 30.0) for w, g in points])
+
+
+def test_joint_bound_picks_the_cheapest_mix_that_meets_the_day_mean():
+    lim = config_from_mapping({}).limits
+    # sample A: 10 W at 45 C or 20 W at 43 C; sample B: 10 W at 44 C or 30 W at 42 C.
+    # Day mean <= 43.5 C: cooling A more (A2 + B1, 15 W, 43.5 C) beats B (A1 + B2, 20 W).
+    tables = [_table((10, 45), (20, 43)), _table((10, 44), (30, 42))]
+    j = cooling_bound._joint_bound(tables, lim, 26.5, 0.5, 43.5)
+    assert j["mean_cooling_w"] == 15.0 and j["gpu_mean_c"] == 43.5
+    assert abs(j["dual_cooling_w"] - 15.0) < 1e-6  # the Lagrangian bound is tight here
+    # a loose target costs nothing extra (price 0), an unreachable one is reported as such
+    assert cooling_bound._joint_bound(tables, lim, 26.5, 0.5, 50.0)["mean_cooling_w"] == 10.0
+    assert (
+        cooling_bound._joint_bound(tables, lim, 26.5, 0.5, 42.0)["gpu_mean_unreachable_c"] == 42.5
+    )
+
+
+def test_joint_bound_drops_points_over_a_limit():
+    lim = config_from_mapping({}).limits
+    hot = np.array([(5.0, 40.0, 41.0, 26.9, 30.0)])  # cheap and cool GPUs, but cold zone 26.9 C
+    tables = [np.concatenate([_table((10, 45), (20, 43)), hot])]
+    assert cooling_bound._joint_bound(tables, lim, 26.5, 0.5, 44.0)["mean_cooling_w"] == 20.0
+    assert cooling_bound._joint_bound(tables, lim, 27.0, 0.5, 44.0)["mean_cooling_w"] == 5.0
+    # a sample with no feasible point at all
+    assert cooling_bound._joint_bound([hot], lim, 26.5, 0.5, 44.0) == {"infeasible_samples": 1}
+
+
+def test_joint_bound_splits_identical_samples_at_the_critical_price():
+    lim = config_from_mapping({}).limits
+    # two identical samples, target halfway: the price moves both to 43 C (20 W); one is then
+    # moved back, meeting the mean at 44 C for 15 W, which the dual bound confirms optimal
+    tables = [_table((10, 45), (20, 43))] * 2
+    j = cooling_bound._joint_bound(tables, lim, 26.5, 0.5, 44.0)
+    assert j["mean_cooling_w"] == 15.0 and j["gpu_mean_c"] == 44.0
+    assert abs(j["dual_cooling_w"] - 15.0) < 1e-6
+
+
+def test_along_with_a_gpu_mean_reports_the_joint_bound(capsys):
+    import json
+
+    args = "--along coolserve-pid --hours 0.1 --stride 4 --gpu-mean-max-c 40 --json"
+    cooling_bound.main(args.split())
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    j = out["joint_gpu_mean"]["margin"]
+    # holding the GPUs cooler costs more than the limits alone, and the dual bounds the choice
+    assert j["gpu_mean_c"] <= 40.0 + 1e-9
+    assert j["dual_cooling_w"] <= j["mean_cooling_w"] + 1e-6
+    assert j["mean_cooling_w"] > j["coarse_grid_no_gpu_mean_w"]
+    assert j["max_saving_pct"] >= j["feasible_choice_saving_pct"]
