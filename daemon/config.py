@@ -44,6 +44,9 @@ class LimitsConfig(_Section):
     # GPU die temperature: soft limit used by the optimizers, hard limit that forces safe mode.
     gpu_max_c: float = Field(55.0, ge=30.0, le=95.0)
     gpu_hard_max_c: float = Field(80.0, ge=30.0, le=95.0)
+    # Safe mode (coldest supply, most airflow, lowest clocks) lasts at least this long after
+    # its last trigger (a hot GPU, failed telemetry, a failed layer loop), in seconds.
+    safe_mode_hold_s: float = Field(120.0, ge=5.0, le=3600.0)
 
     @model_validator(mode="after")
     def _ordered(self) -> LimitsConfig:

@@ -248,7 +248,7 @@ class DaemonCollector(Collector):
         yield GaugeMetricFamily(
             PREFIX + "safe_mode",
             "1 while thermal safe mode holds cooling at its safe setpoint",
-            value=1.0 if st.safe_mode else 0.0,
+            value=1.0 if d.safe_mode_holds() else 0.0,
         )
         yield GaugeMetricFamily(
             PREFIX + "active_servers", "Servers kept on by sizing", value=float(st.active_servers)

@@ -20,7 +20,8 @@ plant:
 
 # --- limits: actuator bounds and thermal limits ------------------------------------------------
 # Thermal limits outrank every optimizer and every REST override: a GPU above gpu_hard_max_c
-# puts the daemon in safe mode (coldest supply, most airflow) for 120 s, whatever is overridden.
+# puts the daemon in safe mode (coldest supply, most airflow, lowest clocks) for safe_mode_hold_s,
+# whatever is overridden.
 limits:
   supply_min_c: 18.0        # supply-air setpoint range of the cooling unit (deg C)
   supply_max_c: 27.0
@@ -30,6 +31,7 @@ limits:
   return_max_c: 45.0        # return-air limit
   gpu_max_c: 55.0           # soft GPU limit the optimizers (DVFS, MPC) respect
   gpu_hard_max_c: 80.0      # hard GPU limit: above it, safe mode
+  safe_mode_hold_s: 120.0   # safe mode lasts at least this long after its last trigger (s)
 
 # --- job classes (paper Table III): S / M / L from context and generated tokens ----------------
 classes:

@@ -139,10 +139,16 @@ def test_safe_mode_outranks_cooling_override(live):
         assert s["safe_mode"] is True
         assert c.get("/healthz").json()["safe_mode"] is True
         assert any("safe mode" in n for n in c.get("/overrides").json()["notes"])
+        assert "coolserve_safe_mode 1.0" in c.get("/metrics").text
     finally:
         d._safe_until_s = -1.0  # let the hold expire for the other tests
         c.delete("/overrides")
+    # the hold has run out: every view says so at once, before the next telemetry tick clears
+    # the flag itself
     assert c.get("/status").json()["safe_mode"] is False
+    assert c.get("/healthz").json()["safe_mode"] is False
+    assert c.get("/overrides").json()["safe_mode"] is False
+    assert "coolserve_safe_mode 0.0" in c.get("/metrics").text
 
 
 def test_metrics_endpoint(live):
@@ -385,3 +391,59 @@ def test_a_failed_restore_is_reported_and_the_rest_still_restored():
     assert errors == ["cooling unit: cooling unit 10.0.0.20:502 (unit id 1): no response"]
     assert all(g.read().graphics_clock_mhz == g.default_clock_mhz() for g in gpus)
     assert comp.closed
+
+
+def test_a_cooling_unit_lost_while_running_is_logged_once_and_shown_in_status(live, caplog):
+    import logging
+
+    from adapters.cooling.base import CoolingUnitUnreachable
+
+    rt, c = live
+    d, unit = rt.daemon, rt.composition.adapters.cooling
+    write = unit.write_setpoints
+    why = "cooling unit 10.0.0.20:502 (unit id 1): no response"
+
+    def unreachable(supply_c: float, airflow_m3s: float) -> None:
+        raise CoolingUnitUnreachable(why)
+
+    assert c.get("/status").json()["cooling_unit_error"] is None
+    before = c.get("/status").json()["setpoints"]
+    with caplog.at_level(logging.WARNING, logger="coolserve.daemon"):
+        unit.write_setpoints = unreachable
+        try:
+            for _ in range(3):  # three cooling decisions while the unit is away
+                d._apply_cooling(22.0, 2.0, "test")
+            s = c.get("/status").json()
+            assert s["cooling_unit_error"] == why
+            assert s["setpoints"] == before  # what the unit last accepted, not what was asked
+        finally:
+            unit.write_setpoints = write
+        d._apply_cooling(22.0, 2.0, "test")
+    s = c.get("/status").json()
+    assert s["cooling_unit_error"] is None and s["setpoints"] == {
+        "supply_c": 22.0,
+        "airflow_m3s": 2.0,
+    }
+    msgs = [r.getMessage() for r in caplog.records if r.name == "coolserve.daemon"]
+    assert sum(why in m for m in msgs) == 1, msgs  # once per outage, not per decision
+    assert sum("answers again" in m for m in msgs) == 1, msgs
+
+
+def test_safe_mode_outranks_a_clock_override(live):
+    rt, c = live
+    d = rt.daemon
+    top = max(d.a.gpu.gpus()[0].supported_graphics_clocks_mhz())
+    assert c.put("/overrides", json={"clock_mhz": top}).status_code == 200
+    low = d.clock_map.applied_mhz[0]
+    try:
+        d._enter_safe_mode(d.clock.now_s(), "test: GPU above the hard limit")
+        assert d.jobs.pools and all(p.clock_mhz == low for p in d.jobs.pools.values())
+        gpus = d.a.gpu.gpus()
+        for p in d.jobs.pools.values():  # written to the GPUs, not only planned
+            assert all(gpus[g].read().graphics_clock_mhz == low for g in p.gpu_indices)
+        assert d._decide_clock(8, JobClass.L, 0.0) == low  # new jobs too, override or not
+    finally:
+        d._safe_until_s = -1.0
+        d.status.safe_mode = False
+        c.delete("/overrides")
+    assert d._decide_clock(8, JobClass.L, 0.0) == d.dvfs.clock_for(8, JobClass.L, 0.0)

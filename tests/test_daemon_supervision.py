@@ -81,3 +81,40 @@ def test_supervisor_survives_a_failing_safe_mode(
     restored = [r for r in recs if r["reason"] == "cooling loop failed; safe mode failed"]
     assert restored and restored[0]["output"]["restored"] is True
     assert calls["n"] > 3  # the loop ran again
+
+
+@pytest.mark.parametrize("hold_s", [None, 30.0])
+def test_safe_mode_lasts_the_configured_hold(tmp_path, third_decision_fails, hold_s) -> None:
+    """Safe mode holds for ``limits.safe_mode_hold_s`` (default 120 s) after its trigger, then
+    the next telemetry tick (every 5 s) ends it."""
+    config = {} if hold_s is None else {"limits": {"safe_mode_hold_s": hold_s}}
+    _, recs = run_coolserve(tmp_path, 0.25, config)
+    safety = [r for r in recs if r["layer"] == "safety" and "safe_mode" in r["output"]]
+    on = next(r for r in safety if "until_s" in r["output"])  # the record of entering it
+    off = next(r for r in safety if r["t_s"] > on["t_s"] and not r["output"]["safe_mode"])
+    expected = 120.0 if hold_s is None else hold_s
+    assert on["output"]["until_s"] - on["t_s"] == pytest.approx(expected)
+    assert expected <= off["t_s"] - on["t_s"] <= expected + 5.0 + 1e-6
+
+
+def test_clocks_leave_the_lowest_level_when_the_hold_ends_not_at_the_next_tick() -> None:
+    """The safe-mode flag is cleared at the next telemetry tick; a job's clock must not wait for
+    it once the hold has run out (and must stay lowest while it holds)."""
+    import types
+
+    from daemon.core.service import Daemon
+
+    now = {"s": 100.0}
+    d = types.SimpleNamespace(
+        status=types.SimpleNamespace(safe_mode=True),
+        _safe_until_s=150.0,
+        clock=types.SimpleNamespace(now_s=lambda: now["s"]),
+        clock_map=types.SimpleNamespace(applied_mhz=(997, 1200, 1395)),
+        overrides=types.SimpleNamespace(clock_mhz=None),
+        policy=types.SimpleNamespace(dvfs="per_job"),
+        dvfs=types.SimpleNamespace(clock_for=lambda tp, job_class, offset: 1395),
+    )
+    d.safe_mode_holds = types.MethodType(Daemon.safe_mode_holds, d)
+    assert Daemon._decide_clock(d, 8, "L", 0.0) == 997
+    now["s"] = 151.0  # hold over, flag still set until the tick
+    assert Daemon._decide_clock(d, 8, "L", 0.0) == 1395

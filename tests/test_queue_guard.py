@@ -1,10 +1,12 @@
-"""The queue guard's re-plan and deferred TP re-plans (Daemon._queue_guard, Daemon._window)."""
+"""The queue guard (decide_queue_guard), its re-plan and deferred TP re-plans (Daemon._queue_guard,
+Daemon._window)."""
 
 from __future__ import annotations
 
 import asyncio
 
 from daemon.config import config_from_mapping
+from daemon.controllers.queue_guard import GuardState, decide_queue_guard
 from daemon.core.policy import COOLSERVE
 from daemon.core.service import Daemon
 
@@ -21,8 +23,7 @@ class _Guarded:
         self.n_servers = 10
         self.active_servers = [i < 6 for i in range(10)]
         self._target_servers = [i < 4 for i in range(10)]
-        self._pressure_ticks = 1
-        self._pressure_until_s = -1.0
+        self._guard = GuardState(ticks_over=1, boost_until_s=-1.0)
         self.pressure_boost_frac = 0.5
         self._switch_lock = asyncio.Lock()
         self._sized = sized
@@ -124,3 +125,34 @@ def test_a_re_plan_asked_for_during_a_switch_runs_when_it_ends(monkeypatch):
     asyncio.run(w._window())
     assert calls == [2, 2] and w.executed == 2  # the deferred one ran after the first switch
     assert any(r.startswith("deferred") for r in w.records) and not w._window_pending
+
+
+def _tick(state, waiting, now, switching=False, n_pools=4):
+    return decide_queue_guard(
+        state, waiting, n_pools, now, waiting_per_pool=8.0, hold_s=300.0, switching=switching
+    )
+
+
+def test_guard_fires_on_the_second_tick_over_the_limit_and_replans_once_per_boost():
+    s = GuardState()
+    d = _tick(s, 33.0, 0.0)  # limit 4 pools x 8 = 32
+    assert (d.limit, d.fired, d.state.ticks_over) == (32.0, False, 1)
+    d = _tick(d.state, 33.0, 5.0)
+    assert d.fired and d.replan and d.state.boost_until_s == 305.0
+    assert d.state.boosted(304.9) and not d.state.boosted(305.0)
+    d = _tick(_tick(d.state, 40.0, 10.0).state, 40.0, 15.0)  # fires again inside the boost
+    assert d.fired and not d.replan and d.state.boost_until_s == 315.0
+
+
+def test_guard_needs_ticks_in_a_row_and_waits_out_a_switch():
+    d = _tick(_tick(GuardState(), 33.0, 0.0).state, 32.0, 5.0)  # at the limit: not over
+    assert not d.fired and d.state.ticks_over == 0
+    d = _tick(_tick(GuardState(), 33.0, 0.0).state, 33.0, 5.0, switching=True)
+    assert not d.fired and d.state.ticks_over == 2  # fires at the first tick after the switch
+    assert _tick(d.state, 33.0, 10.0).replan
+
+
+def test_guard_without_pools_keeps_its_state():
+    s = GuardState(ticks_over=1, boost_until_s=50.0)
+    d = _tick(s, 100.0, 0.0, n_pools=0)
+    assert d.state == s and not d.fired

@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import math
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import TYPE_CHECKING, Any
@@ -28,19 +27,7 @@ from daemon.api import overrides as ov
 from daemon.metrics import CONTENT_TYPE
 
 if TYPE_CHECKING:
-    from daemon.core.service import Daemon
     from daemon.live import LiveRuntime
-
-
-def safe_mode_active(daemon: Daemon) -> bool:
-    """Safe mode holds while the daemon's hold time has not run out (status flag and timer)."""
-    if not daemon.status.safe_mode:
-        return False
-    until = getattr(daemon, "_safe_until_s", math.inf)
-    try:
-        return daemon.clock.now_s() < until
-    except RuntimeError:
-        return True
 
 
 def status_of(runtime: LiveRuntime) -> dict[str, Any]:
@@ -85,7 +72,7 @@ def status_of(runtime: LiveRuntime) -> dict[str, Any]:
             "cooling": d.policy.cooling,
         },
         "adapters": runtime.names,
-        "safe_mode": safe_mode_active(d),
+        "safe_mode": d.safe_mode_holds(),
         "loop_failures": dict(st.loop_failures),
         "switching": st.switching,
         "active_servers": st.active_servers,
@@ -93,6 +80,7 @@ def status_of(runtime: LiveRuntime) -> dict[str, Any]:
         "servers_on": [i for i, on in enumerate(d.active_servers) if on],
         "pools": pools,
         "setpoints": {"supply_c": st.supply_c, "airflow_m3s": st.airflow_m3s},
+        "cooling_unit_error": st.cooling_unit_error,
         "forecast_source": st.forecast_source,
         "overrides": ov.current(d),
         "jobs": {"admitted": d.jobs.admitted, "finished": d.jobs.finished},
@@ -183,7 +171,7 @@ def create_api(
     async def healthz() -> JSONResponse:
         d = runtime.daemon
         ok = d.status.started and not runtime.stopped
-        body = {"ok": ok, "safe_mode": safe_mode_active(d)}
+        body = {"ok": ok, "safe_mode": d.safe_mode_holds()}
         if not ok:
             body["reason"] = "stopped" if runtime.stopped else "starting"
         return JSONResponse(body, status_code=200 if ok else 503)

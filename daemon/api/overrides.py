@@ -142,7 +142,7 @@ def describe(daemon: Daemon) -> dict[str, Any]:
             for n, r in ranges.items()
         },
         "effect": EFFECT,
-        "safe_mode": daemon.status.safe_mode,
+        "safe_mode": daemon.safe_mode_holds(),
         "notes": [],
     }
     if ov["clock_mhz"] is not None:
@@ -152,6 +152,6 @@ def describe(daemon: Daemon) -> dict[str, Any]:
             f"servers override has no effect: policy {daemon.policy.name!r} sizing is "
             f"{daemon.policy.sizing!r}"
         )
-    if daemon.status.safe_mode and (ov["supply_c"] is not None or ov["airflow_m3s"] is not None):
+    if daemon.safe_mode_holds() and (ov["supply_c"] is not None or ov["airflow_m3s"] is not None):
         out["notes"].append("safe mode: cooling overrides are ignored until it clears")
     return out

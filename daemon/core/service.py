@@ -30,6 +30,9 @@ from adapters.gpu.base import GpuBackend, GpuError
 from adapters.serving.base import PoolSpec, ServingBackend, ServingError
 from daemon.config import CoolserveConfig
 from daemon.controllers.clock_map import build_clock_map, snap_down_mhz
+from daemon.controllers.clock_precedence import job_clock_mhz
+from daemon.controllers.cooling_precedence import CoolingLimits, setpoint_to_write
+from daemon.controllers.planning_demand import observed_rate_span_s, planning_demand_tokens
 from daemon.controllers.queue_boost import (
     BoostState,
     CompletionRate,
@@ -37,7 +40,9 @@ from daemon.controllers.queue_boost import (
     decide_boost,
     expected_wait_s,
 )
+from daemon.controllers.queue_guard import GuardState, decide_queue_guard
 from daemon.controllers.scale_in import ScaleInStabiliser
+from daemon.controllers.thermal_trip import hard_limit_trip
 from daemon.core.clock import Clock
 from daemon.core.decision_log import Decision, DecisionLog
 from daemon.core.demand import DemandHistory
@@ -82,6 +87,8 @@ class DaemonStatus:
     safe_mode: bool = False
     switching: bool = False
     loop_failures: dict[str, int] = field(default_factory=dict)  # layer loop -> failures
+    # Why the last setpoint write to the cooling unit failed; None once a write succeeds.
+    cooling_unit_error: str | None = None
 
 
 class Daemon:
@@ -113,8 +120,7 @@ class Daemon:
         self._recent: deque[tuple[float, float]] = deque()
         self._observed_from_s: float | None = None  # first observed arrival or finish
         self._window_pending = False  # a TP re-plan was asked for while a switch ran
-        self._pressure_until_s = -math.inf
-        self._pressure_ticks = 0
+        self._guard = GuardState()
         self.pressure_boost_frac = cfg.sizing.queue_guard_boost_frac
         self.tp_scale_in = ScaleInStabiliser(cfg.tp.scale_in_stabilization_s)
         self.sizing_scale_in = ScaleInStabiliser(cfg.sizing.scale_in_stabilization_s)
@@ -187,6 +193,10 @@ class Daemon:
         self._switch_lock = asyncio.Lock()
         self._tasks: list[asyncio.Task] = []
         self._safe_until_s = -math.inf
+        lim = cfg.limits
+        self._cooling_limits = CoolingLimits(
+            lim.supply_min_c, lim.supply_max_c, lim.airflow_min_m3s, lim.airflow_max_m3s
+        )
         self._supply_c = cfg.limits.supply_min_c
         self._airflow_m3s = cfg.limits.airflow_max_m3s
         self._cooling_ctl: Any = None
@@ -212,16 +222,16 @@ class Daemon:
     def demand_tokens(self, now_s: float, horizon_s: float, forecast_tokens: float) -> float:
         """Demand a layer plans for: the forecast, never below the observed recent rate, raised
         while the queue guard is active."""
-        span = self.cfg.tp.window_s
-        if self._observed_from_s is not None:  # observed for less than a window: that span
-            span = min(span, max(now_s - self._observed_from_s, _MIN_RATE_SPAN_S))
-        if math.isnan(forecast_tokens):  # demand unknown (cold start): the layers plan for all
-            return forecast_tokens
-        rate = self.recent_tokens(now_s, span) / span
-        demand = max(forecast_tokens, rate * horizon_s)
-        if now_s < self._pressure_until_s:
-            demand *= 1.0 + self.pressure_boost_frac
-        return demand
+        span = observed_rate_span_s(
+            self.cfg.tp.window_s, now_s, self._observed_from_s, _MIN_RATE_SPAN_S
+        )
+        return planning_demand_tokens(
+            forecast_tokens,
+            self.recent_tokens(now_s, span),
+            span,
+            horizon_s,
+            self.pressure_boost_frac if self._guard.boosted(now_s) else 0.0,
+        )
 
     def recent_tokens(self, now_s: float, span_s: float) -> float:
         """Tokens of jobs finished in the last ``span_s`` seconds."""
@@ -232,13 +242,14 @@ class Daemon:
 
     # --- decisions that need the profile ---------------------------------------------------
     def _decide_clock(self, tp: int, job_class, temp_offset_k: float) -> int:
-        if self.status.safe_mode:  # thermal limits outrank DVFS and every override
-            return self.clock_map.applied_mhz[0]
-        if self.overrides.clock_mhz is not None:
-            return self.snap(self.overrides.clock_mhz)
-        if self.policy.dvfs == "fixed":
-            return self.fixed_clock_mhz
-        return self.dvfs.clock_for(tp, job_class, temp_offset_k)
+        override = self.overrides.clock_mhz
+        return job_clock_mhz(
+            safe_mode=self.safe_mode_holds(),
+            lowest_mhz=self.clock_map.applied_mhz[0],
+            override_mhz=None if override is None else self.snap(override),
+            fixed_mhz=self.fixed_clock_mhz if self.policy.dvfs == "fixed" else None,
+            dvfs_mhz=lambda: self.dvfs.clock_for(tp, job_class, temp_offset_k),
+        )
 
     def snap(self, clock_mhz: float) -> int:
         """A requested clock -> the highest supported clock not above it."""
@@ -626,32 +637,28 @@ class Daemon:
                 self._gpus[g].set_locked_clocks_mhz(self.min_clock_mhz, self.min_clock_mhz)
         self._record("switch", {"pool": pool_id}, {"stopped": True})
 
-    def apply_overrides_now(self) -> None:
-        """Apply changed cooling overrides at once instead of at the next cooling decision."""
-        self._apply_cooling(self._supply_c, self._airflow_m3s, "operator override")
-        self._record(
-            "override",
-            {"overrides": self.overrides.__dict__.copy()},
-            {"supply_c": self._supply_c, "airflow_m3s": self._airflow_m3s},
-        )
-
     # --- cooling (30 s) --------------------------------------------------------------------
     def _apply_cooling(self, supply_c: float, airflow_m3s: float, reason: str) -> None:
-        lim = self.cfg.limits
-        now = self.clock.now_s() if self._has_loop() else 0.0
-        if now < self._safe_until_s:
-            supply_c, airflow_m3s, _reason = lim.supply_min_c, lim.airflow_max_m3s, "safe mode"
-        else:
-            if self.overrides.supply_c is not None:
-                supply_c = self.overrides.supply_c
-            if self.overrides.airflow_m3s is not None:
-                airflow_m3s = self.overrides.airflow_m3s
-        supply_c = float(np.clip(supply_c, lim.supply_min_c, lim.supply_max_c))
-        airflow_m3s = float(np.clip(airflow_m3s, lim.airflow_min_m3s, lim.airflow_max_m3s))
+        supply_c, airflow_m3s = setpoint_to_write(
+            supply_c,
+            airflow_m3s,
+            self._cooling_limits,
+            safe_mode=self.safe_mode_holds(),
+            override_supply_c=self.overrides.supply_c,
+            override_airflow_m3s=self.overrides.airflow_m3s,
+        )
         try:
             self.a.cooling.write_setpoints(supply_c, airflow_m3s)
             self.a.cooling.heartbeat()
         except CoolingUnitError as e:
+            if self.status.cooling_unit_error is None:  # once per outage, not every decision
+                log.warning(
+                    "cooling unit: %s; its last setpoints stay in force (a unit with a BMS "
+                    "timeout returns to local control after it); retrying at every cooling "
+                    "decision",
+                    e,
+                )
+            self.status.cooling_unit_error = str(e)
             self._record(
                 "cooling",
                 {},
@@ -660,6 +667,11 @@ class Daemon:
                 reason=f"cooling unit: {e}",
             )
             return
+        if self.status.cooling_unit_error is not None:
+            log.warning(
+                "cooling unit answers again: %.4g C / %.4g m3/s written", supply_c, airflow_m3s
+            )
+            self.status.cooling_unit_error = None
         self._supply_c, self._airflow_m3s = supply_c, airflow_m3s
         self.status.supply_c, self.status.airflow_m3s = supply_c, airflow_m3s
 
@@ -778,10 +790,11 @@ class Daemon:
                     "safety", {}, {"safe_mode": False}, reason="temperatures back in range"
                 )
             await self._queue_guard(now)
-            on = np.repeat(np.array(self.active_servers, dtype=bool), self.gpus_per_server)
-            hot = float(temps[on].max()) if on.any() else -math.inf
-            if hot > lim.gpu_hard_max_c:
-                self._enter_safe_mode(now, f"GPU at {hot:.1f} C > hard limit {lim.gpu_hard_max_c}")
+            trip = hard_limit_trip(
+                temps, np.array(self.active_servers), self.gpus_per_server, lim.gpu_hard_max_c
+            )
+            if trip is not None:
+                self._enter_safe_mode(now, trip)
 
     async def _pool_waiting(self) -> tuple[float, int]:
         """(jobs waiting in the ready pools, number of those pools) from the serving adapter."""
@@ -798,7 +811,7 @@ class Daemon:
         """Raise / lower every pool's clock floor with the queues (per-job DVFS policies)."""
         if self._boost_params is None:
             return
-        if self.status.safe_mode or self.overrides.clock_mhz is not None or not n_pools:
+        if self.safe_mode_holds() or self.overrides.clock_mhz is not None or not n_pools:
             self._boost = BoostState()
             self.jobs.set_clock_floor(None)
             return
@@ -839,22 +852,25 @@ class Daemon:
         self._queue_boost(now, waiting, n_pools)
         if self.policy.sizing != "forecast" and self.policy.tp != "milp":
             return
-        if not n_pools:
+        g = decide_queue_guard(
+            self._guard,
+            waiting,
+            n_pools,
+            now,
+            waiting_per_pool=self.cfg.sizing.queue_guard_waiting_per_pool,
+            hold_s=self.cfg.tp.window_s,
+            switching=self._switch_lock.locked(),
+        )
+        self._guard = g.state
+        if not g.fired:
             return
-        limit = self.cfg.sizing.queue_guard_waiting_per_pool * n_pools
-        self._pressure_ticks = self._pressure_ticks + 1 if waiting > limit else 0
-        if self._pressure_ticks < 2 or self._switch_lock.locked():
-            return
-        self._pressure_ticks = 0
-        first = now >= self._pressure_until_s
-        self._pressure_until_s = now + self.cfg.tp.window_s
         self._record(
             "queue_guard",
-            {"waiting": waiting, "limit": limit, "pools": n_pools},
-            {"boost_frac": self.pressure_boost_frac, "until_s": self._pressure_until_s},
+            {"waiting": waiting, "limit": g.limit, "pools": n_pools},
+            {"boost_frac": self.pressure_boost_frac, "until_s": g.state.boost_until_s},
             reason="jobs queueing beyond the guard: re-planning with boosted demand",
         )
-        if not first:
+        if not g.replan:
             return
         if self.policy.sizing == "forecast":
             n = self._size()
@@ -878,9 +894,19 @@ class Daemon:
         await self.clock.sleep(self.server_wake_s)
         await self._window()
 
+    def safe_mode_holds(self) -> bool:
+        """True while safe mode is on and its hold time has not run out. Every decision and
+        view asks this, not the flag, which is cleared (and logged) at the next telemetry tick."""
+        if not self.status.safe_mode:
+            return False
+        try:
+            return self.clock.now_s() < self._safe_until_s
+        except RuntimeError:  # no running loop: trust the flag
+            return True
+
     def _enter_safe_mode(self, now: float, reason: str) -> None:
         first = now >= self._safe_until_s
-        self._safe_until_s = now + 120.0
+        self._safe_until_s = now + self.cfg.limits.safe_mode_hold_s
         self.status.safe_mode = True
         self._boost = BoostState()
         self.jobs.set_clock_floor(None)  # thermal limits outrank the queue boost
