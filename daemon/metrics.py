@@ -251,6 +251,12 @@ class DaemonCollector(Collector):
             value=1.0 if d.safe_mode_holds() else 0.0,
         )
         yield GaugeMetricFamily(
+            PREFIX + "cooling_unit_write_failing",
+            "1 while the last setpoint write to the cooling unit failed (its last accepted "
+            "setpoints stay in force)",
+            value=0.0 if st.cooling_unit_error is None else 1.0,
+        )
+        yield GaugeMetricFamily(
             PREFIX + "active_servers", "Servers kept on by sizing", value=float(st.active_servers)
         )
         pools = GaugeMetricFamily(PREFIX + "pools", "Serving pools by TP degree", labels=["tp"])

@@ -416,6 +416,7 @@ def test_a_cooling_unit_lost_while_running_is_logged_once_and_shown_in_status(li
             s = c.get("/status").json()
             assert s["cooling_unit_error"] == why
             assert s["setpoints"] == before  # what the unit last accepted, not what was asked
+            assert "coolserve_cooling_unit_write_failing 1.0" in c.get("/metrics").text
         finally:
             unit.write_setpoints = write
         d._apply_cooling(22.0, 2.0, "test")
@@ -424,6 +425,7 @@ def test_a_cooling_unit_lost_while_running_is_logged_once_and_shown_in_status(li
         "supply_c": 22.0,
         "airflow_m3s": 2.0,
     }
+    assert "coolserve_cooling_unit_write_failing 0.0" in c.get("/metrics").text
     msgs = [r.getMessage() for r in caplog.records if r.name == "coolserve.daemon"]
     assert sum(why in m for m in msgs) == 1, msgs  # once per outage, not per decision
     assert sum("answers again" in m for m in msgs) == 1, msgs

@@ -89,6 +89,7 @@ def test_every_series_has_prefix_and_base_unit(rt):
             "coolserve_lane_pools",
             "coolserve_pool_jobs_in_flight",
             "coolserve_safe_mode",
+            "coolserve_cooling_unit_write_failing",
             "coolserve_daemon_started",
             "coolserve_gpu_throttled",
             "coolserve_override_active",
