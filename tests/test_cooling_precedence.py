@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from daemon.controllers.cooling_precedence import CoolingLimits, setpoint_to_write
+from daemon.config import LimitsConfig
+from daemon.controllers.cooling_precedence import setpoint_to_write
 
-LIM = CoolingLimits(supply_min_c=18.0, supply_max_c=27.0, airflow_min_m3s=0.9, airflow_max_m3s=3.0)
+LIM = LimitsConfig(supply_min_c=18.0, supply_max_c=27.0, airflow_min_m3s=0.9, airflow_max_m3s=3.0)
 
 
 def test_the_controllers_proposal_within_the_limits_is_written_as_is() -> None:

@@ -9,21 +9,13 @@ every override.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-
-@dataclass(frozen=True)
-class CoolingLimits:
-    supply_min_c: float
-    supply_max_c: float
-    airflow_min_m3s: float
-    airflow_max_m3s: float
+from daemon.config import LimitsConfig
 
 
 def setpoint_to_write(
     supply_c: float,
     airflow_m3s: float,
-    limits: CoolingLimits,
+    limits: LimitsConfig,
     *,
     safe_mode: bool,
     override_supply_c: float | None = None,

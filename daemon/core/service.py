@@ -31,7 +31,7 @@ from adapters.serving.base import PoolSpec, ServingBackend, ServingError
 from daemon.config import CoolserveConfig
 from daemon.controllers.clock_map import build_clock_map, snap_down_mhz
 from daemon.controllers.clock_precedence import job_clock_mhz
-from daemon.controllers.cooling_precedence import CoolingLimits, setpoint_to_write
+from daemon.controllers.cooling_precedence import setpoint_to_write
 from daemon.controllers.planning_demand import observed_rate_span_s, planning_demand_tokens
 from daemon.controllers.queue_boost import (
     BoostState,
@@ -193,10 +193,6 @@ class Daemon:
         self._switch_lock = asyncio.Lock()
         self._tasks: list[asyncio.Task] = []
         self._safe_until_s = -math.inf
-        lim = cfg.limits
-        self._cooling_limits = CoolingLimits(
-            lim.supply_min_c, lim.supply_max_c, lim.airflow_min_m3s, lim.airflow_max_m3s
-        )
         self._supply_c = cfg.limits.supply_min_c
         self._airflow_m3s = cfg.limits.airflow_max_m3s
         self._cooling_ctl: Any = None
@@ -642,7 +638,7 @@ class Daemon:
         supply_c, airflow_m3s = setpoint_to_write(
             supply_c,
             airflow_m3s,
-            self._cooling_limits,
+            self.cfg.limits,
             safe_mode=self.safe_mode_holds(),
             override_supply_c=self.overrides.supply_c,
             override_airflow_m3s=self.overrides.airflow_m3s,
