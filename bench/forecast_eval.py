@@ -115,7 +115,7 @@ def _select(series, args) -> dict:
     }
 
 
-BLEND_WEIGHTS = (0.0, 0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.7, 1.0)
+BLEND_WEIGHTS = (0.0, 0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.8, 1.0)
 
 
 def _blend(series, args) -> dict:
@@ -141,8 +141,11 @@ def _blend(series, args) -> dict:
         m = train_lstm(src, hyper, cfg, train_end=fe * hyper.sub_steps if fine else fe)
         tg = np.arange(fe, fe + block)
         lstm = lstm_predictions(m, series, tg, src if fine else None)
-        b = fit_blend(y, gap, series.t_start_s, series.step_s, fe, kind=args.blend_kind)
-        ridge = b.ridge.predict(y, gap, series.t_start_s, series.step_s, tg)
+        b = fit_blend(
+            y, gap, series.t_start_s, series.step_s, fe, kind=args.blend_kind,
+            input_series=src if fine else None,
+        )  # fmt: skip
+        ridge = b.ridge_forecast(series, tg, src if fine else None)
         for w in BLEND_WEIGHTS:
             p = lstm if w == 0 else ridge if w == 1 else (lstm ** (1 - w)) * ridge**w
             per_w[w].append(score(y[tg], p, ~gap[tg]))
@@ -160,6 +163,7 @@ def _blend(series, args) -> dict:
     return {
         "mode": "blend",
         "blend_kind": args.blend_kind,
+        "ridge_kind_fitted": b.info["kind"],
         "hyper": {k: v for k, v in hyper.__dict__.items()},
         "n_seeds": args.n_seeds,
         "fold_ends": fold_ends,
@@ -202,7 +206,7 @@ def _protocols(series, args) -> dict:
     ):
         preds, _ = baseline_predictions(s30, split, te)
         alone = lstm_predictions(model, s30, te, inp, blend=False)
-        preds = {"lstm": apply_blend(model, s30, te, alone), "lstm_alone": alone, **preds}
+        preds = {"lstm": apply_blend(model, s30, te, alone, inp), "lstm_alone": alone, **preds}
         out[name] = {k: score(y, p, mask) for k, p in preds.items() if k != "seasonal_naive"}
     return out
 
@@ -365,7 +369,10 @@ def main() -> int:
     )
     ap.add_argument("--pool", nargs="*", default=[], help="extra ServeGen models to train on")
     ap.add_argument(
-        "--blend-kind", choices=["seasonal", "plain"], default="seasonal", help="blend mode: ridge"
+        "--blend-kind",
+        choices=["fine", "seasonal", "plain"],
+        default="fine",
+        help="blend mode: ridge",
     )
     ap.add_argument("--refit", action="store_true", help="refit on train + val (seeds mode)")
     ap.add_argument("--variants", default=None, help='select mode: JSON [{"hyper":{},"cfg":{}}]')

@@ -13,6 +13,7 @@ from daemon.forecast.baselines import RidgeAR, fit_ridge_select
 from daemon.forecast.blend import (
     BLEND_KINDS,
     DEFAULT_RIDGE_WEIGHT,
+    FINE_RIDGE_WEIGHT,
     PLAIN_RIDGE_WEIGHT,
     RidgeBlend,
     fit_blend,
@@ -128,6 +129,7 @@ def test_cli_default_weight_is_the_library_default() -> None:
 
     assert forecast.DEFAULT_RIDGE_WEIGHT == DEFAULT_RIDGE_WEIGHT
     assert forecast.PLAIN_RIDGE_WEIGHT == PLAIN_RIDGE_WEIGHT
+    assert forecast.FINE_RIDGE_WEIGHT == FINE_RIDGE_WEIGHT
     assert forecast.BLEND_KINDS == BLEND_KINDS
 
 
@@ -220,6 +222,7 @@ def test_shipped_model_carries_its_blend() -> None:
     if not DEFAULT_MODEL.exists():
         pytest.skip("no shipped default model")
     m, meta = load_runtime_model(DEFAULT_MODEL)
-    assert m.blend is not None and m.blend.weight == DEFAULT_RIDGE_WEIGHT
+    assert m.blend is not None and m.blend.fine and m.blend.weight == FINE_RIDGE_WEIGHT
     assert meta["ridge_blend"]["info"]["step_s"] == meta["step_s"]
+    assert m.blend.ridge.sub_steps == m.hyper.sub_steps
     assert model_paths(DEFAULT_MODEL)[1].exists()

@@ -18,7 +18,8 @@ DEFAULT_OUT = "runs/forecast/lstm_30min.json"
 # = daemon.forecast.blend's constants (not imported at start: the CLI starts without numpy)
 DEFAULT_RIDGE_WEIGHT = 0.45
 PLAIN_RIDGE_WEIGHT = 0.3
-BLEND_KINDS = ("seasonal", "plain")
+FINE_RIDGE_WEIGHT = 0.6
+BLEND_KINDS = ("fine", "seasonal", "plain")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -76,16 +77,18 @@ def register(sub: argparse._SubParsersAction) -> None:
             type=float,
             default=None,
             help="weight of a ridge AR fitted on the training range in the geometric blend "
-            f"with the LSTM (default: {DEFAULT_RIDGE_WEIGHT:g} for the seasonal ridge, "
-            f"{PLAIN_RIDGE_WEIGHT:g} for the plain one, chosen by rolling validation folds; "
-            "0: the LSTM alone)",
+            f"with the LSTM (default: {FINE_RIDGE_WEIGHT:g} for the fine ridge, "
+            f"{DEFAULT_RIDGE_WEIGHT:g} for the seasonal one, {PLAIN_RIDGE_WEIGHT:g} for the plain "
+            "one, chosen by rolling validation folds; 0: the LSTM alone)",
         )
         q.add_argument(
             "--ridge-blend-kind",
             choices=list(BLEND_KINDS),
-            default="seasonal",
-            help="the blend's ridge: seasonal (4 lags, time of day, the levels a day back; "
-            "default) or plain (the ridge baseline's model)",
+            default="fine",
+            help="the blend's ridge: fine (the seasonal ridge read at the LSTM's finer input "
+            "step, with the last step's shape; default, seasonal when the input step is not "
+            "finer), seasonal (4 lags, time of day, the levels a day back) or plain (the ridge "
+            "baseline's model)",
         )
         q.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -96,6 +99,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--all", action="store_true", help="train on the whole series (no held-out test tail)"
     )
     t.set_defaults(func=run_train)
+    b = fsub.add_parser(
+        "reblend",
+        help="refit the ridge blend of a trained model on its own training range (the LSTM "
+        "weights are kept) and score it",
+    )
+    common(b)
+    b.add_argument("--model", required=True, metavar="PATH", help="the trained model")
+    b.add_argument("--model-out", default=None, metavar="PATH", help="default: --model")
+    b.set_defaults(func=run_reblend)
     e = fsub.add_parser("eval", help="score a model against the baselines on the held-out tail")
     common(e)
     e.add_argument("--model", default=None, metavar="PATH", help="model (default: configured)")
@@ -174,8 +186,9 @@ def _train(args, series, step_s, lookback, features, train_end):
         raise CommandError(f"cannot train: {e}") from None
 
 
-def _attach_blend(args: argparse.Namespace, model, series, train_end: int) -> None:
-    """Fit the ridge blend on the first ``train_end`` steps of ``series`` (the forecast step)."""
+def _attach_blend(args: argparse.Namespace, model, series, inp, train_end: int) -> None:
+    """Fit the ridge blend on the first ``train_end`` steps of ``series`` (the forecast step);
+    a fine ridge reads ``inp``, the model's input series."""
     from daemon.forecast.blend import fit_blend
 
     w = args.ridge_blend_weight
@@ -191,9 +204,56 @@ def _attach_blend(args: argparse.Namespace, model, series, train_end: int) -> No
             train_end,
             w,
             kind=args.ridge_blend_kind,
+            input_series=inp if model.hyper.sub_steps > 1 else None,
         )
     except ValueError as e:
         raise CommandError(f"cannot fit the ridge blend: {e}") from None
+
+
+def run_reblend(args: argparse.Namespace) -> int:
+    """Refit the blend of ``--model`` on the steps before its ``training.train_end_s``."""
+    from daemon.cli import print_json
+    from daemon.forecast.evaluate import chronological_split, evaluate
+    from daemon.forecast.model_file import ModelFileError, load_model, save_model
+
+    _, step_s, _ = _settings(args)
+    try:
+        model, meta = load_model(args.model, step_s)
+    except ModelFileError as e:
+        raise CommandError(str(e)) from None
+    series = _load(args, step_s)
+    inp = _load(args, model.hyper.in_step_s) if model.hyper.sub_steps > 1 else series
+    training = dict(meta.get("training", {}))
+    if training.get("series", {}).get("source") != inp.source:
+        raise CommandError(
+            f"forecast model {args.model} was trained on {training.get('series', {}).get('source')}"
+            f", not on {inp.source}: refit its blend on the data it was trained on"
+        )
+    if "train_end_s" not in training:
+        raise CommandError(f"forecast model {args.model} does not record its training range")
+    train_end = round((float(training["train_end_s"]) - series.t0_s) / step_s)
+    _attach_blend(args, model, series, inp, train_end)
+    training["args"] = {
+        **training.get("args", {}),
+        "ridge_blend_weight": args.ridge_blend_weight,
+        "ridge_blend_kind": args.ridge_blend_kind,
+    }
+    split = chronological_split(len(series))
+    held_out = bool(training.get("held_out_test")) and train_end <= split.train_end
+    metrics = evaluate(series, model, split, inp) if held_out else {}
+    model.info = training  # save_model writes the model's own training record
+    out = save_model(args.model_out or args.model, model, None, metrics)
+    result = {
+        "model": str(out),
+        "blend": model.blend.info if model.blend else None,
+        "lstm_ridge_blend_weight": model.blend.weight if model.blend else 0.0,
+        **{k: metrics[k] for k in ("lstm", "lstm_alone", "blend_ridge") if k in metrics},
+    }
+    if args.json:
+        print_json(result)
+    else:
+        print(f"wrote {out} (blend weight {result['lstm_ridge_blend_weight']:g})")
+    return 0
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -208,7 +268,7 @@ def run_train(args: argparse.Namespace) -> int:
     split = chronological_split(len(series))
     train_end = len(inp) if args.all else input_train_end(series, split, inp)
     model = _train(args, inp, step_s, _lookback(args, fc, in_step), features, train_end)
-    _attach_blend(args, model, series, len(series) if args.all else split.train_end)
+    _attach_blend(args, model, series, inp, len(series) if args.all else split.train_end)
     training = {
         "series": inp.summary(),
         "train_steps": train_end,
@@ -295,7 +355,7 @@ def run_eval(args: argparse.Namespace) -> int:
         in_step, inp = _input_series(args, fc, step_s, features)
         end = input_train_end(series, split, inp)
         model = _train(args, inp, step_s, _lookback(args, fc, in_step), features, end)
-        _attach_blend(args, model, series, split.train_end)
+        _attach_blend(args, model, series, inp, split.train_end)
         note.update({"model": "trained in this run", "train_wall_s": model.info["train_wall_s"]})
     if not fc.ridge_blend:
         model.blend = None  # forecaster.ridge_blend: false — score the LSTM as the daemon runs it

@@ -33,6 +33,19 @@ def seasonal_naive_predict(
 SEASONAL_FEATURES = 3  # features a seasonal ridge adds (see RidgeAR)
 
 
+def standardized_ridge(
+    X: np.ndarray, y: np.ndarray, alpha: float
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """Ridge of ``y`` on the z-scored columns of ``X``: (coef, intercept, mu, sd); the
+    prediction is ``((X - mu) / sd) @ coef + intercept``."""
+    mu = X.mean(axis=0)
+    sd = X.std(axis=0) + 1e-9
+    Z = (X - mu) / sd
+    ym = y.mean()
+    coef = np.linalg.solve(Z.T @ Z + alpha * np.eye(Z.shape[1]), Z.T @ (y - ym))
+    return coef, float(ym), mu, sd
+
+
 @dataclass
 class RidgeAR:
     """Ridge regression of the next log-difference on the last ``lags`` log-differences.
@@ -117,14 +130,9 @@ class RidgeAR:
         if len(targets) < 2:
             raise ValueError(f"ridge AR needs at least 2 valid targets, got {len(targets)}")
         X, last = self._design(total, gap, t_start_s, step_s, targets)
-        y = np.log1p(total[targets]) - last
-        self.mu = X.mean(axis=0)
-        self.sd = X.std(axis=0) + 1e-9
-        Z = (X - self.mu) / self.sd
-        ym = y.mean()
-        A = Z.T @ Z + self.alpha * np.eye(Z.shape[1])
-        self.coef = np.linalg.solve(A, Z.T @ (y - ym))
-        self.intercept = float(ym)
+        self.coef, self.intercept, self.mu, self.sd = standardized_ridge(
+            X, np.log1p(total[targets]) - last, self.alpha
+        )
         return self
 
     def predict(

@@ -89,19 +89,22 @@ def lstm_predictions(
             raise ValueError("input series does not cover the target steps")
         inp = input_series
         p = model.predict_totals(level_logs(inp), inp.gap, inp.t0_s, origins)
-    return apply_blend(model, series, targets, p) if blend else p
+    return apply_blend(model, series, targets, p, input_series) if blend else p
 
 
 def apply_blend(
-    model: TrainedLstm | NumpyLstm, series: TokenSeries, targets: np.ndarray, lstm: np.ndarray
+    model: TrainedLstm | NumpyLstm,
+    series: TokenSeries,
+    targets: np.ndarray,
+    lstm: np.ndarray,
+    input_series: TokenSeries | None = None,
 ) -> np.ndarray:
     """The LSTM forecasts ``lstm`` of ``targets`` blended with the model's ridge (as is, when
-    the model carries no blend)."""
+    the model carries no blend). A fine ridge reads ``input_series``."""
     b = model.blend
     if b is None:
         return lstm
-    r = b.ridge.predict(series.total_tokens, series.gap, series.t_start_s, series.step_s, targets)
-    return b.combine(lstm, r)
+    return b.combine(lstm, b.ridge_forecast(series, targets, input_series))
 
 
 def input_train_end(series: TokenSeries, split: Split, input_series: TokenSeries) -> int:
@@ -132,9 +135,7 @@ def evaluate(
         if b is None:
             lstm = {"lstm": alone}
         else:  # the blend, and each part alone for transparency
-            r = b.ridge.predict(
-                series.total_tokens, series.gap, series.t_start_s, series.step_s, te
-            )
+            r = b.ridge_forecast(series, te, input_series)
             lstm = {"lstm": b.combine(alone, r), "lstm_alone": alone, "blend_ridge": r}
         preds = {**lstm, **preds}
     for name, p in preds.items():

@@ -57,6 +57,7 @@ from daemon.forecast.windows import raw_windows
 
 if TYPE_CHECKING:
     from daemon.forecast.blend import RidgeBlend
+    from daemon.forecast.fine_ridge import FineRidgeAR
     from daemon.forecast.lstm import TrainedLstm
 
 Source = Literal["lstm", "ridge", "persistence", "prior", "unknown"]
@@ -371,8 +372,9 @@ class Forecaster:
             if out is not None:
                 why = f"lstm ({self.model_note}; {l_valid} {unit} of history)"
                 blend = self.model.blend if cfg.ridge_blend else None
-                if blend is not None:
-                    out, why = self._blend(blend, out, why, k0, ctx + gen, gap, n_ahead)
+                if blend is not None:  # a fine ridge reads the LSTM's input steps
+                    hist = (lk0, lctx + lgen, lgap) if blend.fine else (k0, ctx + gen, gap)
+                    out, why = self._blend(blend, out, why, *hist, n_ahead)
                 return out, "lstm", why
             reasons.append("lstm output was not finite and non-negative")
         if cfg.fallback == "ridge":
@@ -408,14 +410,18 @@ class Forecaster:
         gap: np.ndarray,
         n_ahead: int,
     ) -> tuple[list[float], str]:
-        """The LSTM roll-out blended with the model's ridge, and the reason extended."""
+        """The LSTM roll-out blended with the model's ridge, and the reason extended.
+
+        ``k0`` and the arrays are at the forecast step, or at the input step for a fine ridge."""
         need = blend.ridge.min_history_steps
+        unit = f"{self._in_step_s:g} s input steps" if blend.fine else "steps"
         if len(gap) < need:
-            return lstm, why + f", ridge blend waits for {need} steps of history (have {len(gap)})"
-        r = self._rollout(blend.ridge, k0, total, gap, n_ahead)
+            return lstm, why + f", ridge blend waits for {need} {unit} of history (have {len(gap)})"
+        step, sub = (self._in_step_s, self._sub) if blend.fine else (None, 1)
+        r = self._rollout(blend.ridge, k0, total, gap, n_ahead, step, sub)
         if r is None:
             return lstm, why + ", ridge blend skipped (ridge output not finite)"
-        kind = "seasonal " if blend.ridge.season_steps else ""
+        kind = "fine seasonal " if blend.fine else "seasonal " if blend.ridge.season_steps else ""
         out = [float(v) for v in blend.combine(lstm, r)]
         return out, why + f", blended with the model's {kind}ridge AR (weight {blend.weight:g})"
 
@@ -484,14 +490,24 @@ class Forecaster:
         return self._rollout(self._ridge, k0, total, gap, n_ahead)
 
     def _rollout(
-        self, ridge: RidgeAR, k0: int, total: np.ndarray, gap: np.ndarray, n_ahead: int
+        self,
+        ridge: RidgeAR | FineRidgeAR,
+        k0: int,
+        total: np.ndarray,
+        gap: np.ndarray,
+        n_ahead: int,
+        step_s: float | None = None,
+        sub: int = 1,
     ) -> list[float] | None:
-        """``ridge``'s forecasts of the next ``n_ahead`` steps, each fed back as history."""
-        step = self.cfg.step_s
+        """``ridge``'s forecasts of the next ``n_ahead`` steps, each fed back as history.
+
+        The arrays are at ``step_s`` (default the forecast step); a fine ridge reads input
+        steps (``sub`` per forecast step) and each forecast is fed back as ``sub`` equal ones."""
+        step = self.cfg.step_s if step_s is None else step_s
         n = len(total)
         if n == 0 or gap.all():
             return None
-        t_start = (k0 + np.arange(n + n_ahead)) * step + self.cfg.tod_offset_s
+        t_start = (k0 + np.arange(n + sub * n_ahead + 1)) * step + self.cfg.tod_offset_s
         tot, g, out = total.copy(), gap.copy(), []
         try:
             for _ in range(max(n_ahead, 0)):
@@ -499,7 +515,8 @@ class Forecaster:
                 if not math.isfinite(p) or p < 0:
                     return None
                 out.append(p)
-                tot, g = np.append(tot, p), np.append(g, False)
+                tot = np.append(tot, np.full(sub, p / sub))
+                g = np.append(g, np.zeros(sub, dtype=bool))
         except (ValueError, np.linalg.LinAlgError):
             return None
         return out

@@ -177,15 +177,22 @@ def _open(
     return meta, meta_p, w_p
 
 
-def _blend_of(meta: dict[str, Any], meta_p: Path) -> RidgeBlend | None:
-    """The optional ``ridge_blend`` block (see daemon/forecast/blend.py)."""
+def _blend_of(meta: dict[str, Any], meta_p: Path, sub_steps: int) -> RidgeBlend | None:
+    """The optional ``ridge_blend`` block (see daemon/forecast/blend.py); a fine ridge must
+    read the model's own input step (``sub_steps`` input steps per forecast step)."""
     d = meta.get("ridge_blend")
     if d is None:
         return None
     try:
-        return RidgeBlend.from_json(d)
+        b = RidgeBlend.from_json(d)
     except (KeyError, TypeError, ValueError) as e:
         raise ModelFileError(f"forecast model {meta_p}: bad ridge_blend block: {e}") from None
+    if b.fine and b.ridge.sub_steps != sub_steps:
+        raise ModelFileError(
+            f"forecast model {meta_p}: its fine ridge blend reads {b.ridge.sub_steps} input steps "
+            f"per step, the model {sub_steps}"
+        )
+    return b
 
 
 def _hyper_of(meta: dict[str, Any]) -> tuple[LstmHyper, Scaler, int]:
@@ -235,7 +242,7 @@ def load_model(
             f"forecast model {meta_p} is inconsistent with its weights: {e}"
         ) from None
     trained = TrainedLstm(hyper, scaler, models, dict(meta.get("training", {})))
-    trained.blend = _blend_of(meta, meta_p)
+    trained.blend = _blend_of(meta, meta_p, hyper.sub_steps)
     return trained, meta
 
 
@@ -258,5 +265,5 @@ def load_runtime_model(
             f"forecast model {meta_p} is inconsistent with its weights: {e}"
         ) from None
     model.info = dict(meta.get("training", {}))
-    model.blend = _blend_of(meta, meta_p)
+    model.blend = _blend_of(meta, meta_p, hyper.sub_steps)
     return model, meta
