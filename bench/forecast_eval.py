@@ -134,18 +134,18 @@ def _blend(series, args) -> dict:
     fold_ends = [end - 3 * block, end - 2 * block, end - block]
     fine = hyper.sub_steps > 1
     src = load_series(CSV, hyper.in_step_s, args.model_name) if fine else series
+    inp = src if fine else None  # the LSTM's (and a fine ridge's) finer input series
     cfg = TrainConfig(seeds=tuple(range(args.n_seeds)), threads=args.threads)
     y, gap = series.total_tokens, series.gap
     per_w: dict[float, list[dict[str, float]]] = {w: [] for w in BLEND_WEIGHTS}
     for fe in fold_ends:
         m = train_lstm(src, hyper, cfg, train_end=fe * hyper.sub_steps if fine else fe)
         tg = np.arange(fe, fe + block)
-        lstm = lstm_predictions(m, series, tg, src if fine else None)
+        lstm = lstm_predictions(m, series, tg, inp)
         b = fit_blend(
-            y, gap, series.t_start_s, series.step_s, fe, kind=args.blend_kind,
-            input_series=src if fine else None,
-        )  # fmt: skip
-        ridge = b.ridge_forecast(series, tg, src if fine else None)
+            y, gap, series.t_start_s, series.step_s, fe, kind=args.blend_kind, input_series=inp
+        )
+        ridge = b.ridge_forecast(series, tg, inp)
         for w in BLEND_WEIGHTS:
             p = lstm if w == 0 else ridge if w == 1 else (lstm ** (1 - w)) * ridge**w
             per_w[w].append(score(y[tg], p, ~gap[tg]))

@@ -14,14 +14,13 @@ from daemon.forecast.blend import (
     DEFAULT_RIDGE_WEIGHT,
     FINE_RIDGE_WEIGHT,
     fit_blend,
-    step_origins,
 )
 from daemon.forecast.evaluate import chronological_split, evaluate, lstm_predictions
 from daemon.forecast.fine_ridge import FineRidgeAR
 from daemon.forecast.forecaster import Forecaster
 from daemon.forecast.metrics import mape_pct
 from daemon.forecast.model_file import ModelFileError, load_model, load_runtime_model, save_model
-from daemon.forecast.series import TokenSeries, aggregate
+from daemon.forecast.series import TokenSeries, aggregate, step_origins
 from tests.test_forecast_fine_input import fine_series, tiny_fine_model
 
 IN_S = 600.0

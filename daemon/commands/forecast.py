@@ -224,10 +224,11 @@ def run_reblend(args: argparse.Namespace) -> int:
     series = _load(args, step_s)
     inp = _load(args, model.hyper.in_step_s) if model.hyper.sub_steps > 1 else series
     training = dict(meta.get("training", {}))
-    if training.get("series", {}).get("source") != inp.source:
+    trained_on = training.get("series", {}).get("source")
+    if trained_on != inp.source:
         raise CommandError(
-            f"forecast model {args.model} was trained on {training.get('series', {}).get('source')}"
-            f", not on {inp.source}: refit its blend on the data it was trained on"
+            f"forecast model {args.model} was trained on {trained_on}, not on {inp.source}: "
+            "refit its blend on the data it was trained on"
         )
     if "train_end_s" not in training:
         raise CommandError(f"forecast model {args.model} does not record its training range")

@@ -26,7 +26,7 @@ import numpy as np
 
 from daemon.forecast.baselines import RidgeAR, fit_ridge_select
 from daemon.forecast.fine_ridge import FineRidgeAR
-from daemon.forecast.series import TokenSeries
+from daemon.forecast.series import TokenSeries, step_origins
 
 DAY_S = 86400.0
 DEFAULT_RIDGE_WEIGHT = 0.45  # with the seasonal ridge
@@ -185,10 +185,3 @@ def fit_blend(
         info = {"kind": kind, **sel}
     info.update({"train_targets": train_end - 1, "step_s": step_s})
     return RidgeBlend(weight, ridge, info)
-
-
-def step_origins(step_start_s: np.ndarray, input_series: TokenSeries) -> np.ndarray:
-    """Index in ``input_series`` of the input step that starts at each time (the origin of a
-    forecast of the step starting then)."""
-    t = np.asarray(step_start_s, dtype=float)
-    return np.round((t - input_series.t0_s) / input_series.step_s).astype(int)

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from daemon.forecast.lstm import TrainedLstm
     from daemon.forecast.lstm_numpy import NumpyLstm
 from daemon.forecast.metrics import score
-from daemon.forecast.series import DAY_S, TokenSeries
+from daemon.forecast.series import DAY_S, TokenSeries, step_origins
 
 
 @dataclass(frozen=True)
@@ -83,8 +83,7 @@ def lstm_predictions(
     else:
         if input_series is None or input_series.step_s != h.in_step_s:
             raise ValueError(f"this model reads a {h.in_step_s:g} s input series")
-        t = series.t0_s + np.asarray(targets) * series.step_s
-        origins = np.round((t - input_series.t0_s) / h.in_step_s).astype(int)
+        origins = step_origins(series.t0_s + np.asarray(targets) * series.step_s, input_series)
         if origins.min() < 1 or origins.max() + h.sub_steps > len(input_series):
             raise ValueError("input series does not cover the target steps")
         inp = input_series

@@ -140,6 +140,13 @@ def origin_window(filled_full: np.ndarray, gap: np.ndarray, t: int, length: int)
     return filled_full[idx]
 
 
+def step_origins(step_start_s: np.ndarray, input_series: TokenSeries) -> np.ndarray:
+    """Index in ``input_series`` of the input step that starts at each time (the origin of a
+    forecast of the step starting then)."""
+    t = np.asarray(step_start_s, dtype=float)
+    return np.round((t - input_series.t0_s) / input_series.step_s).astype(int)
+
+
 # ---------------------------------------------------------------------------------- readers
 
 
