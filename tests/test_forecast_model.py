@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from daemon.forecast.lstm import LstmHyper, TrainConfig, level_logs, train_lstm
 from daemon.forecast.model_file import ModelFileError, load_model, model_paths, save_model
@@ -65,6 +66,9 @@ def test_model_file_round_trip(tmp_path: Path) -> None:
     assert meta["format_version"] == 1 and meta["step_s"] == STEP_S
     assert meta["lookback_steps"] == 8 and meta["features"] == ["log_ctx", "log_gen"]
     assert set(meta["scaler"]) == {"x_mean", "x_std", "y_mean", "y_std"}
+    numerics = meta["training"]["numerics"]  # where the weights were computed
+    assert numerics["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert numerics["threads"] == 1 and numerics["cpu"] and isinstance(numerics["kernel_env"], dict)
     m2, _ = load_model(model_paths(out)[1], STEP_S, 8, ("log_ctx", "log_gen"))
     o = np.arange(120, 150)
     a = m.predict_totals(level_logs(s), s.gap, s.t0_s, o)

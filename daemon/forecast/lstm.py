@@ -21,6 +21,8 @@ trailing gap held at the last valid value) and gap targets are left out of the l
 
 from __future__ import annotations
 
+import os
+import platform
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -164,6 +166,33 @@ def step_totals(series: TokenSeries, sub_steps: int, origins: np.ndarray) -> np.
     return out
 
 
+# environment variables that pick the CPU kernels' instruction set (docs/predictors.md)
+_KERNEL_ENV = ("ATEN_CPU_CAPABILITY", "DNNL_MAX_CPU_ISA", "MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS")
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def training_numerics(threads: int) -> dict[str, object]:
+    """Where the weights were computed: the same command, seeds and torch give other weights on
+    a CPU with another instruction set (oneDNN / MKL pick their kernels by it), so a model file
+    records the CPU, torch's kernel capability, the thread count and any kernel override."""
+    return {
+        "cpu": _cpu_model(),
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "threads": threads,
+        "kernel_env": {k: os.environ[k] for k in _KERNEL_ENV if k in os.environ},
+    }
+
+
 def train_lstm(
     series: TokenSeries,
     hyper: LstmHyper,
@@ -273,6 +302,7 @@ def train_lstm(
         "seeds": per_seed,
         "ensemble_val_mape_pct": ens_val,
         "train_wall_s": time.monotonic() - t_start,
+        "numerics": training_numerics(cfg.threads),
         "config": {
             "epochs": cfg.epochs,
             "patience": cfg.patience,
