@@ -28,13 +28,14 @@ from typing import Any
 import numpy as np
 
 from adapters.serving.base import PoolState
+from daemon.classify.confusion import measured_confusion, sample_predicted
 from daemon.compose import Composition, StartupError
 from daemon.config import CoolserveConfig
 from daemon.core.demand import DemandHistory
 from daemon.core.job_path import NoPoolAvailable as CoreNoPool
 from daemon.core.policy import Policy
 from daemon.core.service import Daemon, ForecastFn
-from daemon.job_classes import JobClass, classify_tokens, combine_class, generated_class
+from daemon.job_classes import JobClass, combine_class, generated_class
 from daemon.metrics import Metrics, MetricsDecisionLog
 from daemon.profile import Profile, load_default_profile
 
@@ -141,8 +142,10 @@ class WorldStepper:
 
     With ``load`` (dry run, in-process serving): arrivals go through ``daemon.jobs.admit`` onto
     the simulated pools, finished jobs go back through ``jobs.finish`` / ``observe_finished``
-    and into the request metrics. Jobs are classified from their true tokens (an oracle
-    classifier: the dry run exercises the control loops, not the classifier).
+    and into the request metrics. A job's generated-length class is drawn from ``confusion``
+    (row-stochastic, true -> predicted: the configured classifier's measured confusion, as in
+    ``coolserve simulate``); its known context length then gives its class (``combine_class``).
+    ``confusion=None`` gives every job its true class (the oracle policy only).
     """
 
     def __init__(
@@ -152,12 +155,14 @@ class WorldStepper:
         metrics: Metrics,
         load: SyntheticLoad | None,
         dt_s: float = 1.0,
+        confusion: np.ndarray | None = None,
     ) -> None:
         self.daemon = daemon
         self.world = world
         self.metrics = metrics
         self.load = load
         self.dt_s = dt_s
+        self.confusion = confusion
         self._rng = np.random.default_rng(load.seed if load else 0)
         self._jobs: dict[int, tuple[str, JobClass, int, int]] = {}
         self._ids = itertools.count(1)
@@ -196,7 +201,10 @@ class WorldStepper:
         now = d.clock.now_s()
         for c, g in zip(ctx.astype(int), gen.astype(int), strict=True):
             c, g = min(int(c), ld.max_tokens), min(int(g), ld.max_tokens)
-            jc = classify_tokens(c, g, d.cfg.classes)
+            gen_cls = generated_class(g, d.cfg.classes)
+            if self.confusion is not None:
+                gen_cls = JobClass(sample_predicted(int(gen_cls), self.confusion, self._rng))
+            jc = combine_class(c, gen_cls, d.cfg.classes)
             j = next(self._ids)
             try:
                 adm = d.jobs.admit(j, jc, now, prompt_tokens=c)
@@ -258,7 +266,10 @@ class LiveRuntime:
         metrics: Metrics | None = None,
         forecast: ForecastFn | None = None,
         classifier: Any = None,
+        confusion: np.ndarray | None = None,
     ) -> None:
+        """``confusion``: the dry run's classifier errors (true -> predicted generated-length
+        class); default the configured classifier's measured confusion, none for the oracle."""
         self.cfg = composition.cfg
         self.policy = policy
         self.composition = composition
@@ -281,12 +292,15 @@ class LiveRuntime:
         self.metrics.attach(self.daemon)
         self.stepper: WorldStepper | None = None
         if composition.world is not None:
+            if dry_run and confusion is None and not policy.oracle:
+                confusion = measured_confusion(self.cfg.classifier)
             self.stepper = WorldStepper(
                 self.daemon,
                 composition.world,
                 self.metrics,
                 (load or SyntheticLoad()) if dry_run else None,
                 dt_s=stepper_dt_s,
+                confusion=None if policy.oracle else confusion,
             )
         self.run_proxy = run_proxy and not dry_run
         # the proxy's RequestClassifier; None: the configured one (cfg.classifier)

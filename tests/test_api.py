@@ -13,10 +13,12 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from daemon.api import create_api
+from daemon.classify.confusion import measured_confusion
 from daemon.compose import compose
 from daemon.config import config_from_mapping
 from daemon.core.policy import policy_by_name
@@ -184,6 +186,39 @@ def test_dry_run_clients_flow_through_the_job_path(live):
         by_id = {p["pool_id"]: p["lane"] for p in s["pools"]}
         assert all(by_id[p] == "long" for p in lanes["long_pools"])
     assert "coolserve_lane_pools{" in c.get("/metrics").text
+
+
+def _finished_by_class(metrics_text: str) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for cls, v in re.findall(
+        r'coolserve_requests_total\{class="(\w+)",pool="[^"]*"\} (\S+)', metrics_text
+    ):
+        out[cls] = out.get(cls, 0.0) + float(v)
+    return out
+
+
+def test_dry_run_jobs_get_the_classifiers_measured_confusion_never_the_truth():
+    cfg = config_from_mapping(CFG)
+    comp = compose(cfg, dry_run=True)
+    rt = LiveRuntime(comp.cfg, policy_by_name("coolserve"), comp, dry_run=True, forecast=_forecast)
+    assert np.array_equal(rt.stepper.confusion, measured_confusion(cfg.classifier))
+    oracle = LiveRuntime(comp.cfg, policy_by_name("oracle"), comp, dry_run=True, forecast=_forecast)
+    assert oracle.stepper.confusion is None  # only the oracle sees the true class
+    # a classifier that calls every job long: every synthetic job is then L, whatever its tokens
+    all_long = np.tile([0.0, 0.0, 1.0], (3, 1))
+    rt = LiveRuntime(
+        comp.cfg,
+        policy_by_name("coolserve"),
+        comp,
+        dry_run=True,
+        forecast=_forecast,
+        confusion=all_long,
+    )
+    with TestClient(create_api(rt)) as c:
+        for _ in range(300):
+            rt.stepper.step(0.5)
+        by_class = _finished_by_class(c.get("/metrics").text)
+    assert rt.stepper.finished > 0 and by_class == {"L": float(rt.stepper.finished)}
 
 
 def test_daemon_job_router_admits_onto_the_daemon_pools(live):

@@ -42,7 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--classifier",
         choices=["config", "length"],
         default="config",
-        help="proxy classifier: config (classifier section, daemon.classify) or the length rule",
+        help="proxy classifier: config (classifier section, daemon.classify) or the length rule; "
+        "a dry run's jobs get that classifier's measured confusion",
     )
     p.add_argument("--decision-log", metavar="FILE", default=None, help="JSON-lines log file")
     p.add_argument(
@@ -118,11 +119,13 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
     from daemon.api import create_api
     from daemon.live import LiveRuntime, SyntheticLoad
 
-    classifier = None
+    classifier = confusion = None
     if args.classifier == "length":
+        from daemon.classify.confusion import measured_confusion
         from daemon.proxy.classifier import LengthClassifier
 
         classifier = LengthClassifier(comp.cfg.proxy.expected_gen_tokens, comp.cfg.classes)
+        confusion = measured_confusion(comp.cfg.classifier.model_copy(update={"kind": "length"}))
     try:
         runtime = LiveRuntime(
             comp.cfg,
@@ -133,6 +136,7 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
             run_proxy=not args.no_proxy,
             decision_log_path=args.decision_log,
             classifier=classifier,
+            confusion=confusion,
         )
     except BaseException:
         await comp.aclose()
