@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import pkgutil
 import sys
 from collections.abc import Sequence
@@ -37,9 +38,31 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def print_json(obj: Any) -> None:
-    """Print one JSON object on one line (the last line of a --json command)."""
-    sys.stdout.write(json.dumps(obj, separators=(",", ":"), default=_json_default) + "\n")
+    """Print one JSON object on one line (the last line of a --json command); a value that is
+    not a finite number (NaN, ±inf: e.g. a latency of a class with no jobs) is ``null``, so the
+    line is strict JSON."""
+    text = json.dumps(_finite(obj), separators=(",", ":"), default=_json_default, allow_nan=False)
+    sys.stdout.write(text + "\n")
     sys.stdout.flush()
+
+
+def _finite(o: Any) -> Any:
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    try:
+        import numpy as np
+
+        if isinstance(o, np.ndarray):
+            return _finite(o.tolist())
+        if isinstance(o, np.floating):
+            return _finite(float(o))
+    except ImportError:  # pragma: no cover
+        pass
+    return o
 
 
 def _json_default(o: Any) -> Any:

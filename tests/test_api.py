@@ -67,6 +67,7 @@ def test_healthz_and_status(live):
     assert lim.supply_min_c <= sp["supply_c"] <= lim.supply_max_c
     assert lim.airflow_min_m3s <= sp["airflow_m3s"] <= lim.airflow_max_m3s
     assert s["forecast_source"] == "test-constant"
+    assert s["forecast"] is None  # a plain forecast function gives no account of itself
     assert s["safe_mode"] is False and s["loop_failures"] == {}
     assert s["overrides"] == {
         "supply_c": None,
@@ -74,6 +75,17 @@ def test_healthz_and_status(live):
         "clock_mhz": None,
         "servers": None,
     }
+
+
+def test_status_says_why_the_forecast_model_was_refused():
+    cfg = config_from_mapping({**CFG, "forecaster": {"lookback_steps": 8}})  # shipped: 144
+    comp = compose(cfg, dry_run=True)
+    rt = LiveRuntime(comp.cfg, policy_by_name("coolserve"), comp, dry_run=True)
+    with TestClient(create_api(rt)) as c:
+        fc = c.get("/status").json()["forecast"]
+    assert fc["model_loaded"] is False and fc["model"].startswith("model refused")
+    assert "lookback_steps is 144 in the model, 8" in fc["model"]
+    assert fc["active"] in {"unknown", "prior", "persistence", "ridge"} and fc["reason"]
 
 
 def test_decisions_tail_and_filter(live):

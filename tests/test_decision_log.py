@@ -50,3 +50,17 @@ def test_memory_only_tail():
         log.record(Decision(float(i), "dvfs", {"i": i}))
     assert [d.output["i"] for d in log.tail()] == [2, 3, 4]
     assert log.counts["dvfs"] == 5
+
+
+def test_a_live_log_appends_a_simulated_runs_log_starts_afresh(tmp_path):
+    p = tmp_path / "d.jsonl"
+    for _ in range(2):  # a daemon restarted: both runs' decisions kept
+        log = DecisionLog(p)
+        log.record(Decision(1.0, "sizing", {}, {}))
+        log.close()
+    assert len(list(read_decisions(p))) == 2
+    for _ in range(2):  # a simulated run written twice into one report directory: the last only
+        log = DecisionLog(p, append=False)
+        log.record(Decision(1.0, "cooling", {}, {}))
+        log.close()
+    assert [r["layer"] for r in read_decisions(p)] == ["cooling"]

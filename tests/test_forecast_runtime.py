@@ -89,10 +89,13 @@ def test_lstm_is_used_when_model_matches_and_history_suffices(tmp_path: Path) ->
     assert f3.source == "lstm" and f3.total_tokens > f.total_tokens
 
 
-def test_mismatched_or_missing_model_falls_back_and_says_why(tmp_path: Path) -> None:
+def test_mismatched_or_missing_model_falls_back_and_says_why(tmp_path: Path, caplog) -> None:
     path = _saved(tmp_path)
-    fc = Forecaster.from_config(ForecasterConfig(model_path=str(path), lookback_steps=48))
+    with caplog.at_level("WARNING", logger="coolserve.forecast"):
+        fc = Forecaster.from_config(ForecasterConfig(model_path=str(path), lookback_steps=48))
     assert fc.model is None
+    # the operator is told at start, not only in /status
+    assert any("forecast model refused" in r.getMessage() for r in caplog.records)
     st = fc.status(0.0)
     assert st["active"] == "unknown"
     assert (

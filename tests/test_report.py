@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -71,6 +72,9 @@ def test_report_files_and_content(report_dir: Path):
         "data:image/png;base64,",
     ):
         assert needle in html, needle
+    assert "&amp;" not in html  # every text escaped once (the policy table was escaped twice)
+    srcs = re.findall(r'<img[^>]* src="([^"]*)"', html)
+    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)  # nothing to fetch
     header = (report_dir / "timeseries.csv").read_text().splitlines()[0]
     assert header.startswith("policy,t_s,") and "exhaust_c_0" in header
 
@@ -110,5 +114,6 @@ def test_report_renders_in_headless_chromium(report_dir: Path, tmp_path: Path):
     text = log.read_text()
     assert r.returncode == 0, text[-2000:]
     assert shot.exists() and shot.stat().st_size > 20_000
-    console_errors = [ln for ln in text.splitlines() if "CONSOLE" in ln and "ERROR" in ln.upper()]
-    assert not console_errors, console_errors
+    # the report has no scripts: any console line (Chromium logs console.error at INFO) is a fault
+    console = [ln for ln in text.splitlines() if ":CONSOLE" in ln]
+    assert not console, console

@@ -82,6 +82,7 @@ def status_of(runtime: LiveRuntime) -> dict[str, Any]:
         "setpoints": {"supply_c": st.supply_c, "airflow_m3s": st.airflow_m3s},
         "cooling_unit_error": st.cooling_unit_error,
         "forecast_source": st.forecast_source,
+        "forecast": _forecast_status(d),
         "overrides": ov.current(d),
         "jobs": {"admitted": d.jobs.admitted, "finished": d.jobs.finished},
         "lanes": {
@@ -100,6 +101,17 @@ def status_of(runtime: LiveRuntime) -> dict[str, Any]:
         "decision_counts": dict(d.decisions.counts),
         "serving_errors": serving_errors,
     }
+
+
+def _forecast_status(d: Any) -> dict[str, Any] | None:
+    """The forecaster's own account (active source, reason, model note), when it gives one."""
+    status = getattr(d.forecast, "status", None)
+    if not callable(status):
+        return None
+    try:
+        return status(d.clock.now_s())
+    except Exception as e:  # a status view never fails the whole /status
+        return {"error": f"{type(e).__name__}: {e}"}
 
 
 def _error(status: int, error: str, detail: list[dict[str, Any]]) -> JSONResponse:

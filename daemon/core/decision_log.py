@@ -2,8 +2,8 @@
 
 Each record: ``t_s`` (daemon time), ``wall_time`` (Unix), ``layer`` (sizing, tp_window, switch,
 cooling, dvfs, safety, override, ...), ``inputs`` (a summary), ``output``, ``solve_ms``,
-``feasible`` and ``reason``. The report, the REST API and the tests read it back with
-:func:`read_decisions`.
+``feasible`` and ``reason``. The REST API and the report read the in-memory tail
+(:meth:`DecisionLog.tail`); a written file is read back with :func:`read_decisions`.
 """
 
 from __future__ import annotations
@@ -58,14 +58,21 @@ def _default(o: Any) -> Any:
 class DecisionLog:
     """Append-only decision log: JSON lines on disk (optional) and a bounded in-memory tail."""
 
-    def __init__(self, path: str | os.PathLike[str] | None = None, keep_last: int = 10_000):
+    def __init__(
+        self,
+        path: str | os.PathLike[str] | None = None,
+        keep_last: int = 10_000,
+        append: bool = True,
+    ):
+        """``append``: a live daemon's log goes on across restarts; a simulated run's log
+        (``append=False``) holds that run only."""
         self.path = Path(path) if path is not None else None
         self._tail: deque[Decision] = deque(maxlen=keep_last)
         self._fh: IO[str] | None = None
         self.counts: dict[str, int] = {}
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = self.path.open("a", buffering=1 << 16)
+            self._fh = self.path.open("a" if append else "w", buffering=1 << 16)
 
     def record(self, d: Decision) -> Decision:
         self._tail.append(d)

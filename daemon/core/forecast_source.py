@@ -31,6 +31,11 @@ class HistoryForecaster:
                 self.impl.observe(float(ti), float(ci), float(gi), duration_s=step)
                 self._fed_until_s = float(ti) + step
 
+    def status(self, now_s: float) -> dict[str, object]:
+        """Which forecaster is active now and why (the model file's note included)."""
+        self._feed(now_s)
+        return self.impl.status(now_s)
+
     def __call__(self, now_s: float, horizon_s: float) -> tuple[float, str]:
         self._feed(now_s)
         f = self.impl.forecast_tokens(horizon_s, now_s=now_s)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -25,16 +26,21 @@ from simplant.thermal import ZonalRack
 if TYPE_CHECKING:
     from daemon.core.service import Daemon
 
-_rack_cache: dict[int, ZonalRack] = {}
-_limits_cache: dict[tuple, Any] = {}
+# per daemon (weakly held, so a later daemon never sees a dead one's limits): its rack model and
+# the thermal modes per set of servers on
+_cache: weakref.WeakKeyDictionary[Daemon, tuple[ZonalRack, dict[tuple[int, ...], Any]]] = (
+    weakref.WeakKeyDictionary()
+)
 
 
 def _thermal_modes(d: Daemon, servers: list[int]):
-    key = (id(d), tuple(servers))
-    hit = _limits_cache.get(key)
+    if d not in _cache:
+        _cache[d] = (ZonalRack(d.cfg.plant), {})
+    rack, by_servers = _cache[d]
+    key = tuple(servers)
+    hit = by_servers.get(key)
     if hit is not None:
         return hit
-    rack = _rack_cache.setdefault(id(d), ZonalRack(d.cfg.plant))
     on = np.zeros(d.n_servers, dtype=bool)
     on[servers] = True
     base = [
@@ -48,7 +54,7 @@ def _thermal_modes(d: Daemon, servers: list[int]):
     modes = thermal_modes(
         base, rack, lim.supply_min_c, lim.airflow_max_m3s, on, lim.gpu_max_c, power
     )
-    _limits_cache[key] = modes
+    by_servers[key] = modes
     return modes
 
 

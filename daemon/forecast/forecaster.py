@@ -36,6 +36,7 @@ own predictions.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,6 +67,8 @@ DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "servegen_m_small_3
 DEFAULT_SUBSTEP_MODEL = Path(__file__).resolve().parent / "models" / "servegen_m_small_10min.json"
 DEFAULT_SUBSTEP_STEP_S = 600.0
 MIN_COVERAGE_FRAC = 0.99
+
+log = logging.getLogger("coolserve.forecast")
 
 
 @dataclass(frozen=True)
@@ -155,6 +158,7 @@ class Forecaster:
         except ModelFileError as e:
             if strict:
                 raise
+            log.warning("forecast model refused, using the fallback (%s): %s", cfg.fallback, e)
             fc = cls(cfg, None, f"model refused: {e}")
         else:
             fc = cls(cfg, model, f"loaded {model_paths(path)[0]}")

@@ -130,6 +130,22 @@ def _transitions(r: PolicyResult) -> tuple[float, float]:
     return rise, fall
 
 
+_SAVING_COLUMNS = {
+    "compute_energy_pct": "Compute saving %",
+    "cooling_energy_pct": "Cooling saving %",
+    "mean_gpu_temp_pct": "Mean GPU temp lower %",
+    "latency_p50_change_pct": "p50 latency change %",
+}
+
+
+def _savings_table(savings: dict[str, Any]) -> str:
+    """Per-policy savings against one reference (baseline or best-static); "" when none."""
+    rows = [
+        [n, *[v.get(k) for k in _SAVING_COLUMNS]] for n, v in savings.items() if isinstance(v, dict)
+    ]
+    return _table(["Policy", *_SAVING_COLUMNS.values()], rows) if rows else ""
+
+
 def _table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     h = "".join(f"<th>{html.escape(str(x))}</th>" for x in headers)
     body = "".join(
@@ -219,33 +235,8 @@ def write_report(
     t6 = _table(
         ["Metric", *names], [[label, *[pol[n].get(k) for n in names]] for label, k in metric_rows]
     )
-    sv = summary.get("savings_vs_baseline", {})
-    sv_rows = [
-        [
-            n,
-            *[
-                v.get(k)
-                for k in (
-                    "compute_energy_pct",
-                    "cooling_energy_pct",
-                    "mean_gpu_temp_pct",
-                    "latency_p50_change_pct",
-                )
-            ],
-        ]
-        for n, v in sv.items()
-        if isinstance(v, dict)
-    ]
-    t6b = _table(
-        [
-            "Policy",
-            "Compute saving %",
-            "Cooling saving %",
-            "Mean GPU temp lower %",
-            "p50 latency change %",
-        ],
-        sv_rows,
-    )
+    t6b = _savings_table(summary.get("savings_vs_baseline", {}))
+    t6c = _savings_table(summary.get("savings_vs_best_static", {}))
     # Table V: TP schedule (coolserve, 12 windows around the biggest change, plus counts)
     sched = focus.tp_schedule
     modes = list(cfg.tp.modes)
@@ -273,7 +264,7 @@ def write_report(
         if key in summary:
             extra.append(f"<li><b>{key}</b>: {_fmt(summary[key])}</li>")
     defs = summary.get("policy_definitions", {})
-    def_rows = [[n, html.escape(str(d))] for n, d in defs.items()]
+    def_rows = [[n, str(d)] for n, d in defs.items()]  # _table escapes
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>coolserve dry run</title>",
         "<style>body{font-family:sans-serif;max-width:1150px;margin:2em auto;color:#222}"
@@ -289,6 +280,8 @@ def write_report(
         t6,
         "<h3>Savings vs baseline</h3>",
         t6b,
+        "<h3>Savings vs best-static</h3>" if t6c else "",
+        t6c,
         f"<ul>{''.join(extra)}</ul>" if extra else "",
         "<h2>Fig. 3 — the day</h2>",
         _img(

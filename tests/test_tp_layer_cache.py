@@ -1,0 +1,54 @@
+"""The TP layer's thermal limits are cached per daemon, never handed to another daemon."""
+
+from __future__ import annotations
+
+import gc
+
+from daemon.config import CoolserveConfig, load_config
+from daemon.core import tp_layer
+from daemon.profile import load_default_profile
+
+PROFILE = load_default_profile()
+
+
+class _Daemon:
+    """Just what the thermal-mode cache reads of a daemon."""
+
+    def __init__(self, cfg: CoolserveConfig, capacity_scale: float) -> None:
+        self.cfg = cfg
+        self.n_servers = self.cfg.plant.rack.n_servers
+        self.profile = PROFILE
+        self.default_clock_mhz = 1312
+        self.capacity_tokens_per_s = {
+            tp: PROFILE.pool(tp).capacity_tokens_per_s * capacity_scale for tp in PROFILE.tps
+        }
+
+
+def _limits(d: _Daemon) -> dict[int, tuple[float, float]]:
+    servers = list(range(d.n_servers))
+    return {m.tp: (m.u_max, m.capacity_tokens_per_s) for m in tp_layer._thermal_modes(d, servers)}
+
+
+def _cfg(gpu_max_c: float) -> CoolserveConfig:
+    return load_config(environ={"COOLSERVE__LIMITS__GPU_MAX_C": str(gpu_max_c)})
+
+
+def test_daemons_never_share_limits_even_at_one_address(monkeypatch) -> None:
+    # every object at one address, as when a new daemon takes a dead one's memory (the cache
+    # once keyed by id(daemon) then returned the dead daemon's limits and capacities)
+    monkeypatch.setattr(tp_layer, "id", lambda _obj: 1, raising=False)
+    hot = _limits(_Daemon(_cfg(50.0), 0.5))
+    cool = _limits(_Daemon(_cfg(42.0), 1.0))
+    assert cool != hot
+    monkeypatch.undo()
+    assert cool == _limits(_Daemon(_cfg(42.0), 1.0))
+
+
+def test_a_daemons_cache_goes_with_it() -> None:
+    d = _Daemon(_cfg(50.0), 1.0)
+    _limits(d)
+    assert d in tp_layer._cache
+    n = len(tp_layer._cache)
+    del d
+    gc.collect()
+    assert len(tp_layer._cache) == n - 1
