@@ -367,8 +367,10 @@ class LiveRuntime:
         if self.classifier is None:  # the configured one (daemon.classify), else the length rule
             from daemon.proxy.classifier import classifier_from_config
 
-            self.classifier = classifier_from_config(
-                self.cfg.classifier, self.cfg.classes, p.expected_gen_tokens
+            # loading a model (and, for a transformer, torch) takes up to seconds: off the loop
+            # the daemon's layer loops already run on
+            self.classifier = await asyncio.to_thread(
+                classifier_from_config, self.cfg.classifier, self.cfg.classes, p.expected_gen_tokens
             )
         self._proxy_app = create_app(
             DaemonJobRouter(self.daemon),

@@ -242,7 +242,15 @@ def test_daemon_job_router_admits_onto_the_daemon_pools(live):
     adm = router.admit(job)
     assert adm.pool_id in rt.daemon.jobs.pools
     assert adm.base_url.startswith("sim://") and adm.clock_mhz > 0
-    router.progress("req-1", 400)  # outgrew S: the job is L now
+    jid = router._ids["req-1"]
+    job = rt.daemon.jobs._jobs[jid]
+    assert job.job_class == JobClass.S
+    router.progress("req-1", 90)  # still within S: nothing changes
+    assert job.job_class == JobClass.S
+    router.progress("req-1", 400)  # outgrew S: the job is L now, its clock the one L needs
+    assert job.job_class == JobClass.L
+    pool = rt.daemon.jobs.pools[adm.pool_id]
+    assert job.clock_mhz >= rt.daemon._decide_clock(pool.tp, JobClass.L, pool.temp_offset_k)
     router.finish("req-1", 0.0, 50, 400, ok=True)
     assert rt.daemon.jobs.finished == before + 1
     router.finish("req-1", 0.0, 50, 400, ok=True)  # a second finish is ignored

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from daemon.classify.features import RequestFeatures
 from daemon.job_classes import JobClass
 from daemon.proxy.classifier import ClassifyRequest, LengthClassifier
 from daemon.proxy.errors import ProxyError
@@ -158,6 +159,18 @@ def test_parse_and_upstream_body():
     }
     pc = parse_request(json.dumps({**chat, "max_completion_tokens": 3}).encode(), CHAT)
     assert pc.prompt_text == "hi" and pc.max_tokens == 3
+    # the proxy and the classifier read one bound, as vLLM does: max_completion_tokens when set
+    both = {**chat, "max_tokens": 500, "max_completion_tokens": 50}
+    nulled = {**chat, "max_tokens": 50, "max_completion_tokens": None}
+    for body, bound in ((both, 50), (nulled, 50)):
+        p2 = parse_request(json.dumps(body).encode(), CHAT)
+        f = RequestFeatures.from_openai_body(CHAT, body)
+        assert p2.max_tokens == f.max_tokens == bound
+    done = {"model": "m", "prompt": "x", "max_tokens": 9, "max_completion_tokens": 2}
+    assert (
+        parse_request(json.dumps(done).encode(), COMPLETIONS).max_tokens == 9
+    )  # not on /v1/completions
+    assert RequestFeatures.from_openai_body(COMPLETIONS, done).max_tokens == 9
     with pytest.raises(ProxyError) as e:
         parse_request(b'{"model": "m", "prompt": "x", "stream_options": 3}', COMPLETIONS)
     assert e.value.status == 400 and e.value.param == "stream_options"

@@ -15,6 +15,15 @@ from dataclasses import dataclass
 from typing import Any
 
 
+def output_bound_field(body: Mapping[str, Any], chat: bool) -> tuple[str, Any]:
+    """(field name, value) of a request's output-token bound, as vLLM reads it: on chat,
+    ``max_completion_tokens`` when set (not null), else ``max_tokens``; on completions,
+    ``max_tokens``."""
+    if chat and body.get("max_completion_tokens") is not None:
+        return "max_completion_tokens", body["max_completion_tokens"]
+    return "max_tokens", body.get("max_tokens")
+
+
 @dataclass(frozen=True)
 class RequestFeatures:
     text: str
@@ -36,7 +45,8 @@ class RequestFeatures:
         """Build from an OpenAI-style ``/v1/completions`` or ``/v1/chat/completions`` body."""
         messages = body.get("messages")
         n_messages = 1
-        if isinstance(messages, Sequence) and not isinstance(messages, str):
+        chat = isinstance(messages, Sequence) and not isinstance(messages, str)
+        if chat:
             text = last_user_text(messages)
             n_messages = max(1, len(messages))
         else:
@@ -44,7 +54,7 @@ class RequestFeatures:
             if isinstance(prompt, list):
                 prompt = prompt[0] if prompt and isinstance(prompt[0], str) else ""
             text = prompt if isinstance(prompt, str) else ""
-        mt = body.get("max_completion_tokens", body.get("max_tokens"))
+        _, mt = output_bound_field(body, chat)
         max_tokens = int(mt) if isinstance(mt, int | float) and not isinstance(mt, bool) else None
         model = body.get("model")
         return cls(

@@ -42,8 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--classifier",
         choices=["config", "length"],
         default="config",
-        help="proxy classifier: config (classifier section, daemon.classify) or the length rule; "
-        "a dry run's jobs get that classifier's measured confusion",
+        help="proxy classifier: config (classifier section, daemon.classify) or the length "
+        "fallback (max_tokens, else proxy.expected_gen_tokens); a dry run's jobs get that "
+        "classifier's confusion",
     )
     p.add_argument("--decision-log", metavar="FILE", default=None, help="JSON-lines log file")
     p.add_argument(
@@ -121,11 +122,12 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
 
     classifier = confusion = None
     if args.classifier == "length":
-        from daemon.classify.confusion import measured_confusion
+        import numpy as np
+
         from daemon.proxy.classifier import LengthClassifier
 
         classifier = LengthClassifier(comp.cfg.proxy.expected_gen_tokens, comp.cfg.classes)
-        confusion = measured_confusion(comp.cfg.classifier.model_copy(update={"kind": "length"}))
+        confusion = np.array(classifier.unbounded_confusion())  # the dry run's clients: no bound
     try:
         runtime = LiveRuntime(
             comp.cfg,

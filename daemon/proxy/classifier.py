@@ -79,6 +79,13 @@ class LengthClassifier:
     async def classify(self, req: ClassifyRequest) -> ClassPrediction:
         return self.predict(req)
 
+    def unbounded_confusion(self) -> list[list[float]]:
+        """Its confusion (rows true, columns predicted generated-length class S/M/L) on requests
+        without ``max_tokens``, such as a dry run's synthetic clients: always the class of
+        ``expected_gen_tokens``."""
+        row = list(_one_hot(generated_class(self.expected_gen_tokens, self.thresholds)))
+        return [row, row, row]
+
 
 class AsyncClassifierAdapter:
     """:class:`RequestClassifier` over ``daemon.classify``'s ``AsyncClassifier``.

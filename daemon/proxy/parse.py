@@ -11,6 +11,7 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from daemon.classify.features import output_bound_field
 from daemon.proxy.errors import bad_request
 
 COMPLETIONS = "completions"
@@ -96,10 +97,7 @@ def parse_request(raw: bytes, endpoint: str) -> ParsedRequest:
     if opts is not None and not isinstance(opts, dict):
         raise bad_request("'stream_options' must be an object", param="stream_options")
     wants_usage = bool(opts.get("include_usage")) if opts else False
-    key = "max_tokens"
-    mt = body.get("max_tokens")
-    if mt is None and endpoint == CHAT:
-        key, mt = "max_completion_tokens", body.get("max_completion_tokens")
+    key, mt = output_bound_field(body, chat=endpoint == CHAT)
     if mt is not None and (not isinstance(mt, int) or isinstance(mt, bool) or mt < 0):
         raise bad_request(f"'{key}' must be a non-negative integer", param=key)
     if endpoint == CHAT:
