@@ -74,7 +74,7 @@ async def _wait_health(url: str, proc: subprocess.Popen, timeout_s: float = 30.0
     raise RuntimeError(f"{url} not healthy after {timeout_s} s")
 
 
-def _proxy_args(upstream_port: int, port: int) -> list[str]:
+def _proxy_args(upstream_port: int, port: int, classifier: str) -> list[str]:
     up = f"a=http://127.0.0.1:{upstream_port}"
     return [
         "proxy",
@@ -85,7 +85,7 @@ def _proxy_args(upstream_port: int, port: int) -> list[str]:
         "--port",
         str(port),
         "--classifier",
-        "length",
+        classifier,
     ]
 
 
@@ -135,7 +135,9 @@ async def _rps(session: aiohttp.ClientSession, url: str, conc: int, seconds: flo
     return done / (time.perf_counter() - t0)
 
 
-async def _bench(repeats: int, quick: bool, nice: int, layout: str, rt: bool) -> dict:
+async def _bench(
+    repeats: int, quick: bool, nice: int, layout: str, rt: bool, classifier: str
+) -> dict:
     with_taskset = bool(shutil.which("taskset")) and (os.cpu_count() or 1) >= 2
     if with_taskset:
         os.sched_setaffinity(0, {0})
@@ -164,7 +166,7 @@ async def _bench(repeats: int, quick: bool, nice: int, layout: str, rt: bool) ->
         await _wait_health(f"http://127.0.0.1:{bport}", backend)
         await _wait_health(f"http://127.0.0.1:{zport}", zbackend)
         proxy = _spawn(
-            _proxy_args(bport, pport),
+            _proxy_args(bport, pport, classifier),
             proxy_core,
             applied,
             rt,
@@ -177,6 +179,7 @@ async def _bench(repeats: int, quick: bool, nice: int, layout: str, rt: bool) ->
         out: dict = {
             "taskset": with_taskset,
             "layout": layout,
+            "classifier": classifier,
             "repeats": repeats,
             "nice": applied,
             "proxy_sched_fifo": rt and bool(shutil.which("chrt")),
@@ -212,7 +215,7 @@ async def _bench(repeats: int, quick: bool, nice: int, layout: str, rt: bool) ->
         procs.remove(proxy)
         pport2 = _free_port()
         proxy2 = _spawn(
-            _proxy_args(zport, pport2),
+            _proxy_args(zport, pport2, classifier),
             proxy_core,
             applied,
             rt,
@@ -264,8 +267,17 @@ def main() -> int:
         action="store_true",
         help="run the proxy under SCHED_FIFO (chrt -f 1): no waiting behind other tenants",
     )
+    ap.add_argument(
+        "--classifier",
+        choices=["length", "config"],
+        default="length",
+        help="the proxy's classifier: the inline length fallback (the calibration runs), or the "
+        "configured one coolserve run uses (TF-IDF on a worker thread, 1 ms batch window)",
+    )
     args = ap.parse_args()
-    res = asyncio.run(_bench(args.repeats, args.quick, args.nice, args.layout, args.rt))
+    res = asyncio.run(
+        _bench(args.repeats, args.quick, args.nice, args.layout, args.rt, args.classifier)
+    )
     if args.json:
         print(json.dumps(res, separators=(",", ":")))
     else:

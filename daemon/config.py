@@ -56,6 +56,11 @@ class LimitsConfig(_Section):
             raise ValueError("airflow_min_m3s must be <= airflow_max_m3s")
         if self.gpu_max_c > self.gpu_hard_max_c:
             raise ValueError("gpu_max_c must be <= gpu_hard_max_c")
+        if self.cold_max_c <= self.supply_min_c:
+            raise ValueError(
+                "cold_max_c must be above supply_min_c (the cold aisle is never colder than the "
+                "supply air, so no setpoint could meet it)"
+            )
         return self
 
 
@@ -475,7 +480,47 @@ class CoolserveConfig(_Section):
                 )
         if self.sizing.min_servers > self.plant.rack.n_servers:
             raise ValueError("sizing.min_servers must be <= plant.rack.n_servers")
+        problems = _plant_problems(self.plant, self.limits, self.tp.modes)
+        if problems:
+            raise ValueError("; ".join(problems))
         return self
+
+
+def _plant_problems(plant: PlantParams, limits: LimitsConfig, tp_modes: list[int]) -> list[str]:
+    """Plant parameters that no field range can catch alone but that would fail the first
+    simulation step or controller call: a COP <= 0 within the supply range, a GPU power floor
+    above its ceiling, a model that does not fit the GPUs of a TP mode."""
+    from simplant.cooling_power import cop
+    from simplant.serving_model import ServingModel
+
+    out = []
+    cp, lo, hi = plant.cooling_power, limits.supply_min_c, limits.supply_max_c
+    temps = [lo, hi]
+    if cp.cop_a2 != 0.0 and lo < -cp.cop_a1 / (2.0 * cp.cop_a2) < hi:
+        temps.append(-cp.cop_a1 / (2.0 * cp.cop_a2))  # the parabola's extremum
+    bad = [t for t in temps if cop(t, cp) <= 0.0]
+    if bad:
+        out.append(
+            f"plant.cooling_power.cop_a2/cop_a1/cop_a0 give COP {cop(bad[0], cp):.3g} <= 0 at "
+            f"{bad[0]:.3g} C, within limits.supply_min_c..supply_max_c ({lo:g}..{hi:g} C)"
+        )
+    gp = plant.gpu_power
+    if gp.min_power_w > gp.max_power_w:
+        out.append("plant.gpu_power.min_power_w must be <= plant.gpu_power.max_power_w")
+    model = ServingModel(plant.serving)
+    no_fit = []
+    for m in tp_modes:
+        try:
+            model.kv_capacity_tokens(m)
+        except ValueError:
+            no_fit.append(f"TP{m}")
+    if no_fit:
+        out.append(
+            f"plant.serving: the model (weight_bytes {plant.serving.weight_bytes:.4g}) does not "
+            f"fit the GPUs of {', '.join(no_fit)} (gpu_memory_gib x gpu_memory_utilization, less "
+            "activation_reserve_gib, per GPU; or drop those tp.modes)"
+        )
+    return out
 
 
 def _env_overrides(environ: Mapping[str, str]) -> dict[str, Any]:

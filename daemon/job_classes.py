@@ -2,7 +2,7 @@
 
 Table III reads S: ctx < 256 and gen < 100; M: ctx < 1024 and gen < 350; L otherwise
 (gen >= 350 or ctx >= 1024). S is contained in M, so a job is S if it meets S, else M if it
-meets M, else L. See docs/decisions.md for why this reading was chosen.
+meets M, else L. docs/workload.md ("Reading Table III") says why this reading was chosen.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 from enum import IntEnum
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class JobClass(IntEnum):
@@ -38,6 +38,14 @@ class ClassThresholds(BaseModel):
     s_generated_tokens: int = Field(100, ge=1)
     m_context_tokens: int = Field(1024, ge=1)
     m_generated_tokens: int = Field(350, ge=1)
+
+    @model_validator(mode="after")
+    def _s_within_m(self) -> ClassThresholds:
+        if self.s_context_tokens > self.m_context_tokens:
+            raise ValueError("s_context_tokens must be <= m_context_tokens (S lies within M)")
+        if self.s_generated_tokens > self.m_generated_tokens:
+            raise ValueError("s_generated_tokens must be <= m_generated_tokens (S lies within M)")
+        return self
 
 
 DEFAULT_THRESHOLDS = ClassThresholds()

@@ -22,6 +22,7 @@ import itertools
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -47,13 +48,38 @@ class DaemonJobRouter:
     """``daemon.proxy.JobRouter`` backed by :attr:`Daemon.jobs` (Algorithm 1 + DVFS + arbiter).
 
     The proxy's string job ids map to the job path's integer ids. Finished jobs feed the demand
-    history (forecaster) and the serving backend's in-flight count (drains wait on it).
+    history (forecaster) and the serving backend's in-flight count (drains wait on it). A pool
+    the proxy could not reach (``exclude``) leaves dispatch for ``exclude_for_s`` seconds and
+    comes back then if the backend still reports it ready (a crash is the backend's to report:
+    ``Daemon._on_pool_state``).
     """
 
-    def __init__(self, daemon: Daemon) -> None:
+    def __init__(
+        self,
+        daemon: Daemon,
+        exclude_for_s: float = 5.0,
+        now_s: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.daemon = daemon
         self._ids: dict[str, int] = {}
         self._next = itertools.count(1)
+        self._exclude_for_s = exclude_for_s
+        self._now_s = now_s
+        self._excluded_until: dict[str, float] = {}
+
+    def _readmit(self) -> None:
+        """Excluded pools whose time is up and that the backend reports ready: routable again."""
+        if not self._excluded_until:
+            return
+        now, jobs = self._now_s(), self.daemon.jobs
+        for pid, until in list(self._excluded_until.items()):
+            if now < until:
+                continue
+            del self._excluded_until[pid]
+            st, pool = self._pool_status(pid), jobs.pools.get(pid)
+            healthy = st is not None and st.state is PoolState.READY
+            if healthy and pool is not None and not pool.ready and not pool.draining:
+                jobs.set_ready(pid, self.daemon.clock.now_s())
 
     def _url(self, pool_id: str) -> str:
         for s in self.daemon.a.serving.pools():
@@ -70,6 +96,7 @@ class DaemonJobRouter:
     def admit(self, job: Any) -> Any:
         from daemon.proxy.router import Admission, NoPoolAvailable
 
+        self._readmit()
         d = self.daemon
         jc = combine_class(job.prompt_tokens, job.job_class, d.cfg.classes)
         jid = self._ids.get(job.job_id) or next(self._next)
@@ -91,6 +118,7 @@ class DaemonJobRouter:
 
     def ready_pools(self) -> int:
         """Pools a new request could be dispatched to now (the proxy's readiness)."""
+        self._readmit()
         return self.daemon.jobs.ready_pool_count()
 
     def first_token(self, job_id: str, now_s: float) -> None:
@@ -121,7 +149,10 @@ class DaemonJobRouter:
             d.jobs.record_job(float(prompt_tokens), float(generated_tokens), now)
 
     def exclude(self, pool_id: str) -> None:
-        return None  # the retry's admit passes the failed pool in JobInfo.exclude_pools
+        """The proxy could not connect to the pool (its retry goes elsewhere): out of dispatch
+        for ``exclude_for_s``."""
+        if self.daemon.jobs.set_unready(pool_id):
+            self._excluded_until[pool_id] = self._now_s() + self._exclude_for_s
 
 
 # --- the simulated rack in wall time ----------------------------------------------------------
@@ -373,7 +404,7 @@ class LiveRuntime:
                 classifier_from_config, self.cfg.classifier, self.cfg.classes, p.expected_gen_tokens
             )
         self._proxy_app = create_app(
-            DaemonJobRouter(self.daemon),
+            DaemonJobRouter(self.daemon, exclude_for_s=p.exclude_for_s),
             [self.cfg.serving.served_model_name],
             classifier=self.classifier,
             recorder=recorder,
@@ -389,7 +420,12 @@ class LiveRuntime:
     def _record_request(self, rec: Any) -> None:
         jc = rec.job_class.name if rec.job_class is not None else None
         self.metrics.observe_request(
-            jc, rec.pool_id, rec.e2e_s, ok=rec.ok, prompt_tokens=rec.prompt_tokens
+            jc,
+            rec.pool_id,
+            rec.e2e_s,
+            ok=rec.ok,
+            prompt_tokens=rec.prompt_tokens,
+            ttft_s=rec.ttft_s,
         )
 
     async def stop(self) -> dict[str, Any]:

@@ -74,6 +74,14 @@ class Metrics:
             buckets=LATENCY_BUCKETS_S,
             registry=r,
         )
+        self.request_ttft = Histogram(
+            "coolserve_request_ttft_seconds",
+            "Time to first token (arrival to the answer's first byte) by job class; proxied "
+            "requests only",
+            ["class"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=r,
+        )
         self.prompt_threshold_tokens = prompt_threshold_tokens
         self.request_latency_by_prompt = Histogram(
             "coolserve_request_latency_by_prompt_seconds",
@@ -108,6 +116,7 @@ class Metrics:
         latency_s: float | None,
         ok: bool = True,
         prompt_tokens: int | None = None,
+        ttft_s: float | None = None,
     ) -> None:
         pool = pool or "none"
         if not ok:
@@ -115,6 +124,8 @@ class Metrics:
             return
         cls = job_class or "unknown"
         self.requests.labels(cls, pool).inc()
+        if ttft_s is not None:
+            self.request_ttft.labels(cls).observe(max(0.0, ttft_s))
         if latency_s is not None:
             self.request_latency.labels(cls).observe(max(0.0, latency_s))
             if prompt_tokens is not None:

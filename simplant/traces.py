@@ -23,6 +23,7 @@ import csv
 import io
 import itertools
 import math
+import re
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -273,6 +274,19 @@ def _parse_tokens(table: _Table, col: str) -> np.ndarray:
     return np.fromiter((int(v) for v in values), dtype=np.int64, count=len(values)).astype(np.int32)
 
 
+def _check_one_zone_convention(table: _Table, col: str, values: list[str]) -> None:
+    """Offsets (converted to UTC) and local times in one column cannot be put on one axis."""
+    first = bool(_TZ_OFFSET.search(values[0]))
+    for i, v in enumerate(values):
+        if bool(_TZ_OFFSET.search(v)) != first:
+            what = "no time-zone offset" if first else "a time-zone offset"
+            raise TraceError(
+                f"{table.path}: line {table.line_no[i]}: column {col!r}: timestamp {v!r} has "
+                f"{what}, unlike line {table.line_no[0]} ({values[0]!r}); use one convention "
+                "for the whole file"
+            )
+
+
 def _try_datetimes(values: list[str], strict: bool) -> np.ndarray | None:
     """Parse ISO date-times; ``strict`` also fails on numpy's time-zone warning (which padding
     spaces trigger too); non-strict accepts offsets, converted to UTC by numpy."""
@@ -285,11 +299,17 @@ def _try_datetimes(values: list[str], strict: bool) -> np.ndarray | None:
     return None if np.isnat(ts).any() else ts
 
 
+_TZ_OFFSET = re.compile(r"(?:[+-]\d{2}:?\d{2}|Z)$")
+
+
 def _parse_iso(table: _Table, col: str) -> tuple[np.ndarray, datetime]:
     values = table.columns[col]
     ts = _try_datetimes(values, strict=True)
     if ts is None:  # retry without surrounding spaces before scanning for the bad row
-        ts = _try_datetimes([v.strip() for v in values], strict=False)
+        stripped = [v.strip() for v in values]
+        ts = _try_datetimes(stripped, strict=False)
+        if ts is not None:
+            _check_one_zone_convention(table, col, stripped)
     if ts is None:
 
         def check(v: str) -> str | None:
@@ -355,7 +375,8 @@ def _order(table: _Table, t_s: np.ndarray, on_unsorted: OnUnsorted) -> np.ndarra
     raise TraceError(
         f"{table.path}: line {table.line_no[i]}: arrival time goes back "
         f"{t_s[i - 1] - t_s[i]:.6f} s from line {table.line_no[i - 1]}; rows must be sorted "
-        f"by time (or pass on_unsorted='sort')"
+        f"by time (sort the file, or read it with `coolserve trace stats --sort` / "
+        f"on_unsorted='sort')"
     )
 
 

@@ -353,6 +353,7 @@ def test_live_proxy_routes_through_the_daemon(tmp_path):
         text = c.get("/metrics").text
         assert f'coolserve_requests_total{{class="S",pool="{pool["pool_id"]}"}} 1.0' in text
         assert 'coolserve_request_latency_seconds_count{class="S"} 1.0' in text
+        assert 'coolserve_request_ttft_seconds_count{class="S"} 1.0' in text
     assert rt.stop_summary["errors"] == []
 
 

@@ -11,13 +11,14 @@ import pytest
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 
-from daemon.classify.confusion import measured_confusion  # noqa: E402
-from daemon.classify.dataset import Example  # noqa: E402
+from daemon.classify.confusion import measured_confusion, metrics  # noqa: E402
+from daemon.classify.dataset import Example, labels  # noqa: E402
 from daemon.classify.factory import load_model_path  # noqa: E402
 from daemon.classify.features import RequestFeatures  # noqa: E402
 from daemon.classify.transformer import (  # noqa: E402
     TransformerClassifier,
     minilm_model_dir,
+    predict_examples,
     train_transformer,
 )
 from daemon.cli import main  # noqa: E402
@@ -94,6 +95,7 @@ def tiny_trained(tiny_base, tmp_path_factory) -> Path:
         batch_size=8,
         lr=3e-3,
         log=lambda s: None,
+        serve_quantize="dynamic_int8",  # val measured as served (the config default)
     )
     return out
 
@@ -130,6 +132,15 @@ def test_int8_quantized_classifier_predicts_like_the_float_one(tiny_trained):
     assert np.abs(p - fp).max() < 0.1  # int8 weights move the probabilities a little
     with pytest.raises(ValueError, match="quantize must be"):
         TransformerClassifier(tiny_trained, max_length=32, quantize="fp4")
+
+
+def test_val_metrics_are_measured_as_the_model_is_served(tiny_trained):
+    meta = json.loads((tiny_trained / "coolserve_classifier.json").read_text())
+    assert meta["val_settings"] == {"max_length": 32, "quantize": "dynamic_int8"}
+    served = TransformerClassifier(tiny_trained, max_length=32, quantize="dynamic_int8")
+    ex = _examples()
+    got = metrics(labels(ex), predict_examples(served, ex).argmax(axis=1))
+    assert got["confusion"] == meta["val_metrics"]["confusion"]
 
 
 def test_measured_confusion_reads_transformer_metadata(tiny_trained):

@@ -29,6 +29,30 @@ def test_cross_field_checks():
         config_from_mapping({"tp": {"modes": [3]}})
 
 
+@pytest.mark.parametrize(
+    "mapping, message",
+    [
+        ({"plant": {"cooling_power": {"cop_a0": -100}}}, r"COP -97.8 <= 0 at 18 C, within limits"),
+        # a parabola positive at both supply limits (1.5 at 18 and 27 C) but not between them
+        (
+            {"plant": {"cooling_power": {"cop_a2": 0.1, "cop_a1": -4.5, "cop_a0": 50.125}}},
+            r"COP -0.5 <= 0 at 22.5 C",
+        ),
+        ({"plant": {"serving": {"weight_bytes": 1e15}}}, r"does not fit the GPUs of TP2, TP4, TP8"),
+        (
+            {"plant": {"gpu_power": {"min_power_w": 150, "max_power_w": 100}}},
+            r"min_power_w must be <= plant.gpu_power.max_power_w",
+        ),
+        ({"classes": {"s_context_tokens": 5000}}, r"s_context_tokens must be <= m_context_tokens"),
+        ({"classes": {"s_generated_tokens": 400}}, r"s_generated_tokens must be <= m_generated"),
+        ({"limits": {"cold_max_c": 15}}, r"cold_max_c must be above supply_min_c"),
+    ],
+)
+def test_plant_and_class_settings_no_simulation_could_run_are_refused(mapping, message):
+    with pytest.raises(ConfigError, match=message):
+        config_from_mapping(mapping)
+
+
 def test_yaml_file_and_env_override(tmp_path):
     f = tmp_path / "c.yaml"
     f.write_text("plant:\n  rack:\n    n_servers: 6\nmpc:\n  horizon_steps: 3\n")

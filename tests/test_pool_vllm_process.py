@@ -160,3 +160,22 @@ async def test_pool_manager_follows_a_restart(tmp_path):
     assert sorted(router.accepting()) == ["a", "b"]
     await mgr.close()
     assert be.pools() == [] and router.routes() == []
+
+
+async def test_a_drain_whose_metrics_fail_still_waits_for_requests_in_flight(tmp_path):
+    be = backend(tmp_path)
+    await be.start_pool(PoolSpec("a", 1, (0,)))
+    st = await be.wait_ready("a", 30)
+    st.in_flight = 1  # the proxy has a request on it
+
+    async def unreachable(pool_id: str):
+        raise ServingError("/metrics timed out")
+
+    be.scrape = unreachable  # type: ignore[method-assign]
+    drain = asyncio.create_task(be.drain_and_stop("a", 30))
+    await asyncio.sleep(1.0)
+    assert not drain.done() and st.state is PoolState.DRAINING  # not stopped under a request
+    st.in_flight = 0  # the request ended
+    await asyncio.wait_for(drain, 5)
+    assert be.pools() == []
+    await be.close()

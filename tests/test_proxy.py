@@ -283,6 +283,25 @@ async def test_mid_stream_failure_ends_with_error_event(stack):
     assert stack.router.in_flight("a") == 0
 
 
+async def test_a_stream_the_pool_closes_before_done_ends_with_an_error_event(stack):
+    a = await stack.add_pool("a")
+    await stack.start_proxy()
+    a.inject("end_mid_stream")  # half the tokens, then a clean close without [DONE]
+    body = {"model": MODEL, "prompt": "x", "max_tokens": 8, "stream": True}
+    st, _, raw = await _post(stack.proxy_url + "/v1/completions", body)
+    assert st == 200
+    ev = _events(raw)
+    assert ev[-1] == "[DONE]"
+    err = json.loads(ev[-2])["error"]
+    assert err["code"] == 502 and "before [DONE]" in err["message"]
+    assert [json.loads(e)["choices"][0]["text"] for e in ev[:-2]] == [" t0", " t1", " t2", " t3"]
+    rec = stack.records[-1]
+    assert not rec.ok and rec.error == "upstream_closed_before_done"
+    # a whole stream is still a success
+    st, _, raw = await _post(stack.proxy_url + "/v1/completions", body)
+    assert st == 200 and _events(raw)[-1] == "[DONE]" and stack.records[-1].ok
+
+
 async def test_chunks_arrive_before_stream_ends_and_disconnect_cancels_upstream(stack):
     a = await stack.add_pool("a")
     await stack.start_proxy()

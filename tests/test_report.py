@@ -46,7 +46,37 @@ def report_dir(tmp_path_factory) -> Path:
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["report"] == str(out)
+    (out / "stdout-summary.json").write_text(json.dumps(summary))
     return out
+
+
+@pytest.mark.slow
+def test_simulate_json_carries_every_key_the_contract_names(report_dir: Path):
+    summary = json.loads((report_dir / "stdout-summary.json").read_text())
+    per_policy = {
+        "compute_energy_wh",
+        "cooling_energy_wh",
+        "mean_gpu_temp_c",
+        "max_gpu_temp_c",
+        "latency_p50_s",
+        "latency_p99_s",
+        "slo_attainment",
+        "thermal_violations",
+        "requests",
+        "dropped_requests",
+    }
+    assert set(summary["policies"]) == {"baseline", "coolserve"}
+    for name, pol in summary["policies"].items():
+        assert per_policy <= set(pol), (name, per_policy - set(pol))
+        assert pol["requests"] > 0 and 0.0 <= pol["slo_attainment"] <= 1.0
+    saving = summary["savings_vs_baseline"]["coolserve"]
+    assert {
+        "compute_energy_pct",
+        "cooling_energy_pct",
+        "mean_gpu_temp_pct",
+        "latency_p50_change_pct",
+    } <= set(saving)
+    assert summary["wall_s"] > 0
 
 
 @pytest.mark.slow

@@ -46,9 +46,9 @@ def test_daemons_never_share_limits_even_at_one_address(monkeypatch) -> None:
 
 def test_a_daemons_cache_goes_with_it() -> None:
     d = _Daemon(_cfg(50.0), 1.0)
+    d.marker = marker = object()
     _limits(d)
     assert d in tp_layer._cache
-    n = len(tp_layer._cache)
     del d
-    gc.collect()
-    assert len(tp_layer._cache) == n - 1
+    gc.collect()  # the cache holds its daemons weakly: the entry is gone, nothing leaks
+    assert not any(getattr(k, "marker", None) is marker for k in list(tp_layer._cache.keys()))

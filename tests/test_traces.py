@@ -75,6 +75,9 @@ def test_blank_lines_and_crlf_are_accepted(tmp_path: Path) -> None:
         ([GOOD_ROWS[0], "2023-11-16 18:15:52.0,1,2,3"], 3, "got 4"),
         ([GOOD_ROWS[0], "2023-11-16 18:15:52.0,99999999999,4"], 3, "larger than"),
         ([GOOD_ROWS[1], GOOD_ROWS[2], GOOD_ROWS[0]], 4, "goes back"),
+        # an offset on one row, local time on the next: no common time axis
+        (["2023-11-16 18:15:46.68+05:00,374,44", GOOD_ROWS[1]], 3, "has no time-zone offset"),
+        ([GOOD_ROWS[0], "2023-11-16 18:15:50.99+01:00,13,4"], 3, "has a time-zone offset"),
     ],
 )
 def test_malformed_rows_name_file_and_line(
@@ -87,6 +90,12 @@ def test_malformed_rows_name_file_and_line(
     assert str(p) in msg
     assert f"line {line}:" in msg
     assert fragment in msg
+
+
+def test_offsets_on_every_row_are_one_utc_axis(tmp_path: Path) -> None:
+    rows = ["2023-11-16 18:15:46+05:00,3,4", "2023-11-16 14:15:47+01:00,3,4"]  # 1 s apart in UTC
+    tr = read_azure_csv(_write(tmp_path, HEADER + "\n".join(rows) + "\n"))
+    assert tr.arrival_s.tolist() == pytest.approx([0.0, 1.0])
 
 
 def test_line_numbers_count_blank_lines(tmp_path: Path) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import abc
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 
@@ -75,3 +76,13 @@ class ServingBackend(abc.ABC):
     @abc.abstractmethod
     async def close(self) -> None:
         """Stop every pool (drain first where possible)."""
+
+    def add_state_listener(self, listener: Callable[[PoolStatus], None]) -> bool:
+        """Call ``listener`` (on the backend's event loop) at every pool state change: a crash
+        (FAILED), a restart (STARTING), healthy again (READY). False when this backend reports
+        none (its pools only change when the caller starts or stops them)."""
+        listeners = getattr(self, "listeners", None)
+        if not isinstance(listeners, list):
+            return False
+        listeners.append(listener)
+        return True

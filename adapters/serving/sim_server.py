@@ -107,7 +107,7 @@ class SimPoolConfig:
 
 _JSON = [(b"content-type", b"application/json")]
 _SSE = [(b"content-type", b"text/event-stream; charset=utf-8"), (b"cache-control", b"no-cache")]
-FAIL_MODES = ("status_500", "drop_before_first_byte", "drop_mid_stream", "hang")
+FAIL_MODES = ("status_500", "drop_before_first_byte", "drop_mid_stream", "end_mid_stream", "hang")
 
 
 class SimPoolApp:
@@ -292,6 +292,11 @@ class SimPoolApp:
             if fault == "drop_mid_stream" and i == n_gen // 2:
                 self.counters.failed_total += 1
                 raise ConnectionAbortedError("injected: drop mid-stream")
+            if fault == "end_mid_stream" and i == n_gen // 2:  # a clean close, no [DONE]
+                self.counters.failed_total += 1
+                state["done"] = True
+                await send({"type": "http.response.body", "body": b"", "more_body": False})
+                return
             if fault == "hang" and i == n_gen // 2:
                 await asyncio.sleep(3600)
             fin = b'"length"' if i == n_gen - 1 else b"null"

@@ -343,9 +343,13 @@ class VllmProcessBackend(ServingBackend):
                 try:
                     st = await self.scrape(pool_id)
                 except ServingError:
-                    break  # unreachable: nothing left to drain
-                if st.running + st.waiting <= 0 and p.status.in_flight <= 0:
-                    break
+                    # /metrics did not answer (the server may be dead, or only slow): stop once
+                    # the requests the proxy still has in flight on it have ended
+                    if p.status.in_flight <= 0:
+                        break
+                else:
+                    if st.running + st.waiting <= 0 and p.status.in_flight <= 0:
+                        break
                 await asyncio.sleep(0.25)
         await self._stop(p)
 

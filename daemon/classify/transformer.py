@@ -190,8 +190,16 @@ def train_transformer(
     thresholds: ClassThresholds = DEFAULT_THRESHOLDS,
     log: Callable[[str], None] = print,
     summary: dict[str, Any] | None = None,
+    serve_max_length: int | None = None,
+    serve_quantize: str = "none",
 ) -> dict[str, Any]:
-    """Fine-tune ``base`` for 3-way generated-length classification; save model + metadata."""
+    """Fine-tune ``base`` for 3-way generated-length classification; save model + metadata.
+
+    The val metrics (whose confusion the dry runs apply) are measured as the model will be
+    served: input truncated at ``serve_max_length`` (default: the training ``max_length``) and
+    quantized with ``serve_quantize`` (the config's ``classifier.max_length_tokens`` and
+    ``classifier.quantize`` from ``coolserve classifier train``).
+    """
     import torch
 
     torch.manual_seed(seed)
@@ -261,8 +269,10 @@ def train_transformer(
         },
     }
     if val:
-        clf = TransformerClassifier(out_path, max_length=max_length)
+        served = serve_max_length or max_length
+        clf = TransformerClassifier(out_path, max_length=served, quantize=serve_quantize)
         pv = predict_examples(clf, val).argmax(axis=1)
         meta["val_metrics"] = metrics(labels(list(val), thresholds), pv)
+        meta["val_settings"] = {"max_length": served, "quantize": serve_quantize}
     (out_path / METADATA_FILE).write_text(json.dumps(meta, indent=1))
     return meta

@@ -129,6 +129,8 @@ def run_train(args: argparse.Namespace) -> int:
                 thresholds=cfg.classes,
                 log=lambda s: print(s, file=sys.stderr, flush=True),
                 summary=summary,
+                serve_max_length=cfg.classifier.max_length_tokens,
+                serve_quantize=cfg.classifier.quantize,
             )
         except ValueError as ex:
             raise CommandError(str(ex)) from None

@@ -136,6 +136,17 @@ class JobPath:
         self._apply(p, p.arbiter.current_clock_mhz)
         self._rebuild()
 
+    def set_unready(self, pool_id: str) -> bool:
+        """The pool stopped answering (crashed, restarting, unreachable): no new job goes to it
+        until :meth:`set_ready`; its jobs in flight finish or fail as they do. True if it was
+        routable."""
+        p = self.pools.get(pool_id)
+        if p is None or not p.ready or p.draining:
+            return False
+        p.ready = False
+        self._rebuild()
+        return True
+
     def ready_pool_count(self) -> int:
         """Pools a new job could be admitted to now (ready, not draining)."""
         return sum(1 for p in self.pools.values() if p.ready and not p.draining)

@@ -477,6 +477,7 @@ class ProxyApp:
         next_progress = every
         job_id = st.job.job_id
         readany = resp.content.readany
+        done_seen = False  # a stream is whole only with the server's ``data: [DONE]``
         try:
             while True:
                 data = await readany()
@@ -499,6 +500,8 @@ class ProxyApp:
                 if b'{"error"' in data:  # the pool's own in-stream error event
                     st.error = "upstream_error_event"
                 st.events += data.count(b"\n\n")
+                if not done_seen and b"data: [DONE]" in data:
+                    done_seen = True
                 if not st.started:
                     await self._start_stream(st, send)
                 if data:
@@ -531,6 +534,15 @@ class ProxyApp:
         if not st.started:
             await self._start_stream(st, send)
         st.conn.done = True
+        if not done_seen and b"data: [DONE]" not in tail:
+            # the pool closed the connection cleanly but mid-answer (killed, restarted): the
+            # client gets an error event, not a truncated answer that looks complete
+            st.error = st.error or "upstream_closed_before_done"
+            if tail and not tail.endswith(b"\n\n"):
+                tail += b"\n\n"
+            tail += sse_error_event(
+                502, "upstream pool closed the stream before [DONE]", "BadGatewayError"
+            )
         await send({"type": "http.response.body", "body": tail, "more_body": False})
         self._close_job(st, ok=st.error is None)
 

@@ -1,4 +1,5 @@
-"""What the proxy records per request (handed to a recorder callback; metrics come later)."""
+"""What the proxy records per request (handed to a recorder callback: ``coolserve run`` turns it
+into the request metrics, ``daemon.metrics``)."""
 
 from __future__ import annotations
 

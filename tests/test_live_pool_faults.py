@@ -1,0 +1,125 @@
+"""The live daemon when a serving pool fails: a crash, an unreachable pool, a failed start.
+
+The daemon runs on HTTP sim pools (``serving.backend: sim``, not a dry run) in one event loop;
+the backend's state listener stands in for the vLLM supervisor's crash / restart reports.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+from adapters.serving.base import PoolSpec, PoolState, ServingError
+from daemon.compose import compose
+from daemon.config import config_from_mapping
+from daemon.controllers.smart_switch import PlanStep, SwitchPlan
+from daemon.core.policy import policy_by_name
+from daemon.live import DaemonJobRouter, LiveRuntime
+
+CFG = {"plant": {"rack": {"n_servers": 2}}}
+
+
+def _forecast(now_s: float, horizon_s: float) -> tuple[float, str]:
+    return 500.0 * horizon_s, "test-constant"
+
+
+def _run(body) -> Any:
+    """Start a live runtime (no proxy), run ``await body(rt)``, stop it; returns body's result."""
+
+    async def main():
+        comp = compose(config_from_mapping(CFG))
+        assert comp.names["serving"] == "sim"
+        rt = LiveRuntime(
+            comp.cfg, policy_by_name("coolserve"), comp, forecast=_forecast, run_proxy=False
+        )
+        await rt.start()
+        try:
+            return await body(rt)
+        finally:
+            await rt.stop()
+
+    return asyncio.run(main())
+
+
+def _in_service(rt: LiveRuntime) -> list[str]:
+    return sorted(p.pool_id for p in rt.daemon.jobs.pools.values() if p.ready)
+
+
+def test_a_crashed_pool_leaves_dispatch_and_returns_when_healthy() -> None:
+    async def body(rt: LiveRuntime):
+        serving, jobs = rt.daemon.a.serving, rt.daemon.jobs
+        pools = _in_service(rt)
+        assert pools
+        pid = pools[0]
+        before = jobs.ready_pool_count()
+        serving._status[pid].last_error = "exited with status 1\nlog tail"
+        serving._set(pid, PoolState.FAILED)  # the supervisor saw it crash
+        crashed = (jobs.pools[pid].ready, jobs.ready_pool_count())
+        rec = rt.decisions.last("serving")
+        serving._set(pid, PoolState.STARTING)  # restarting: still out
+        restarting = jobs.pools[pid].ready
+        serving._set(pid, PoolState.READY)  # healthy again
+        back = (jobs.pools[pid].ready, jobs.ready_pool_count())
+        return before, crashed, rec, restarting, back
+
+    before, crashed, rec, restarting, back = _run(body)
+    assert crashed == (False, before - 1)
+    assert not rec.feasible and rec.output["routable"] is False
+    assert rec.reason == "pool failed: exited with status 1"
+    assert restarting is False
+    assert back == (True, before)
+
+
+def test_an_unreachable_pool_is_excluded_for_a_while_then_readmitted() -> None:
+    async def body(rt: LiveRuntime):
+        now = [0.0]
+        router = DaemonJobRouter(rt.daemon, exclude_for_s=5.0, now_s=lambda: now[0])
+        pid = _in_service(rt)[0]
+        n = router.ready_pools()
+        router.exclude(pid)  # the proxy could not connect to it
+        excluded = (rt.daemon.jobs.pools[pid].ready, router.ready_pools())
+        now[0] = 4.9
+        still = router.ready_pools()
+        now[0] = 5.0
+        return n, excluded, still, router.ready_pools()
+
+    n, excluded, still, after = _run(body)
+    assert excluded == (False, n - 1) and still == n - 1
+    assert after == n  # the backend still reports it ready: back in dispatch
+
+
+def test_a_pool_that_fails_to_start_is_stopped_and_the_old_pool_keeps_serving(
+    monkeypatch,
+) -> None:
+    async def body(rt: LiveRuntime):
+        d = rt.daemon
+        serving = d.a.serving
+        old_id = _in_service(rt)[0]
+        old = d.jobs.pools[old_id]
+        old_spec = PoolSpec(old_id, old.tp, old.gpu_indices, old.gpu_indices[0] // 8)
+        new_spec = PoolSpec("tp2-new", 2, old.gpu_indices[:2], old_spec.server)
+        ready = serving.wait_ready
+
+        async def crash_new(pool_id: str, timeout_s: float):
+            if pool_id == new_spec.pool_id:
+                raise ServingError(f"pool {pool_id} crashed while starting: CUDA out of memory")
+            return await ready(pool_id, timeout_s)
+
+        monkeypatch.setattr(serving, "wait_ready", crash_new)
+        plan = SwitchPlan(
+            steps=[PlanStep("start", new_spec), PlanStep("drain_stop", old_spec)],
+            keep=[],
+            final_pools=[new_spec],
+        )
+        await d._execute(plan, initial=False)
+        backend_ids = {s.spec.pool_id for s in serving.pools()}
+        return old_id, backend_ids, set(d.jobs.pools), d.decisions.tail("switch", 5)
+
+    old_id, backend_ids, job_pools, recs = _run(body)
+    assert "tp2-new" not in backend_ids  # the failed start left no server behind
+    assert "tp2-new" not in job_pools
+    assert old_id in backend_ids and old_id in job_pools  # not drained: its successor never came
+    start, abort = recs[-2], recs[-1]
+    assert start.output == {"started": False, "stopped": True} and "out of memory" in start.reason
+    assert abort.output == {"aborted_steps": [f"drain_stop {old_id}"]}
+    assert abort.reason == "a pool failed to start: the rest of the plan is not run"
