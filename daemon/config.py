@@ -263,6 +263,10 @@ class ProxyConfig(_Section):
     upstream_timeout_s: float = Field(600.0, gt=0.0, le=86400.0)
     retry_after_s: int = Field(5, ge=1, le=3600)
     connect_timeout_s: float = Field(5.0, gt=0.0, le=600.0)
+    # Idle upstream connections are closed after this long: below the pools' own keep-alive
+    # (vLLM's server closes idle ones after 5 s), so the proxy never sends on a connection
+    # the server is closing.
+    upstream_keepalive_s: float = Field(4.0, gt=0.0, le=3600.0)
     # Streamed events between router.progress calls (a job outgrowing its class).
     progress_every: int = Field(16, ge=1, le=100_000)
     # How long a pool that could not be reached stays out of dispatch.

@@ -51,7 +51,7 @@ class DaemonJobRouter:
     history (forecaster) and the serving backend's in-flight count (drains wait on it). A pool
     the proxy could not reach (``exclude``) leaves dispatch for ``exclude_for_s`` seconds and
     comes back then if the backend still reports it ready (a crash is the backend's to report:
-    ``Daemon._on_pool_state``).
+    ``PoolSwitcher.on_pool_state``).
     """
 
     def __init__(

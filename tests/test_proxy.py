@@ -248,6 +248,33 @@ async def test_failure_before_first_byte_is_retried_on_another_pool(stack, fault
     assert stack.router.in_flight("a") == stack.router.in_flight("b") == 0
 
 
+@pytest.mark.parametrize("stream", [False, True])
+async def test_a_dropped_connection_with_one_pool_is_retried_on_it_not_excluded(stack, stream):
+    # the server closed a connection that was up (a stale keep-alive, a reset): the pool may be
+    # fine, so with no other pool the retry goes back to it, and it stays in dispatch
+    a = await stack.add_pool("a")
+    await stack.start_proxy()
+    a.inject("drop_before_first_byte")
+    body = {"model": MODEL, "prompt": "x", "max_tokens": 2, "stream": stream}
+    st, hdr, raw = await _post(stack.proxy_url + "/v1/completions", body)
+    assert st == 200 and b"t1" in raw and hdr["x-coolserve-pool"] == "a"
+    assert stack.records[-1].ok and stack.records[-1].retried
+    assert "a" in stack.router.accepting()
+    st, _, _ = await _post(stack.proxy_url + "/v1/completions", body)
+    assert st == 200 and not stack.records[-1].retried
+
+
+async def test_upstream_connections_are_dropped_before_the_pools_keep_alive(stack):
+    await stack.add_pool("a")
+    await stack.start_proxy()
+    st, _, _ = await _post(
+        stack.proxy_url + "/v1/completions", {"model": MODEL, "prompt": "x", "max_tokens": 1}
+    )
+    assert st == 200
+    connector = stack.app._session.connector
+    assert connector._keepalive_timeout == 4.0 < 5.0  # uvicorn's (vLLM's) default keep-alive
+
+
 async def test_unreachable_pool_is_retried_and_excluded(stack):
     s = socket.socket()
     s.bind(("127.0.0.1", 0))

@@ -30,7 +30,7 @@ import numpy as np
 
 from adapters.cooling.base import CoolingUnit, CoolingUnitError
 from adapters.gpu.base import GpuBackend, GpuError
-from adapters.serving.base import PoolSpec, PoolState, PoolStatus, ServingBackend, ServingError
+from adapters.serving.base import PoolSpec, ServingBackend, ServingError
 from daemon.config import CoolserveConfig
 from daemon.controllers.clock_map import build_clock_map, snap_down_mhz
 from daemon.controllers.clock_precedence import job_clock_mhz
@@ -53,6 +53,7 @@ from daemon.core.dvfs_runtime import DvfsRuntime
 from daemon.core.job_path import JobPath, PoolEntry
 from daemon.core.policy import Policy
 from daemon.core.power_ahead import power_ahead_w
+from daemon.core.switch_layer import PoolSwitcher
 from daemon.profile import Profile
 
 log = logging.getLogger("coolserve.daemon")
@@ -202,8 +203,7 @@ class Daemon:
         self._cooling_last_s: float | None = None  # time of the last cooling decision
         self._last_tp: dict[int, int] = {}
         self._rack_changed = asyncio.Event()
-        self._in_service: set[str] = set()  # pools a switch started and made routable
-        adapters.serving.add_state_listener(self._on_pool_state)
+        self.switcher = PoolSwitcher(self)  # switch plans, pool health -> dispatch
 
     # --- demand the front end reports -------------------------------------------------------
     def observe_arrivals(self, t_s: float, context_tokens: float) -> None:
@@ -586,128 +586,8 @@ class Daemon:
         )
 
     async def _execute(self, plan, initial: bool) -> None:
-        """Run a switch plan: groups of consecutive same-kind steps run concurrently. A pool
-        that fails to start ends the plan there: the pools it was to replace keep serving (no
-        drain of capacity whose successor is not up), and the next window plans again."""
-        groups: list[list] = []
-        for step in plan.steps:
-            if groups and groups[-1][0].kind == step.kind:
-                groups[-1].append(step)
-            else:
-                groups.append([step])
-        for i, group in enumerate(groups):
-            if group[0].kind == "start":
-                started = await asyncio.gather(*(self._start_pool(s.pool) for s in group))
-                if not all(started) and i + 1 < len(groups):
-                    left = [f"{s.kind} {s.pool.pool_id}" for g in groups[i + 1 :] for s in g]
-                    self._record(
-                        "switch",
-                        {
-                            "failed": [
-                                s.pool.pool_id
-                                for s, ok in zip(group, started, strict=True)
-                                if not ok
-                            ]
-                        },
-                        {"aborted_steps": left},
-                        feasible=False,
-                        reason="a pool failed to start: the rest of the plan is not run",
-                    )
-                    return
-            else:
-                await asyncio.gather(*(self._drain_stop(s.pool.pool_id) for s in group))
-
-    async def _start_pool(self, spec: PoolSpec) -> bool:
-        """Start a pool and make it routable once healthy; on failure stop what the backend
-        still runs of it (a server restarting on those GPUs would take no traffic) and put
-        its GPUs back at the lowest clock. True if it serves."""
-        cap = self.capacity_tokens_per_s[spec.tp]
-        self.jobs.add_pool(spec.pool_id, spec.tp, spec.gpu_indices, cap)
-        for g in spec.gpu_indices:
-            with contextlib.suppress(GpuError):
-                self._gpus[g].set_locked_clocks_mhz(self.default_clock_mhz, self.default_clock_mhz)
-        launched = False
-        try:
-            await self.a.serving.start_pool(spec)
-            launched = True
-            await self.a.serving.wait_ready(spec.pool_id, self.cfg.serving.health_timeout_s)
-        except ServingError as e:
-            self.jobs.remove_pool(spec.pool_id)
-            stopped = True
-            if launched:  # not a pool of that id the backend refused to launch again
-                try:
-                    await self.a.serving.drain_and_stop(spec.pool_id, 0.0)
-                except ServingError as stop_error:
-                    stopped = False
-                    log.warning("pool %s failed to start and to stop: %s", spec.pool_id, stop_error)
-            for g in spec.gpu_indices:
-                with contextlib.suppress(GpuError):
-                    self._gpus[g].set_locked_clocks_mhz(self.min_clock_mhz, self.min_clock_mhz)
-            self._record(
-                "switch",
-                {"pool": spec.pool_id},
-                {"started": False, "stopped": stopped},
-                feasible=False,
-                reason=str(e),
-            )
-            return False
-        self.jobs.set_ready(spec.pool_id, self.clock.now_s())
-        self._in_service.add(spec.pool_id)
-        self._record(
-            "switch",
-            {"pool": spec.pool_id, "tp": spec.tp, "gpus": list(spec.gpu_indices)},
-            {"started": True},
-        )
-        return True
-
-    def _on_pool_state(self, status: PoolStatus) -> None:
-        """The serving backend saw a pool in service crash, restart or recover: take it out of
-        dispatch at once (its requests would fail or wait for a timeout) and back in when it
-        answers again."""
-        pid = status.spec.pool_id
-        pool = self.jobs.pools.get(pid)
-        if pid not in self._in_service or pool is None or pool.draining:
-            return  # starting (its switch makes it routable), draining or gone
-        now = self.clock.now_s() if self._has_loop() else 0.0
-        if status.state is PoolState.READY and not pool.ready:
-            self.jobs.set_ready(pid, now)
-            log.warning(
-                "pool %s answers again (restarts %d): back in dispatch", pid, status.restarts
-            )
-            self._record(
-                "serving",
-                {"pool": pid, "state": status.state.value, "restarts": status.restarts},
-                {"routable": True},
-                reason="pool healthy again",
-            )
-        elif status.state in (PoolState.FAILED, PoolState.STARTING) and self.jobs.set_unready(pid):
-            why = (status.last_error or status.state.value).splitlines()[0]
-            log.warning("pool %s %s: out of dispatch: %s", pid, status.state.value, why)
-            self._record(
-                "serving",
-                {"pool": pid, "state": status.state.value, "restarts": status.restarts},
-                {"routable": False, "ready_pools": self.jobs.ready_pool_count()},
-                feasible=False,
-                reason=f"pool {status.state.value}: {why}",
-            )
-
-    async def _drain_stop(self, pool_id: str) -> None:
-        self._in_service.discard(pool_id)
-        self.jobs.set_draining(pool_id)
-        try:
-            await self.a.serving.drain_and_stop(pool_id, self.cfg.serving.drain_timeout_s)
-        except ServingError as e:
-            self._record(
-                "switch", {"pool": pool_id}, {"stopped": False}, feasible=False, reason=str(e)
-            )
-            return
-        pool = self.jobs.pools.get(pool_id)
-        gpus = pool.gpu_indices if pool else ()
-        self.jobs.remove_pool(pool_id)
-        for g in gpus:
-            with contextlib.suppress(GpuError):
-                self._gpus[g].set_locked_clocks_mhz(self.min_clock_mhz, self.min_clock_mhz)
-        self._record("switch", {"pool": pool_id}, {"stopped": True})
+        """Run a switch plan (:class:`daemon.core.switch_layer.PoolSwitcher`)."""
+        await self.switcher.execute(plan)
 
     # --- cooling (30 s) --------------------------------------------------------------------
     def _apply_cooling(self, supply_c: float, airflow_m3s: float, reason: str) -> None:

@@ -55,6 +55,11 @@ _DECODER = json.JSONDecoder()
 _ROUTES = {"/v1/completions": COMPLETIONS, "/v1/chat/completions": CHAT}
 # Connection-level failures: the pool could not be reached (it is excluded for a while).
 _CONN_ERRORS = (aiohttp.ClientConnectionError, ConnectionError)
+# The pool could not be reached at all (refused, unreachable, connect timeout): it is down.
+# Other connection errors happen on a connection that was up (the server closed or reset it):
+# the pool may be fine, so it is not excluded and a retry may go back to it.
+_CONNECT_ERRORS = (aiohttp.ClientConnectorError,)
+_DROPPED_ERRORS = (*_CONN_ERRORS, aiohttp.ClientPayloadError)  # a connection that was up broke
 
 
 class _UpstreamStatus(Exception):
@@ -130,6 +135,7 @@ class ProxyApp:
         max_body_bytes: int = 4 * 1024 * 1024,
         upstream_timeout_s: float = 600.0,
         connect_timeout_s: float = 5.0,
+        upstream_keepalive_s: float = 4.0,
         retry_after_s: int = 5,
         progress_every: int = 16,
         honor_client_priority: bool = True,
@@ -143,6 +149,7 @@ class ProxyApp:
         self.max_body_bytes = max_body_bytes
         self.upstream_timeout_s = upstream_timeout_s
         self.connect_timeout_s = connect_timeout_s
+        self.upstream_keepalive_s = upstream_keepalive_s
         self.retry_after_s = retry_after_s
         self.progress_every = max(1, progress_every)
         self.honor_client_priority = honor_client_priority
@@ -171,7 +178,9 @@ class ProxyApp:
     async def startup(self) -> None:
         if self._session is None or self._session.closed:
             self._session = aiohttp.ClientSession(
-                connector=aiohttp.TCPConnector(limit=0, ttl_dns_cache=300),
+                connector=aiohttp.TCPConnector(
+                    limit=0, ttl_dns_cache=300, keepalive_timeout=self.upstream_keepalive_s
+                ),
                 timeout=aiohttp.ClientTimeout(
                     total=None,
                     sock_connect=self.connect_timeout_s,
@@ -361,14 +370,26 @@ class ProxyApp:
         path = "/v1/chat/completions" if st.req.endpoint == CHAT else "/v1/completions"
         first_failure: Exception | None = None
         job = st.job
+        same_pool_ok = False  # the retry may go back to the pool that failed
         for attempt in (0, 1):
             try:
                 adm = self.router.admit(job)
             except NoPoolAvailable as e:
-                if first_failure is not None:
+                if first_failure is not None and same_pool_ok and job.exclude_pools:
+                    job = st.job  # no other pool: back to the same one, on a new connection
+                    same_pool_ok = False
+                    try:
+                        adm = self.router.admit(job)
+                    except NoPoolAvailable:
+                        await self._answer_failure(st, send, first_failure)
+                        return
+                elif first_failure is not None:
                     await self._answer_failure(st, send, first_failure)
                     return
-                raise unavailable(str(e) or "no serving pool is up", self.retry_after_s) from None
+                else:
+                    raise unavailable(
+                        str(e) or "no serving pool is up", self.retry_after_s
+                    ) from None
             st.adm = adm
             st.job = job
             st.admitted = True
@@ -400,11 +421,14 @@ class ProxyApp:
                     raise  # only _stream sends, and it handles its own errors
                 self.router.finish(job.job_id, self._now_s(), 0, 0, False)
                 st.admitted = False
-                if isinstance(e, _CONN_ERRORS):
+                if isinstance(e, _CONNECT_ERRORS):
                     self.router.exclude(adm.pool_id)
                 if attempt == 0:
                     first_failure = e
                     st.retried = True
+                    same_pool_ok = isinstance(e, _DROPPED_ERRORS) and not isinstance(
+                        e, _CONNECT_ERRORS
+                    )
                     job = retry_job(job, adm.pool_id)
                     continue
                 await self._answer_failure(st, send, e)
@@ -629,7 +653,7 @@ def create_app(
         kwargs.setdefault("max_body_bytes", config.max_body_bytes)
         kwargs.setdefault("upstream_timeout_s", config.upstream_timeout_s)
         kwargs.setdefault("retry_after_s", config.retry_after_s)
-        for name in ("connect_timeout_s", "progress_every"):
+        for name in ("connect_timeout_s", "upstream_keepalive_s", "progress_every"):
             if hasattr(config, name):
                 kwargs.setdefault(name, getattr(config, name))
         if classifier is None and hasattr(config, "expected_gen_tokens"):

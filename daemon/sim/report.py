@@ -1,10 +1,10 @@
 """The dry run's report: a self-contained HTML page, its PNG figures and a CSV time series.
 
-Figures follow the paper: Fig. 3's panels over the day for every policy (utilisation, active
-servers, mean GPU clock, compute power, return and inlet temperature, supply temperature,
-airflow), Fig. 4's one-hour zooms around the steepest rise and fall of the load, Table V (the
-TP schedule over 5-minute windows), Table VI (the comparison, for every policy) and the
-appendix's spatial exhaust temperature across servers.
+Figures follow the paper: Fig. 3's panels over the day for every policy (utilization, the
+workload served, active servers, mean GPU clock, compute power, return and inlet temperature,
+supply temperature, airflow, and cooling power), Fig. 4's one-hour zooms around the steepest
+rise and fall of the load, Table V (the TP schedule over 5-minute windows), Table VI (the
+comparison, for every policy) and the appendix's spatial exhaust temperature across servers.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from daemon.profile import Profile
 from daemon.sim.run import PolicyResult
 
 PANELS: list[tuple[str, str, str]] = [
+    ("utilization", "Utilization (mean busy fraction of the serving pools)", "%"),
     ("tokens_per_s", "Workload served (tokens/s)", "k tokens/s"),
     ("active_servers", "Active servers", "servers"),
     ("mean_busy_clock_mhz", "Mean GPU clock (pool GPUs)", "MHz"),
@@ -33,6 +34,7 @@ PANELS: list[tuple[str, str, str]] = [
     ("inlet_c", "Inlet (cold-aisle) temperature", "°C"),
     ("supply_c", "RCU supply temperature", "°C"),
     ("airflow_m3s", "RCU airflow", "m³/s"),
+    ("cooling_power_w", "Cooling power (source + fans)", "kW"),
 ]
 COLORS = {
     "baseline": "#d62728",
@@ -47,7 +49,9 @@ COLORS = {
 
 
 def _series(r: PolicyResult, key: str) -> np.ndarray:
-    scale = 1e-3 if key in ("compute_power_w", "tokens_per_s") else 1.0
+    scale = {"compute_power_w": 1e-3, "cooling_power_w": 1e-3, "tokens_per_s": 1e-3}.get(key, 1.0)
+    if key == "utilization":
+        scale = 100.0
     return np.array([getattr(s, key) for s in r.samples], dtype=float) * scale
 
 
@@ -69,7 +73,7 @@ def _fig_panels(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(4, 2, figsize=(12, 11), sharex=True)
+    fig, axes = plt.subplots(5, 2, figsize=(12, 13.5), sharex=True)
     for ax, (key, name, unit) in zip(axes.flat, PANELS, strict=True):
         for r in results:
             t = _t_h(r)

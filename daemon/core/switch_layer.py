@@ -1,0 +1,150 @@
+"""Switch plans executed on the serving backend, and dispatch kept in step with pool health.
+
+The TP window decides a :class:`~daemon.controllers.smart_switch.SwitchPlan`; this layer runs
+it: consecutive steps of one kind together; a new pool joins dispatch only once healthy; a pool
+that fails to start is stopped (no server left restarting on GPUs that take no traffic) and
+ends the plan, so the pools it was to replace keep serving; a drained pool leaves dispatch at
+once and stops when its requests are done. Between switches, the backend's state reports take
+a pool in service out of dispatch when it crashes or restarts and put it back when it answers
+again (docs/proxy.md). Every step is a ``switch`` or ``serving`` decision.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from typing import TYPE_CHECKING
+
+from adapters.gpu.base import GpuError
+from adapters.serving.base import PoolSpec, PoolState, PoolStatus, ServingError
+
+if TYPE_CHECKING:
+    from daemon.controllers.smart_switch import SwitchPlan
+    from daemon.core.service import Daemon
+
+log = logging.getLogger("coolserve.daemon")
+
+
+class PoolSwitcher:
+    """Runs switch plans for ``daemon`` and follows its backend's pool state changes."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.d = daemon
+        self.in_service: set[str] = set()  # pools a switch started and made routable
+        daemon.a.serving.add_state_listener(self.on_pool_state)
+
+    async def execute(self, plan: SwitchPlan) -> None:
+        """Groups of consecutive same-kind steps run concurrently; a failed start ends the plan
+        (no drain of capacity whose successor is not up; the next window plans again)."""
+        groups: list[list] = []
+        for step in plan.steps:
+            if groups and groups[-1][0].kind == step.kind:
+                groups[-1].append(step)
+            else:
+                groups.append([step])
+        for i, group in enumerate(groups):
+            if group[0].kind != "start":
+                await asyncio.gather(*(self.drain_stop(s.pool.pool_id) for s in group))
+                continue
+            started = await asyncio.gather(*(self.start_pool(s.pool) for s in group))
+            if all(started) or i + 1 == len(groups):
+                continue
+            failed = [s.pool.pool_id for s, ok in zip(group, started, strict=True) if not ok]
+            self.d._record(
+                "switch",
+                {"failed": failed},
+                {
+                    "aborted_steps": [
+                        f"{s.kind} {s.pool.pool_id}" for g in groups[i + 1 :] for s in g
+                    ]
+                },
+                feasible=False,
+                reason="a pool failed to start: the rest of the plan is not run",
+            )
+            return
+
+    async def start_pool(self, spec: PoolSpec) -> bool:
+        """Start a pool and make it routable once healthy; on failure stop what the backend
+        still runs of it and put its GPUs back at the lowest clock. True if it serves."""
+        d = self.d
+        d.jobs.add_pool(spec.pool_id, spec.tp, spec.gpu_indices, d.capacity_tokens_per_s[spec.tp])
+        self._lock_clocks(spec.gpu_indices, d.default_clock_mhz)
+        launched = False
+        try:
+            await d.a.serving.start_pool(spec)
+            launched = True
+            await d.a.serving.wait_ready(spec.pool_id, d.cfg.serving.health_timeout_s)
+        except ServingError as e:
+            d.jobs.remove_pool(spec.pool_id)
+            stopped = True
+            if launched:  # not a pool of that id the backend refused to launch again
+                try:
+                    await d.a.serving.drain_and_stop(spec.pool_id, 0.0)
+                except ServingError as stop_error:
+                    stopped = False
+                    log.warning("pool %s failed to start and to stop: %s", spec.pool_id, stop_error)
+            self._lock_clocks(spec.gpu_indices, d.min_clock_mhz)
+            d._record(
+                "switch",
+                {"pool": spec.pool_id},
+                {"started": False, "stopped": stopped},
+                feasible=False,
+                reason=str(e),
+            )
+            return False
+        d.jobs.set_ready(spec.pool_id, d.clock.now_s())
+        self.in_service.add(spec.pool_id)
+        d._record(
+            "switch",
+            {"pool": spec.pool_id, "tp": spec.tp, "gpus": list(spec.gpu_indices)},
+            {"started": True},
+        )
+        return True
+
+    async def drain_stop(self, pool_id: str) -> None:
+        """Out of dispatch at once; stopped once its requests are done (or the drain timeout)."""
+        d = self.d
+        self.in_service.discard(pool_id)
+        d.jobs.set_draining(pool_id)
+        try:
+            await d.a.serving.drain_and_stop(pool_id, d.cfg.serving.drain_timeout_s)
+        except ServingError as e:
+            d._record(
+                "switch", {"pool": pool_id}, {"stopped": False}, feasible=False, reason=str(e)
+            )
+            return
+        pool = d.jobs.pools.get(pool_id)
+        d.jobs.remove_pool(pool_id)
+        self._lock_clocks(pool.gpu_indices if pool else (), d.min_clock_mhz)
+        d._record("switch", {"pool": pool_id}, {"stopped": True})
+
+    def on_pool_state(self, status: PoolStatus) -> None:
+        """A pool in service crashed, restarts or recovered (the backend's report): out of
+        dispatch at once (its requests would fail or wait for a timeout), back when it answers."""
+        d, pid = self.d, status.spec.pool_id
+        pool = d.jobs.pools.get(pid)
+        if pid not in self.in_service or pool is None or pool.draining:
+            return  # starting (its switch makes it routable), draining or gone
+        state = {"pool": pid, "state": status.state.value, "restarts": status.restarts}
+        if status.state is PoolState.READY and not pool.ready:
+            d.jobs.set_ready(pid, d.clock.now_s() if d._has_loop() else 0.0)
+            log.warning(
+                "pool %s answers again (restarts %d): back in dispatch", pid, status.restarts
+            )
+            d._record("serving", state, {"routable": True}, reason="pool healthy again")
+        elif status.state in (PoolState.FAILED, PoolState.STARTING) and d.jobs.set_unready(pid):
+            why = (status.last_error or status.state.value).splitlines()[0]
+            log.warning("pool %s %s: out of dispatch: %s", pid, status.state.value, why)
+            d._record(
+                "serving",
+                state,
+                {"routable": False, "ready_pools": d.jobs.ready_pool_count()},
+                feasible=False,
+                reason=f"pool {status.state.value}: {why}",
+            )
+
+    def _lock_clocks(self, gpu_indices, clock_mhz: int) -> None:
+        for g in gpu_indices:
+            with contextlib.suppress(GpuError):
+                self.d._gpus[g].set_locked_clocks_mhz(clock_mhz, clock_mhz)
