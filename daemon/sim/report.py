@@ -25,7 +25,7 @@ from daemon.profile import Profile
 from daemon.sim.run import PolicyResult
 
 PANELS: list[tuple[str, str, str]] = [
-    ("utilization", "Utilization (mean busy fraction of the serving pools)", "%"),
+    ("utilization", "GPU busy fraction U of the serving pools (the power model's input)", "%"),
     ("tokens_per_s", "Workload served (tokens/s)", "k tokens/s"),
     ("active_servers", "Active servers", "servers"),
     ("mean_busy_clock_mhz", "Mean GPU clock (pool GPUs)", "MHz"),
