@@ -30,6 +30,9 @@ import aiohttp
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = "bench"
 LEVELS = (1, 32, 256)
+# the load generator drops idle connections before the servers (uvicorn: 5 s) close them, so a
+# batch never reuses a connection the server is closing (a ServerDisconnectedError otherwise)
+_KEEPALIVE_S = 4.0
 
 
 def _free_port() -> int:
@@ -185,7 +188,7 @@ async def _bench(
             "proxy_sched_fifo": rt and bool(shutil.which("chrt")),
             "loadavg_1min_at_start": os.getloadavg()[0],
         }
-        conn = aiohttp.TCPConnector(limit=0)
+        conn = aiohttp.TCPConnector(limit=0, keepalive_timeout=_KEEPALIVE_S)
         async with aiohttp.ClientSession(connector=conn) as session:
             await _stream_batch(session, direct, 8, 5, body.encode())  # warm-up
             await _stream_batch(session, via, 8, 5, body.encode())
@@ -223,7 +226,7 @@ async def _bench(
         procs.append(proxy2)
         await _wait_health(f"http://127.0.0.1:{pport2}", proxy2)
         secs = 1.5 if quick else 3.0
-        conn = aiohttp.TCPConnector(limit=0)
+        conn = aiohttp.TCPConnector(limit=0, keepalive_timeout=_KEEPALIVE_S)
         async with aiohttp.ClientSession(connector=conn) as session:
             via2 = f"http://127.0.0.1:{pport2}/v1/completions"
             await _rps(session, via2, 16, 0.5)  # warm-up
