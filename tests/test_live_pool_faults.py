@@ -70,6 +70,32 @@ def test_a_crashed_pool_leaves_dispatch_and_returns_when_healthy() -> None:
     assert back == (True, before)
 
 
+def test_a_pool_the_backend_gives_up_on_is_replaced_on_its_gpus() -> None:
+    async def body(rt: LiveRuntime):
+        serving, jobs = rt.daemon.a.serving, rt.daemon.jobs
+        pid = _in_service(rt)[0]
+        gpus = jobs.pools[pid].gpu_indices
+        before = jobs.ready_pool_count()
+        status = serving._status[pid]
+        status.restarts, status.gave_up = 5, True
+        status.last_error = "exited with status 1\nlog tail"
+        serving._set(pid, PoolState.FAILED)  # the last crash: no restart follows
+        retired = (pid in jobs.pools, jobs.ready_pool_count(), rt.decisions.last("serving"))
+        for _ in range(200):  # the re-plan runs in its own task
+            await asyncio.sleep(0.05)
+            if jobs.ready_pool_count() == before:
+                break
+        on_gpus = [p for p in jobs.pools.values() if p.gpu_indices == gpus]
+        return before, retired, on_gpus, rt.decisions.tail("switch", 3)
+
+    before, (still_there, ready, rec), on_gpus, switches = _run(body)
+    assert not still_there and ready == before - 1
+    assert rec.output["retired"] is True and not rec.feasible
+    assert rec.reason == "pool failed for good after 5 restarts: exited with status 1"
+    assert len(on_gpus) == 1 and on_gpus[0].ready  # a new server on the freed GPUs
+    assert switches[-1].output == {"started": True}
+
+
 def test_an_unreachable_pool_is_excluded_for_a_while_then_readmitted() -> None:
     async def body(rt: LiveRuntime):
         now = [0.0]

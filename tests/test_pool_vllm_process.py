@@ -112,6 +112,12 @@ async def test_start_serve_kill_restart_and_stop(tmp_path):
 async def test_crash_loop_gives_up_after_max_restarts(tmp_path):
     cmd = (sys.executable, "-c", "print('boom'); raise SystemExit(3)")
     be = backend(tmp_path, cmd, max_restarts=2)
+    failed_reports: list[tuple[int, bool]] = []  # (restarts, gave_up) at each FAILED report
+    be.add_state_listener(
+        lambda s: (
+            failed_reports.append((s.restarts, s.gave_up)) if s.state is PoolState.FAILED else None
+        )
+    )
     await be.start_pool(PoolSpec("a", 1, (0,)))
     with pytest.raises(ServingError, match="exited with status 3"):
         await be.wait_ready("a", 10)
@@ -122,6 +128,7 @@ async def test_crash_loop_gives_up_after_max_restarts(tmp_path):
         await asyncio.sleep(0.05)
     await asyncio.sleep(0.3)
     assert st.state is PoolState.FAILED and st.restarts == 2  # bounded
+    assert failed_reports == [(0, False), (1, False), (2, True)]  # only the last one is final
     assert "boom" in (st.last_error or "")
     await be.close()
 

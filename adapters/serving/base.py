@@ -48,6 +48,7 @@ class PoolStatus:
     restarts: int = 0
     stats: PoolStats = field(default_factory=PoolStats)
     last_error: str | None = None
+    gave_up: bool = False  # FAILED for good: the backend restarts it no more
 
 
 class ServingError(Exception):

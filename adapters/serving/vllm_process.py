@@ -12,7 +12,8 @@ Supervision: ``/health`` is polled until 200 (READY); while READY it is polled e
 ``health_interval_s``, and ``health_failures`` misses in a row count as a crash. A crashed
 process (or one not ready within ``health_timeout_s``) has its process group killed and is
 restarted after an exponential backoff (``restart_backoff_s`` doubling up to
-``restart_backoff_max_s``), at most ``max_restarts`` times; then the pool stays FAILED.
+``restart_backoff_max_s``), at most ``max_restarts`` times; then the pool stays FAILED (its
+status says ``gave_up``).
 ``on_state`` is called on every state change (the pool manager uses it to steer dispatch).
 """
 
@@ -288,6 +289,7 @@ class VllmProcessBackend(ServingBackend):
             try:
                 await self._launch(p)
             except ServingError as e:
+                p.status.gave_up = True
                 self._set_state(p, PoolState.FAILED, str(e))
                 return
             if p.status.state is not PoolState.STARTING:
@@ -304,8 +306,10 @@ class VllmProcessBackend(ServingBackend):
             await self._kill_group(p)
             why = p.status.last_error if rc is None else f"exited with status {rc}"
             tail = _tail(p.log_path)
+            # listeners learn with the FAILED report whether another restart follows
+            p.status.gave_up = p.status.restarts >= self.max_restarts
             self._set_state(p, PoolState.FAILED, f"{why}; log {p.log_path}:\n{tail[-800:]}")
-            if p.status.restarts >= self.max_restarts:
+            if p.status.gave_up:
                 return
             p.status.restarts += 1
             await asyncio.sleep(delay)

@@ -6,7 +6,8 @@ that fails to start is stopped (no server left restarting on GPUs that take no t
 ends the plan, so the pools it was to replace keep serving; a drained pool leaves dispatch at
 once and stops when its requests are done. Between switches, the backend's state reports take
 a pool in service out of dispatch when it crashes or restarts and put it back when it answers
-again (docs/proxy.md). Every step is a ``switch`` or ``serving`` decision.
+again; a pool the backend gives up on (no restart left) is stopped and the window planned again
+at once without it (docs/proxy.md). Every step is a ``switch`` or ``serving`` decision.
 """
 
 from __future__ import annotations
@@ -127,7 +128,9 @@ class PoolSwitcher:
         if pid not in self.in_service or pool is None or pool.draining:
             return  # starting (its switch makes it routable), draining or gone
         state = {"pool": pid, "state": status.state.value, "restarts": status.restarts}
-        if status.state is PoolState.READY and not pool.ready:
+        if status.state is PoolState.FAILED and status.gave_up:
+            self._retire(pid, status)
+        elif status.state is PoolState.READY and not pool.ready:
             d.jobs.set_ready(pid, d.clock.now_s() if d._has_loop() else 0.0)
             log.warning(
                 "pool %s answers again (restarts %d): back in dispatch", pid, status.restarts
@@ -143,6 +146,40 @@ class PoolSwitcher:
                 feasible=False,
                 reason=f"pool {status.state.value}: {why}",
             )
+
+    def _retire(self, pool_id: str, status: PoolStatus) -> None:
+        """The backend restarts the pool no more: it leaves the daemon's pools (its GPUs idle at
+        the lowest clock), is stopped in the backend, and the TP window plans again now without
+        it (a new pool on the freed GPUs when the demand needs one), instead of counting it."""
+        d = self.d
+        pool = d.jobs.pools[pool_id]
+        self.in_service.discard(pool_id)
+        d.jobs.remove_pool(pool_id)
+        self._lock_clocks(pool.gpu_indices, d.min_clock_mhz)
+        why = (status.last_error or status.state.value).splitlines()[0]
+        log.error(
+            "pool %s failed for good after %d restarts (%s): stopped, its GPUs planned again",
+            pool_id,
+            status.restarts,
+            why,
+        )
+        d._record(
+            "serving",
+            {"pool": pool_id, "state": status.state.value, "restarts": status.restarts},
+            {"routable": False, "retired": True, "ready_pools": d.jobs.ready_pool_count()},
+            feasible=False,
+            reason=f"pool failed for good after {status.restarts} restarts: {why}",
+        )
+        if d._has_loop():
+            d._spawn("replace_pool", lambda: self._replace(pool_id))
+
+    async def _replace(self, pool_id: str) -> None:
+        """Stop what the backend still holds of a retired pool, then re-plan the window."""
+        try:
+            await self.d.a.serving.drain_and_stop(pool_id, 0.0)
+        except ServingError as e:
+            log.warning("retired pool %s could not be stopped: %s", pool_id, e)
+        await self.d._window()
 
     def _lock_clocks(self, gpu_indices, clock_mhz: int) -> None:
         for g in gpu_indices:
