@@ -293,17 +293,27 @@ async def test_unreachable_pool_is_retried_and_excluded(stack):
     assert "dead" not in stack.router.accepting()
 
 
-async def test_mid_stream_failure_ends_with_error_event(stack):
+_STREAM_BODY = {"model": MODEL, "prompt": "x", "max_tokens": 8, "stream": True}
+
+
+async def _faulty_stream(stack, fault: str) -> tuple[list[str], dict]:
+    """One stream from pool "a" with ``fault`` injected: its events and the error event's body
+    (the stream answers 200 and still ends with [DONE])."""
     a = await stack.add_pool("a")
     await stack.start_proxy()
-    a.inject("drop_mid_stream")
-    body = {"model": MODEL, "prompt": "x", "max_tokens": 8, "stream": True}
-    st, _, raw = await _post(stack.proxy_url + "/v1/completions", body)
+    a.inject(fault)
+    st, _, raw = await _post(stack.proxy_url + "/v1/completions", _STREAM_BODY)
     assert st == 200
     ev = _events(raw)
     assert ev[-1] == "[DONE]"
     err = json.loads(ev[-2])["error"]
-    assert err["code"] == 502 and "mid-stream" in err["message"]
+    assert err["code"] == 502
+    return ev, err
+
+
+async def test_mid_stream_failure_ends_with_error_event(stack):
+    ev, err = await _faulty_stream(stack, "drop_mid_stream")
+    assert "mid-stream" in err["message"]
     assert json.loads(ev[0])["choices"][0]["text"] == " t0"
     rec = stack.records[-1]
     assert not rec.ok and rec.error and "mid_stream" in rec.error
@@ -311,21 +321,14 @@ async def test_mid_stream_failure_ends_with_error_event(stack):
 
 
 async def test_a_stream_the_pool_closes_before_done_ends_with_an_error_event(stack):
-    a = await stack.add_pool("a")
-    await stack.start_proxy()
-    a.inject("end_mid_stream")  # half the tokens, then a clean close without [DONE]
-    body = {"model": MODEL, "prompt": "x", "max_tokens": 8, "stream": True}
-    st, _, raw = await _post(stack.proxy_url + "/v1/completions", body)
-    assert st == 200
-    ev = _events(raw)
-    assert ev[-1] == "[DONE]"
-    err = json.loads(ev[-2])["error"]
-    assert err["code"] == 502 and "before [DONE]" in err["message"]
+    # half the tokens, then a clean close without [DONE]
+    ev, err = await _faulty_stream(stack, "end_mid_stream")
+    assert "before [DONE]" in err["message"]
     assert [json.loads(e)["choices"][0]["text"] for e in ev[:-2]] == [" t0", " t1", " t2", " t3"]
     rec = stack.records[-1]
     assert not rec.ok and rec.error == "upstream_closed_before_done"
     # a whole stream is still a success
-    st, _, raw = await _post(stack.proxy_url + "/v1/completions", body)
+    st, _, raw = await _post(stack.proxy_url + "/v1/completions", _STREAM_BODY)
     assert st == 200 and _events(raw)[-1] == "[DONE]" and stack.records[-1].ok
 
 
