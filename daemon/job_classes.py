@@ -87,6 +87,28 @@ def generated_class(generated_tokens: int, t: ClassThresholds = DEFAULT_THRESHOL
     return JobClass.L
 
 
+def generated_classes(
+    generated_tokens: np.ndarray, t: ClassThresholds = DEFAULT_THRESHOLDS
+) -> np.ndarray:
+    """Vectorised :func:`generated_class`; int8 codes (0=S, 1=M, 2=L)."""
+    gen = np.asarray(generated_tokens)
+    out = np.full(gen.shape, int(JobClass.L), dtype=np.int8)
+    out[gen < t.m_generated_tokens] = int(JobClass.M)
+    out[gen < t.s_generated_tokens] = int(JobClass.S)
+    return out
+
+
+def combine_classes(
+    context_tokens: np.ndarray, predicted_gen: np.ndarray, t: ClassThresholds = DEFAULT_THRESHOLDS
+) -> np.ndarray:
+    """Vectorised :func:`combine_class` (int8 codes in and out)."""
+    ctx = np.asarray(context_tokens)
+    cls = np.asarray(predicted_gen).astype(np.int8)  # a copy
+    cls[(ctx >= t.s_context_tokens) & (cls < int(JobClass.M))] = int(JobClass.M)
+    cls[ctx >= t.m_context_tokens] = int(JobClass.L)
+    return cls
+
+
 def combine_class(
     context_tokens: int, predicted_gen_class: JobClass, t: ClassThresholds = DEFAULT_THRESHOLDS
 ) -> JobClass:

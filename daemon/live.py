@@ -176,7 +176,8 @@ class WorldStepper:
     and into the request metrics. A job's generated-length class is drawn from ``confusion``
     (row-stochastic, true -> predicted: the configured classifier's measured confusion, as in
     ``coolserve simulate``); its known context length then gives its class (``combine_class``).
-    ``confusion=None`` gives every job its true class (the oracle policy only).
+    ``confusion=None`` gives every job its true class (the oracle policy only). A job whose
+    generated tokens pass its class's bound is reclassified while it runs, as the proxy does.
     """
 
     def __init__(
@@ -196,10 +197,12 @@ class WorldStepper:
         self.confusion = confusion
         self._rng = np.random.default_rng(load.seed if load else 0)
         self._jobs: dict[int, tuple[str, JobClass, int, int]] = {}
+        self._watch: dict[int, JobClass] = {}  # under-predicted jobs -> their true class
         self._ids = itertools.count(1)
         self.admitted = 0
         self.rejected = 0
         self.finished = 0
+        self.reclassified = 0  # jobs whose class rose while they ran
 
     async def run(self) -> None:
         last = time.monotonic()
@@ -219,6 +222,8 @@ class WorldStepper:
         res = self.world.step(dt_s)
         if self.load is not None:
             self._finished(res)
+            if self._watch:
+                self._raise_outgrown()
 
     def _arrivals(self, dt_s: float) -> None:
         ld, d = self.load, self.daemon
@@ -232,9 +237,9 @@ class WorldStepper:
         now = d.clock.now_s()
         for c, g in zip(ctx.astype(int), gen.astype(int), strict=True):
             c, g = min(int(c), ld.max_tokens), min(int(g), ld.max_tokens)
-            gen_cls = generated_class(g, d.cfg.classes)
+            true_gen = gen_cls = generated_class(g, d.cfg.classes)
             if self.confusion is not None:
-                gen_cls = JobClass(sample_predicted(int(gen_cls), self.confusion, self._rng))
+                gen_cls = JobClass(sample_predicted(int(true_gen), self.confusion, self._rng))
             jc = combine_class(c, gen_cls, d.cfg.classes)
             j = next(self._ids)
             try:
@@ -248,7 +253,30 @@ class WorldStepper:
                 log.debug("dry run: job rejected: %s", e)
                 continue
             self._jobs[j] = (adm.pool_id, jc, c, g)
+            true_cls = combine_class(c, true_gen, d.cfg.classes)
+            if true_cls > jc:  # under-predicted: its class rises as it streams
+                self._watch[j] = true_cls
             self.admitted += 1
+
+    def _raise_outgrown(self) -> None:
+        """Under-predicted jobs whose generated tokens passed their class's bound: the class
+        those tokens imply and the clock it needs, as the proxy's reclassification does live."""
+        d = self.daemon
+        now = d.clock.now_s()
+        ids, left = self.world.bank.tokens_left()
+        for j, left_tokens in zip(ids.tolist(), left.tolist(), strict=True):
+            true_cls = self._watch.get(j)
+            info = self._jobs.get(j)
+            if true_cls is None or info is None:
+                continue
+            pool_id, jc, c, g = info
+            grown = max(jc, generated_class(int(g - left_tokens), d.cfg.classes))
+            if grown > jc:
+                d.jobs.reclassify(j, grown, now)
+                self._jobs[j] = (pool_id, grown, c, g)
+                self.reclassified += 1
+            if grown >= true_cls:
+                del self._watch[j]
 
     def _finished(self, res: Any) -> None:
         d = self.daemon
@@ -260,6 +288,7 @@ class WorldStepper:
         ctx_sum = gen_sum = 0.0
         for j, lat_s in zip(ids.tolist(), lat.tolist(), strict=True):
             info = self._jobs.pop(j, None)
+            self._watch.pop(j, None)
             if info is None:
                 continue
             pool_id, jc, c, g = info

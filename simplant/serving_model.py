@@ -422,6 +422,15 @@ class PoolBank:
         """Jobs admitted to a pool and not finished (waiting + running)."""
         return self._n_in[int(pool_idx)]
 
+    def tokens_left(self) -> tuple[np.ndarray, np.ndarray]:
+        """The running jobs' ids and the tokens each has still to generate (after the last
+        :meth:`advance`; a job admitted in it whose first token is still to come counts all
+        its tokens). Waiting jobs are not listed."""
+        nr = self._nr
+        r = self._r[:nr]
+        left = r[:, _RS] - self._s[self._rp[:nr]]
+        return r[:, _RJ].astype(np.int64), np.maximum(left, 0.0)
+
     def admit(
         self,
         pool_idx: int,

@@ -22,7 +22,7 @@ from daemon.classify.confusion import measured_confusion
 from daemon.compose import compose
 from daemon.config import config_from_mapping
 from daemon.core.policy import policy_by_name
-from daemon.job_classes import JobClass
+from daemon.job_classes import JobClass, combine_class, generated_class
 from daemon.live import DaemonJobRouter, LiveRuntime
 from daemon.proxy.router import JobInfo, JobRouter
 
@@ -209,6 +209,21 @@ def _finished_by_class(metrics_text: str) -> dict[str, float]:
     return out
 
 
+def _dry_run_calling_every_job(predicted: JobClass) -> LiveRuntime:
+    """A coolserve dry run whose classifier predicts ``predicted`` for every job."""
+    comp = compose(config_from_mapping(CFG), dry_run=True)
+    confusion = np.zeros((3, 3))
+    confusion[:, int(predicted)] = 1.0
+    return LiveRuntime(
+        comp.cfg,
+        policy_by_name("coolserve"),
+        comp,
+        dry_run=True,
+        forecast=_forecast,
+        confusion=confusion,
+    )
+
+
 def test_dry_run_jobs_get_the_classifiers_measured_confusion_never_the_truth():
     cfg = config_from_mapping(CFG)
     comp = compose(cfg, dry_run=True)
@@ -217,20 +232,31 @@ def test_dry_run_jobs_get_the_classifiers_measured_confusion_never_the_truth():
     oracle = LiveRuntime(comp.cfg, policy_by_name("oracle"), comp, dry_run=True, forecast=_forecast)
     assert oracle.stepper.confusion is None  # only the oracle sees the true class
     # a classifier that calls every job long: every synthetic job is then L, whatever its tokens
-    all_long = np.tile([0.0, 0.0, 1.0], (3, 1))
-    rt = LiveRuntime(
-        comp.cfg,
-        policy_by_name("coolserve"),
-        comp,
-        dry_run=True,
-        forecast=_forecast,
-        confusion=all_long,
-    )
+    rt = _dry_run_calling_every_job(JobClass.L)
     with TestClient(create_api(rt)) as c:
         for _ in range(300):
             rt.stepper.step(0.5)
         by_class = _finished_by_class(c.get("/metrics").text)
     assert rt.stepper.finished > 0 and by_class == {"L": float(rt.stepper.finished)}
+
+
+def test_dry_run_raises_the_class_of_a_job_that_outgrows_it():
+    """A classifier that calls every job short: a job whose generated tokens pass S's bound is
+    reclassified while it runs (as the proxy does), so it finishes in the class its tokens
+    imply, not the one predicted."""
+    rt = _dry_run_calling_every_job(JobClass.S)
+    classes = rt.daemon.cfg.classes
+    above_prediction = 0
+    with TestClient(create_api(rt)):
+        for _ in range(300):
+            rt.stepper.step(0.5)
+            for _, jc, c, g in rt.stepper._jobs.values():
+                assert jc <= combine_class(c, generated_class(g, classes), classes)
+                above_prediction += jc > combine_class(c, JobClass.S, classes)
+        watched = set(rt.stepper._watch)
+        running = set(rt.stepper._jobs)
+    assert rt.stepper.reclassified > 0 and above_prediction > 0
+    assert watched <= running  # finished jobs leave the watch list
 
 
 def test_daemon_job_router_admits_onto_the_daemon_pools(live):

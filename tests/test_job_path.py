@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 
 from daemon.core.job_path import JobPath, NoPoolAvailable
@@ -77,3 +78,50 @@ def test_retry_excludes_failed_pool():
         jp.set_ready(name, 0.0)
     for i in range(6):
         assert jp.admit(i, JobClass.S, 0.0, exclude="a").pool_id == "b"
+
+
+def _two_pools(min_hold_s: float = 0.0) -> tuple[JobPath, list[tuple[str, int]]]:
+    jp, applied = make(min_hold_s)
+    for pid, gpus in (("a", tuple(range(8))), ("b", tuple(range(8, 16)))):
+        jp.add_pool(pid, 8, gpus, 100.0)
+        jp.set_ready(pid, 0.0)
+    return jp, applied
+
+
+def test_batch_reclassification_equals_single_reclassification():
+    """The dry run's batch path raises the same pool clocks as the proxy's job-by-job path."""
+    single, batch = _two_pools(min_hold_s=30.0), _two_pools(min_hold_s=30.0)
+    (a, _), (b, _) = single, batch
+    classes = [JobClass.S] * 6 + [JobClass.M] * 2
+    for i, c in enumerate(classes):
+        a.admit(i, c, 0.0)
+    b.admit_batch(np.arange(len(classes)), np.array([int(c) for c in classes]), 0.0)
+    raised = {1: JobClass.M, 2: JobClass.L, 6: JobClass.L, 7: JobClass.M}  # 7: no change
+    for j, c in raised.items():
+        a.reclassify(j, c, 5.0)
+    rose = b.reclassify_batch(
+        np.array(list(raised)), np.array([int(c) for c in raised.values()]), 5.0
+    )
+    assert rose == 3  # job 7 was M already
+    assert {p: e.clock_mhz for p, e in a.pools.items()} == {
+        p: e.clock_mhz for p, e in b.pools.items()
+    }
+    assert max(e.clock_mhz for e in b.pools.values()) == CLOCK[JobClass.L]
+    # the raised jobs finish: their pools hold the higher clock, then drop as the single path
+    for j in range(len(classes)):
+        a.finish(j, 10.0)
+    b.finish_batch(np.arange(len(classes)), 10.0)
+    a.tick(41.0)
+    b.tick(41.0)
+    assert {p: e.clock_mhz for p, e in a.pools.items()} == {
+        p: e.clock_mhz for p, e in b.pools.items()
+    }
+    assert all(e.clock_mhz == CLOCK[JobClass.S] for e in b.pools.values())
+
+
+def test_batch_reclassification_skips_finished_jobs_and_never_lowers():
+    jp, _ = _two_pools()
+    jp.admit_batch(np.arange(4), np.full(4, int(JobClass.L)), 0.0)
+    jp.finish_batch(np.array([0]), 1.0)
+    assert jp.reclassify_batch(np.array([0, 1]), np.array([2, 0]), 2.0) == 0
+    assert max(e.clock_mhz for e in jp.pools.values()) == CLOCK[JobClass.L]

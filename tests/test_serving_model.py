@@ -354,3 +354,29 @@ def test_max_num_seqs_and_kv_cache_limit_the_batch():
         bank.admit(0, j, 0.0, 11_000, 1000)
     r = bank.advance(0.0, 1.0, np.array([1312.0]))
     assert int(r.running[0]) == 2 and int(r.waiting[0]) == 1
+
+
+def test_tokens_left_counts_down_as_a_job_streams(model):
+    bank = PoolBank(model, 2)
+    bank.set_pool(0, 2, True)
+    bank.set_pool(1, 2, True)
+    bank.admit(0, 7, 0.0, 200, 300)
+    bank.admit(1, 9, 0.0, 200, 40)
+    clock = np.array([1000.0, 1000.0])
+    ids, left = bank.tokens_left()
+    assert ids.size == 0  # admitted, not yet running
+    seen: list[dict[int, float]] = []
+    t = 0.0
+    while t < 60.0:
+        r = bank.advance(t, 1.0, clock)
+        t += 1.0
+        ids, left = bank.tokens_left()
+        seen.append(dict(zip(ids.tolist(), left.tolist(), strict=True)))
+        assert not set(r.job_ids.tolist()) & set(ids.tolist())  # finished jobs leave the list
+        if not ids.size:
+            break
+    left7 = [s[7] for s in seen if 7 in s]
+    assert left7[0] < 300 and left7 == sorted(left7, reverse=True) and min(left7) >= 0
+    # one token per decode step at the step time the model gives for this batch
+    n9 = sum(1 for s in seen if 9 in s)
+    assert 0 < n9 < len(left7)  # the short job ended first

@@ -446,6 +446,43 @@ class JobPath:
             p.in_flight -= sum(levels.values())
             self._apply(p, p.arbiter.jobs_finished(levels, now_s))
 
+    def reclassify_batch(self, job_ids: np.ndarray, classes: np.ndarray, now_s: float) -> int:
+        """:meth:`reclassify` for jobs admitted through :meth:`admit_batch` (the dry run): each
+        job's clock rises to its new class's DVFS clock on its pool when that is higher (never
+        lowers it). Returns how many jobs' clocks rose."""
+        ids = np.asarray(job_ids, dtype=np.int64)
+        if ids.size == 0:
+            return 0
+        pidx = self._b_pool[ids].astype(np.int64)
+        cls = np.asarray(classes, dtype=np.int64)
+        n_idx = len(self.by_index)
+        # index -1 (finished, or never admitted) reads the trailing False
+        live = np.array([p is not None for p in self.by_index] + [False], dtype=bool)[pidx]
+        if not live.all():  # a job whose pool is gone (or that finished): nothing to raise
+            ids, pidx, cls = ids[live], pidx[live], cls[live]
+        table = np.zeros((n_idx, len(_CLASSES)), dtype=np.int32)
+        touched = np.unique(pidx).tolist()
+        for pi in touched:
+            p = self.by_index[pi]
+            table[pi] = [self.decide_clock(p.tp, c, p.temp_offset_k) for c in _CLASSES]
+        new = table[pidx, cls]
+        old = self._b_clock[ids]
+        up = new > old
+        if not up.any():
+            return 0
+        ids, pidx, new, old = ids[up], pidx[up], new[up], old[up]
+        for pi in np.unique(pidx).tolist():
+            m = pidx == pi
+            started = dict(zip(*np.unique(new[m], return_counts=True), strict=True))
+            finished = dict(zip(*np.unique(old[m], return_counts=True), strict=True))
+            p = self.by_index[pi]
+            # the new levels first, so the pool's demand never dips in between
+            raised = p.arbiter.jobs_started({int(c): int(n) for c, n in started.items()}, now_s)
+            after = p.arbiter.jobs_finished({int(c): int(n) for c, n in finished.items()}, now_s)
+            self._apply(p, after if after is not None else raised)
+        self._b_clock[ids] = new
+        return int(ids.size)
+
     def job_pool(self, job_id: int) -> str | None:
         j = self._jobs.get(job_id)
         return None if j is None else j.pool_id

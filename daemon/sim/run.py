@@ -27,7 +27,7 @@ from daemon.core.decision_log import DecisionLog
 from daemon.core.demand import DemandHistory, OracleDemand
 from daemon.core.policy import Policy
 from daemon.core.service import Adapters, Daemon
-from daemon.job_classes import JobClass
+from daemon.job_classes import JobClass, combine_classes, generated_classes
 from daemon.profile import Profile, load_default_profile
 from simplant.traces import Trace
 from simplant.world import SimWorld, WorldSample
@@ -68,21 +68,35 @@ def _predicted_gen_class(
     return (u[:, None] > cum[true_gen_cls][:, :-1]).sum(axis=1).astype(np.int8)
 
 
-def _job_classes(ctx: np.ndarray, pred_gen: np.ndarray, cfg: CoolserveConfig) -> np.ndarray:
-    """Vectorised :func:`daemon.job_classes.combine_class` (known context + predicted gen)."""
-    t = cfg.classes
-    cls = pred_gen.astype(np.int8).copy()
-    cls[(ctx >= t.s_context_tokens) & (cls < int(JobClass.M))] = int(JobClass.M)
-    cls[ctx >= t.m_context_tokens] = int(JobClass.L)
-    return cls
-
-
-def _gen_classes(gen: np.ndarray, cfg: CoolserveConfig) -> np.ndarray:
-    t = cfg.classes
-    out = np.full(gen.shape, int(JobClass.L), dtype=np.int8)
-    out[gen < t.m_generated_tokens] = int(JobClass.M)
-    out[gen < t.s_generated_tokens] = int(JobClass.S)
-    return out
+def _raise_outgrown(
+    world: SimWorld,
+    jobs: Any,
+    cur_cls: np.ndarray,
+    true_cls: np.ndarray,
+    watch: np.ndarray,
+    gen_all: np.ndarray,
+    cfg: CoolserveConfig,
+    now_s: float,
+) -> int:
+    """Running jobs whose generated tokens have passed their class's bound get the class those
+    tokens imply, and the clock it needs, as the proxy's reclassification does live
+    (``DaemonJobRouter.progress``). ``watch``: jobs whose class can still rise. Returns how many
+    jobs' classes rose (``cur_cls`` and ``watch`` are updated)."""
+    ids, left = world.bank.tokens_left()
+    m = watch[ids]
+    if not m.any():
+        return 0
+    ids = ids[m]
+    so_far = gen_all[ids] - left[m]
+    grown = np.maximum(cur_cls[ids], generated_classes(so_far, cfg.classes))
+    up = grown > cur_cls[ids]
+    if not up.any():
+        return 0
+    ids, grown = ids[up], grown[up]
+    cur_cls[ids] = grown
+    watch[ids] = grown < true_cls[ids]
+    jobs.reclassify_batch(ids, grown, now_s)
+    return int(ids.size)
 
 
 class _PoolIds:
@@ -197,11 +211,13 @@ async def _run(
     arr = trace.arrival_s
     ctx_all = trace.context_tokens.astype(np.int64)
     gen_all = trace.generated_tokens.astype(np.int64)
-    true_gen = _gen_classes(gen_all, cfg)
+    true_gen = generated_classes(gen_all, cfg.classes)
     confusion = np.eye(3) if policy.oracle or opts.confusion is None else opts.confusion
     pred_gen = _predicted_gen_class(true_gen, confusion, rng) if not policy.oracle else true_gen
-    job_cls = _job_classes(ctx_all, pred_gen, cfg)
-    true_cls = _job_classes(ctx_all, true_gen, cfg)
+    job_cls = combine_classes(ctx_all, pred_gen, cfg.classes)
+    true_cls = combine_classes(ctx_all, true_gen, cfg.classes)
+    watch = job_cls < true_cls  # under-predicted: their class rises as they stream
+    reclassified = 0
     bounds = np.array([profile.latency_bound_s[JobClass(c)] for c in range(3)])
     finish_s = np.full(n, np.nan)
     admit_s = np.full(n, np.nan)
@@ -282,6 +298,10 @@ async def _run(
                 w = job_work(ctx_all[fin], gen_all[fin], lane_gen_w)
                 w_long = float(w[ctx_all[fin] >= lane_thr].sum())
                 jobs.record_lane_work(w_long, float(w.sum()) - w_long, t_after)
+        if in_flight:
+            reclassified += _raise_outgrown(
+                world, jobs, job_cls, true_cls, watch, gen_all, cfg, t_after
+            )
         if t_after >= next_sample and t_after <= horizon + 1e-9:
             if opts.on_sample is not None:
                 opts.on_sample(world)
@@ -342,6 +362,8 @@ async def _run(
         "requests": int(n),
         "dropped_requests": int(n - done.sum()),
         "classifier_accuracy": float((pred_gen == true_gen).mean()) if n else 1.0,
+        # jobs whose class rose while they streamed (under-predicted, caught before they ended)
+        "reclassified_jobs": reclassified,
     }
     return PolicyResult(
         policy=policy.name,
