@@ -254,7 +254,11 @@ def _serving(cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool) -> Ser
     try:
         policy = "fcfs" if cfg.priority.mode == "fcfs" else "priority"
         if name == "sim":
-            return factory(model=cfg.serving.served_model_name, scheduling_policy=policy)
+            return factory(
+                model=cfg.serving.served_model_name,
+                scheduling_policy=policy,
+                max_num_seqs=cfg.plant.serving.max_num_seqs,  # as vLLM's and the dry run's
+            )
         # coolserve's job priority needs vLLM's priority scheduling (without it vLLM ignores
         # the priority, or refuses it as its API documents); a policy named in extra_args or
         # launch_command is kept

@@ -7,13 +7,16 @@ generates ``max_tokens`` tokens (``default_max_tokens`` when unset).
 
 Timing: :class:`FixedTiming` (constant TTFT and inter-token delay: fast tests, the proxy bench),
 or :class:`ModelTiming` (prefill and decode steps of ``simplant.serving_model``), scaled by
-``time_scale`` (0: no delays at all).
+``time_scale`` (0: no delays at all). With ``max_num_seqs`` at most that many requests run at
+once and the rest wait, as in vLLM's scheduler (FIFO, or lowest priority value first with
+``scheduling_policy="priority"``), and ``/metrics`` reports them as waiting.
 Failure injection for tests: :meth:`SimPoolApp.inject`.
 """
 
 from __future__ import annotations
 
 import asyncio
+import heapq
 import itertools
 import json
 import time
@@ -81,6 +84,7 @@ class ModelTiming:
 @dataclass(slots=True)
 class SimCounters:
     running: int = 0
+    waiting: int = 0  # requests queued for a slot (max_num_seqs reached)
     requests_total: int = 0
     success_total: int = 0
     cancelled_total: int = 0  # requests whose client went away (the proxy cancelled them)
@@ -101,8 +105,11 @@ class SimPoolConfig:
     engine: str = "0"
     token_pad_bytes: int = 0  # extra characters per token text (large-stream tests)
     # vLLM's --scheduling-policy: with "fcfs" a request priority other than 0 is refused, as
-    # vLLM documents; timing does not depend on it (the pool has no queue).
+    # vLLM documents; with "priority" waiting requests start lowest priority value first.
     scheduling_policy: str = "fcfs"
+    # vLLM's --max-num-seqs: requests beyond it wait (vllm:num_requests_waiting) until one
+    # running ends, in arrival order (or priority order); None: every request runs at once.
+    max_num_seqs: int | None = None
 
 
 _JSON = [(b"content-type", b"application/json")]
@@ -119,6 +126,9 @@ class SimPoolApp:
         self._ids = itertools.count(1)
         self._faults: deque[str] = deque()
         self.healthy = True
+        # waiting requests: (priority, arrival seq, future), the scheduler's order
+        self._queue: list[tuple[int, int, asyncio.Future[None]]] = []
+        self._arrivals = itertools.count()
 
     def inject(self, *modes: str) -> None:
         """Make the next requests fail, one mode per request (see ``FAIL_MODES``)."""
@@ -200,7 +210,6 @@ class SimPoolApp:
         n_gen = max(0, min(n_gen, cfg.max_model_len - req.prompt_tokens_est))
         c = self.counters
         c.requests_total += 1
-        c.running += 1
         task = asyncio.current_task()
         state = {"done": False, "cancelled": False}
 
@@ -211,7 +220,10 @@ class SimPoolApp:
                 task.cancel()
 
         watcher = asyncio.ensure_future(watch())
+        admitted = False
         try:
+            await self._admit(prio or 0)
+            admitted = True
             if req.stream:
                 await self._stream(req, send, n_gen, fault, state)
             else:
@@ -226,9 +238,44 @@ class SimPoolApp:
                 task.uncancel()
             c.cancelled_total += 1
         finally:
-            c.running -= 1
+            if admitted:
+                c.running -= 1
+                self._start_next()
             if not watcher.done():
                 watcher.cancel()
+
+    async def _admit(self, priority: int) -> None:
+        """Wait for a running slot (``max_num_seqs``), in the scheduler's order."""
+        c, limit = self.counters, self.config.max_num_seqs
+        if limit is None or (c.running < limit and not self._queue):
+            c.running += 1
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        key = priority if self.config.scheduling_policy == "priority" else 0
+        heapq.heappush(self._queue, (key, next(self._arrivals), fut))
+        c.waiting += 1
+        try:
+            await fut  # _start_next counted it running
+        except asyncio.CancelledError:
+            if fut.done() and not fut.cancelled():  # started just as its client left
+                c.running -= 1
+                self._start_next()
+            else:
+                fut.cancel()  # _start_next skips it
+                c.waiting -= 1
+            raise
+
+    def _start_next(self) -> None:
+        """A slot freed: start the first waiting request whose client is still there."""
+        limit = self.config.max_num_seqs
+        c = self.counters
+        while self._queue and (limit is None or c.running < limit):
+            _, _, fut = heapq.heappop(self._queue)
+            if fut.cancelled():
+                continue
+            c.waiting -= 1
+            c.running += 1
+            fut.set_result(None)
 
     async def _sleep(self, s: float) -> None:
         d = s * self.config.time_scale
@@ -322,7 +369,7 @@ class SimPoolApp:
         lab = f'{{engine="{self.config.engine}",model_name="{self.config.model}"}}'
         rows = [
             ("vllm:num_requests_running", "gauge", c.running),
-            ("vllm:num_requests_waiting", "gauge", 0),
+            ("vllm:num_requests_waiting", "gauge", c.waiting),
             ("vllm:kv_cache_usage_perc", "gauge", min(1.0, c.running / 256.0)),
             ("vllm:prompt_tokens_total", "counter", c.prompt_tokens_total),
             ("vllm:generation_tokens_total", "counter", c.generation_tokens_total),
@@ -385,9 +432,11 @@ class SimServerBackend(ServingBackend):
         timing_for: Callable[[PoolSpec], SimTiming] | None = None,
         host: str = "127.0.0.1",
         scheduling_policy: str = "fcfs",
+        max_num_seqs: int | None = None,
     ) -> None:
         self.model = model
         self.scheduling_policy = scheduling_policy
+        self.max_num_seqs = max_num_seqs
         self.startup_s = startup_s
         self.time_scale = time_scale
         self.timing_for = timing_for or (lambda spec: ModelTiming(tp=spec.tp))
@@ -414,6 +463,7 @@ class SimServerBackend(ServingBackend):
                 timing=self.timing_for(spec),
                 time_scale=self.time_scale,
                 scheduling_policy=self.scheduling_policy,
+                max_num_seqs=self.max_num_seqs,
             )
         )
         handle = ServerHandle(app, self.host, 0)  # bound now: the URL is known at once

@@ -60,6 +60,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--token-ms", type=float, default=2.0, help="inter-token delay (fixed timing)")
     s.add_argument("--time-scale", type=float, default=1.0, help="multiplies every delay")
     s.add_argument("--default-max-tokens", type=int, default=16)
+    s.add_argument(
+        "--max-num-seqs",
+        type=int,
+        default=None,
+        help="requests running at once; more wait (default: no limit)",
+    )
     s.add_argument("--log-level", default="warning")
     s.set_defaults(func=run_sim_pool)
 
@@ -183,6 +189,7 @@ def run_sim_pool(args: argparse.Namespace) -> int:
             timing=timing,
             time_scale=args.time_scale,
             default_max_tokens=args.default_max_tokens,
+            max_num_seqs=args.max_num_seqs,
         )
     )
     run(app, args.host, args.port, args.log_level)

@@ -1,0 +1,108 @@
+"""The HTTP simulated pool's scheduler: at most max_num_seqs run, the rest wait (and say so in
+/metrics), in arrival or priority order; a client that leaves while waiting frees its place."""
+
+from __future__ import annotations
+
+import asyncio
+
+import aiohttp
+import pytest
+
+from adapters.serving.metrics_scrape import parse_vllm_metrics
+from adapters.serving.sim_server import FixedTiming, SimPoolApp, SimPoolConfig
+from daemon.proxy.server import ServerHandle
+
+
+async def _pool(max_num_seqs: int | None, policy: str = "fcfs", token_s: float = 0.02):
+    app = SimPoolApp(
+        SimPoolConfig(
+            model="m",
+            timing=FixedTiming(0.0, token_s),
+            scheduling_policy=policy,
+            max_num_seqs=max_num_seqs,
+        )
+    )
+    return app, await ServerHandle(app).start()
+
+
+async def _complete(session, url: str, done: list[int], tag: int, **body) -> int:
+    payload = {"model": "m", "prompt": "x", "max_tokens": 5, **body}
+    async with session.post(url + "/v1/completions", json=payload) as r:
+        await r.read()
+        done.append(tag)
+        return r.status
+
+
+async def _wait_for(cond, timeout_s: float = 5.0) -> None:
+    for _ in range(int(timeout_s / 0.005)):
+        if cond():
+            return
+        await asyncio.sleep(0.005)
+    raise AssertionError("condition not reached")
+
+
+async def test_requests_beyond_max_num_seqs_wait_and_are_reported_waiting() -> None:
+    app, h = await _pool(2)
+    done: list[int] = []
+    try:
+        async with aiohttp.ClientSession() as s:
+            tasks = [asyncio.create_task(_complete(s, h.url, done, i)) for i in range(5)]
+            await _wait_for(lambda: app.counters.running + app.counters.waiting == 5)
+            assert (app.counters.running, app.counters.waiting) == (2, 3)
+            stats = parse_vllm_metrics(app.metrics_text())
+            assert (stats.running, stats.waiting) == (2.0, 3.0)
+            assert await asyncio.gather(*tasks) == [200] * 5
+        assert (app.counters.running, app.counters.waiting) == (0, 0)
+    finally:
+        await h.stop(force=True)
+
+
+async def test_without_a_limit_every_request_runs_at_once() -> None:
+    app, h = await _pool(None)
+    done: list[int] = []
+    try:
+        async with aiohttp.ClientSession() as s:
+            tasks = [asyncio.create_task(_complete(s, h.url, done, i)) for i in range(5)]
+            await _wait_for(lambda: app.counters.running == 5)
+            assert app.counters.waiting == 0
+            await asyncio.gather(*tasks)
+    finally:
+        await h.stop(force=True)
+
+
+@pytest.mark.parametrize(("policy", "expected"), [("fcfs", [1, 2, 3]), ("priority", [3, 2, 1])])
+async def test_waiting_requests_start_in_the_schedulers_order(policy, expected) -> None:
+    app, h = await _pool(1, policy)
+    done: list[int] = []
+    try:
+        async with aiohttp.ClientSession() as s:
+            first = asyncio.create_task(_complete(s, h.url, done, 0))
+            await _wait_for(lambda: app.counters.running == 1)
+            tasks = []
+            for tag, prio in ((1, 5), (2, 3), (3, 1)):  # lower value first under "priority"
+                extra = {"priority": prio} if policy == "priority" else {}
+                tasks.append(asyncio.create_task(_complete(s, h.url, done, tag, **extra)))
+                await _wait_for(lambda n=tag: app.counters.waiting == n)
+            await asyncio.gather(first, *tasks)
+        assert done == [0, *expected]
+    finally:
+        await h.stop(force=True)
+
+
+async def test_a_client_that_leaves_while_waiting_frees_its_place() -> None:
+    app, h = await _pool(1, token_s=0.05)
+    done: list[int] = []
+    try:
+        async with aiohttp.ClientSession() as s:
+            first = asyncio.create_task(_complete(s, h.url, done, 0))
+            await _wait_for(lambda: app.counters.running == 1)
+            leaver = asyncio.create_task(_complete(s, h.url, done, 1))
+            await _wait_for(lambda: app.counters.waiting == 1)
+            leaver.cancel()  # the client disconnects while queued
+            await _wait_for(lambda: app.counters.waiting == 0)
+            third = asyncio.create_task(_complete(s, h.url, done, 2))
+            assert await asyncio.gather(first, third) == [200, 200]
+        assert done == [0, 2] and app.counters.cancelled_total == 1
+        assert (app.counters.running, app.counters.waiting) == (0, 0)
+    finally:
+        await h.stop(force=True)
