@@ -183,6 +183,7 @@ async def _bench(
             "taskset": with_taskset,
             "layout": layout,
             "classifier": classifier,
+            "batch_window_ms": os.environ.get("COOLSERVE__CLASSIFIER__BATCH_WINDOW_MS"),
             "repeats": repeats,
             "nice": applied,
             "proxy_sched_fifo": rt and bool(shutil.which("chrt")),
@@ -275,9 +276,18 @@ def main() -> int:
         choices=["length", "config"],
         default="length",
         help="the proxy's classifier: the inline length fallback (the calibration runs), or the "
-        "configured one coolserve run uses (TF-IDF on a worker thread, 1 ms batch window)",
+        "configured one coolserve run uses (TF-IDF on a worker thread)",
+    )
+    ap.add_argument(
+        "--batch-window-ms",
+        type=float,
+        default=None,
+        help="with --classifier config: the classifier's classifier.batch_window_ms (0: batches "
+        "by the worker's pace; default: the configured value)",
     )
     args = ap.parse_args()
+    if args.batch_window_ms is not None:  # read by the proxy process through the config's env
+        os.environ["COOLSERVE__CLASSIFIER__BATCH_WINDOW_MS"] = str(args.batch_window_ms)
     res = asyncio.run(
         _bench(args.repeats, args.quick, args.nice, args.layout, args.rt, args.classifier)
     )

@@ -342,7 +342,9 @@ class ClassifierConfig(_Section):
     # Transformer path: int8 dynamic quantization of the Linear layers at load (CPU): p99
     # 25 vs 58 ms, accuracy 58.1 vs 59.9 % on the ShareGPT val split (docs/predictors.md).
     quantize: Literal["none", "dynamic_int8"] = "dynamic_int8"
-    batch_window_ms: float = Field(1.0, ge=0.0, le=50.0)  # micro-batch collection window
+    # Micro-batch collection window; 0: batches form while the worker is busy, no timer
+    # (c1/c32 added proxy latency +1.0/-0.1 vs +2.1/+2.0 ms at 1 ms, docs/proxy.md).
+    batch_window_ms: float = Field(0.0, ge=0.0, le=50.0)
     max_batch: int = Field(32, ge=1, le=1024)
     history_k_half: float = Field(4.0, gt=0.0, le=1e6)  # responses for half weight on history
     history_decay: float = Field(0.98, gt=0.0, le=1.0)  # per-observation forgetting factor

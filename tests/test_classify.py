@@ -278,6 +278,25 @@ async def test_requests_arriving_together_are_batched():
     ac.close()
 
 
+async def test_window_zero_batches_by_the_workers_pace():
+    """batch_window_s=0: no timer; a request finding the worker idle goes at the loop's next
+    turn; the ones arriving while its batch runs go together as the next batch."""
+    model = GatedModel()
+    rc = RequestClassifier(model)
+    ac = AsyncClassifier(rc, batch_window_s=0.0, max_batch=32)
+    first = asyncio.create_task(ac.classify(RequestFeatures("first")))
+    await asyncio.sleep(0.01)  # its batch of one is on the worker, held at the gate
+    rest = [asyncio.create_task(ac.classify(RequestFeatures(f"q{i}"))) for i in range(5)]
+    await asyncio.sleep(0.01)
+    assert not any(t.done() for t in rest) and len(ac._pending) == 5  # wait for the worker
+    model.gate.set()
+    got = await asyncio.wait_for(asyncio.gather(first, *rest), timeout=10)
+    assert len(got) == 6 and rc.stats.sizes == [1, 5]
+    together = await asyncio.gather(*(ac.classify(RequestFeatures(f"t{i}")) for i in range(3)))
+    assert len(together) == 3 and rc.stats.sizes[-1] == 3  # same loop turn: one batch
+    ac.close()
+
+
 async def test_model_failure_falls_back_or_propagates():
     class Broken:
         name = "broken"

@@ -186,13 +186,16 @@ class AsyncClassifier:
 
     Requests are collected for at most ``batch_window_s`` after the first one (or until
     ``max_batch`` are waiting), then classified as one batch on a worker thread, so the event
-    loop only appends to a list and sets futures.
+    loop only appends to a list and sets futures. ``batch_window_s=0`` batches by the worker's
+    own pace instead: a request that finds the worker idle is classified at the loop's next
+    turn (with whatever arrived in the same turn); requests arriving while a batch runs wait
+    for it and then go as the next batch. No request then waits for a timer.
     """
 
     def __init__(
         self,
         pipeline: RequestClassifier,
-        batch_window_s: float = 0.001,
+        batch_window_s: float = 0.0,
         max_batch: int = 32,
         executor: Executor | None = None,
     ) -> None:
@@ -206,7 +209,8 @@ class AsyncClassifier:
             max_workers=1, thread_name_prefix="coolserve-classify"
         )
         self._pending: list[tuple[RequestFeatures, asyncio.Future[ClassProbs]]] = []
-        self._timer: asyncio.TimerHandle | None = None
+        self._timer: asyncio.Handle | None = None
+        self._running = 0  # batches handed to the worker and not yet delivered
 
     @property
     def name(self) -> str:
@@ -222,8 +226,12 @@ class AsyncClassifier:
         self._pending.append((req, fut))
         if len(self._pending) >= self.max_batch:
             self._flush(loop)
-        elif self._timer is None:
+        elif self._timer is not None:
+            pass  # a flush is already due
+        elif self.batch_window_s > 0:
             self._timer = loop.call_later(self.batch_window_s, self._flush, loop)
+        elif not self._running:  # worker idle: at the loop's next turn
+            self._timer = loop.call_soon(self._flush, loop)
         return await fut
 
     def observe(self, client_id: str | None, generated_tokens: int) -> None:
@@ -239,8 +247,12 @@ class AsyncClassifier:
         reqs = [r for r, _ in batch]
         waiters = [f for _, f in batch]
         done = loop.run_in_executor(self._executor, self.pipeline.classify_batch, reqs)
+        self._running += 1
 
         def _deliver(d: asyncio.Future[list[ClassProbs]]) -> None:
+            self._running -= 1
+            if self.batch_window_s == 0 and self._pending and self._timer is None:
+                self._flush(loop)  # what arrived while this batch ran is the next batch
             if d.cancelled():
                 for w in waiters:
                     w.cancel()
