@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 from adapters.cooling.base import CoolingUnit, CoolingUnitError, CoolingUnitUnreachable
 from adapters.gpu.base import Gpu, GpuBackend, GpuError, GpuReading
-from adapters.serving.base import ServingBackend, ServingError
+from adapters.serving.base import PoolSpec, ServingBackend, ServingError
 from daemon.config import CoolserveConfig
 from daemon.core.service import Adapters
 
@@ -244,6 +244,15 @@ def _cooling_unit(cfg: CoolserveConfig, world: SimWorld | None) -> CoolingUnit:
     return unit
 
 
+def _sim_gpu_clock(world: SimWorld | None) -> Callable[[PoolSpec], float] | None:
+    """The clock of a pool's simulated GPUs now (the first of the pool: the daemon locks a
+    pool's GPUs together), so HTTP sim pools on simulated GPUs run at what DVFS sets; None on
+    real GPUs (the pools' timing then has a fixed clock)."""
+    if world is None:
+        return None
+    return lambda spec: float(world.gpu_clock_mhz[spec.gpu_indices[0] if spec.gpu_indices else 0])
+
+
 def _serving(cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool) -> ServingBackend:
     name = cfg.serving.backend
     if dry_run:
@@ -258,6 +267,7 @@ def _serving(cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool) -> Ser
                 model=cfg.serving.served_model_name,
                 scheduling_policy=policy,
                 max_num_seqs=cfg.plant.serving.max_num_seqs,  # as vLLM's and the dry run's
+                clock_of=_sim_gpu_clock(world),
             )
         # coolserve's job priority needs vLLM's priority scheduling (without it vLLM ignores
         # the priority, or refuses it as its API documents); a policy named in extra_args or

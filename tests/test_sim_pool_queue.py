@@ -106,3 +106,20 @@ async def test_a_client_that_leaves_while_waiting_frees_its_place() -> None:
         assert (app.counters.running, app.counters.waiting) == (0, 0)
     finally:
         await h.stop(force=True)
+
+
+def test_composed_sim_pools_run_at_the_clock_dvfs_sets_on_their_simulated_gpus() -> None:
+    from adapters.serving.base import PoolSpec
+    from daemon.compose import compose
+    from daemon.config import config_from_mapping
+
+    comp = compose(config_from_mapping({"plant": {"rack": {"n_servers": 2}}}))
+    assert comp.names == {"gpu": "sim", "cooling": "sim", "serving": "sim"}
+    timing = comp.adapters.serving.timing_for(PoolSpec("p", 2, (8, 9), 1))
+    gpu8 = comp.adapters.gpu.gpus()[8]
+    per_token_s = {}
+    for mhz in (1530, 997):
+        gpu8.set_locked_clocks_mhz(mhz, mhz)  # what the daemon's DVFS writes
+        per_token_s[mhz] = (timing.ttft_s(1000, 8), timing.token_s(1000, 8))
+    assert per_token_s[997][0] > per_token_s[1530][0] * 1.2  # prefill follows the clock
+    assert per_token_s[997][1] > per_token_s[1530][1]  # and so does decode, a little

@@ -62,15 +62,27 @@ class ModelTiming:
 
     TTFT = the prefill step of the prompt; each further token = one decode step of a batch of
     the requests running now, with their mean KV occupancy (prompt + ``kv_gen_tokens``).
+    ``clock_mhz``: a fixed clock, or a callable read at every step (the pool's GPUs' clock now,
+    e.g. the simulated GPUs the daemon sets).
     """
 
-    def __init__(self, tp: int = 1, clock_mhz: float = 1530.0, kv_gen_tokens: float = 64.0) -> None:
+    def __init__(
+        self,
+        tp: int = 1,
+        clock_mhz: float | Callable[[], float] = 1530.0,
+        kv_gen_tokens: float = 64.0,
+    ) -> None:
         from simplant.serving_model import ServingModel
 
         self.tp = tp
-        self.clock_mhz = clock_mhz
+        self._clock = clock_mhz
         self.kv_gen_tokens = kv_gen_tokens
         self.model = ServingModel()
+
+    @property
+    def clock_mhz(self) -> float:
+        c = self._clock
+        return float(c() if callable(c) else c)
 
     def ttft_s(self, prompt_tokens: int, running: int) -> float:
         return float(self.model.prefill_s(self.tp, self.clock_mhz, prompt_tokens))
@@ -420,7 +432,9 @@ class SimServerBackend(ServingBackend):
     """:class:`~adapters.serving.base.ServingBackend` of simulated pools served over HTTP.
 
     Each pool is a :class:`SimPoolApp` on its own port in this event loop, ready after
-    ``startup_s`` (a vLLM server loading its weights); ``timing_for(spec)`` gives its timing.
+    ``startup_s`` (a vLLM server loading its weights); ``timing_for(spec)`` gives its timing
+    (default: :class:`ModelTiming` at ``clock_of(spec)`` MHz, read at every step, or at the
+    model's fixed clock without ``clock_of``).
     """
 
     def __init__(
@@ -433,13 +447,21 @@ class SimServerBackend(ServingBackend):
         host: str = "127.0.0.1",
         scheduling_policy: str = "fcfs",
         max_num_seqs: int | None = None,
+        clock_of: Callable[[PoolSpec], float] | None = None,
     ) -> None:
         self.model = model
         self.scheduling_policy = scheduling_policy
         self.max_num_seqs = max_num_seqs
         self.startup_s = startup_s
         self.time_scale = time_scale
-        self.timing_for = timing_for or (lambda spec: ModelTiming(tp=spec.tp))
+        if timing_for is None:
+            # at the pool's GPU clock now when ``clock_of`` is given, else the model's fixed one
+            def timing_for(spec: PoolSpec) -> SimTiming:
+                if clock_of is None:
+                    return ModelTiming(tp=spec.tp)
+                return ModelTiming(tp=spec.tp, clock_mhz=lambda: clock_of(spec))
+
+        self.timing_for = timing_for
         self.host = host
         self.listeners: list[Callable[[PoolStatus], None]] = []
         self.apps: dict[str, SimPoolApp] = {}
