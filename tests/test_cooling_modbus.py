@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import math
 import socket
 import threading
@@ -266,6 +267,27 @@ def test_unreachable_port_fails_fast_with_host_and_port() -> None:
         cu.write_setpoints(22.0, 1.5)
     assert time.monotonic() - t0 < 5.0
     cu.close()  # nothing was saved, nothing to restore
+
+
+def test_pymodbus_own_error_lines_are_debug_only(caplog) -> None:
+    """One error line for an unreachable unit (ours, raised); pymodbus's appears only at DEBUG.
+    (pymodbus says "Repeating...." instead of a repeated line, so DEBUG goes first.)"""
+    port = _free_port()
+    caplog.set_level(logging.DEBUG)
+    cu = ModbusCoolingUnit(_cfg(port, timeout_s=0.3))
+    with pytest.raises(CoolingUnitUnreachable):
+        cu.read()
+    cu.close()
+    theirs = [r for r in caplog.records if r.name.startswith("pymodbus")]
+    assert any("failed" in r.getMessage() for r in theirs)  # its connection error...
+    assert all(r.levelno == logging.DEBUG for r in theirs)  # ...demoted from ERROR
+    caplog.clear()
+    caplog.set_level(logging.INFO)
+    cu = ModbusCoolingUnit(_cfg(_free_port(), timeout_s=0.3))
+    with pytest.raises(CoolingUnitUnreachable):
+        cu.read()
+    cu.close()
+    assert not [r for r in caplog.records if r.name.startswith("pymodbus")]
 
 
 def test_silent_unit_times_out() -> None:

@@ -13,10 +13,14 @@ Liebert iCOM v4). Rules, each a guard against reporting success that did not hap
   naming ``host:port``, the unit id and the request; an exception response of
   ILLEGAL_FUNCTION / ADDRESS / VALUE, or a value that cannot be encoded, raises
   :class:`CoolingUnitRejected`.
+* pymodbus's own log records (it logs a refused connection as ERROR) are demoted to DEBUG and
+  shown only when debug logging is on: the error coolserve raises names the unit, the register
+  and the request, so the operator sees one error line, not two.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from collections.abc import Callable
@@ -35,6 +39,20 @@ from adapters.cooling.base import (
 from daemon.config import CoolingAdapterConfig
 
 Point = CoolingAdapterConfig.Point
+
+
+class _PymodbusAsDebug(logging.Filter):
+    """Demotes pymodbus's records to DEBUG; passes them only when the root logs DEBUG."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno > logging.DEBUG:
+            record.levelno, record.levelname = logging.DEBUG, "DEBUG"
+        return logging.getLogger().isEnabledFor(logging.DEBUG)
+
+
+_PYMODBUS_LOGGER = "pymodbus.logging"  # the one logger pymodbus 3.x writes to
+if not any(isinstance(f, _PymodbusAsDebug) for f in logging.getLogger(_PYMODBUS_LOGGER).filters):
+    logging.getLogger(_PYMODBUS_LOGGER).addFilter(_PymodbusAsDebug())
 
 _DTYPE = {
     "int16": ModbusTcpClient.DATATYPE.INT16,
