@@ -253,6 +253,12 @@ def _sim_gpu_clock(world: SimWorld | None) -> Callable[[PoolSpec], float] | None
     return lambda spec: float(world.gpu_clock_mhz[spec.gpu_indices[0] if spec.gpu_indices else 0])
 
 
+def _sim_gpu_busy(world: SimWorld) -> Callable[[PoolSpec, float], None]:
+    """HTTP sim pools on simulated GPUs load the simulated rack: their GPUs' power (and so
+    temperatures and cooling) follow whether the pool is running a request."""
+    return lambda spec, u: world.set_gpu_utilization(spec.gpu_indices, u)
+
+
 def _serving(cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool) -> ServingBackend:
     name = cfg.serving.backend
     if dry_run:
@@ -263,11 +269,13 @@ def _serving(cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool) -> Ser
     try:
         policy = "fcfs" if cfg.priority.mode == "fcfs" else "priority"
         if name == "sim":
+            sim_gpus = world if cfg.gpu.adapter == "sim" else None  # the rack these pools load
             return factory(
                 model=cfg.serving.served_model_name,
                 scheduling_policy=policy,
                 max_num_seqs=cfg.plant.serving.max_num_seqs,  # as vLLM's and the dry run's
-                clock_of=_sim_gpu_clock(world),
+                clock_of=_sim_gpu_clock(sim_gpus),
+                busy_to=None if sim_gpus is None else _sim_gpu_busy(sim_gpus),
             )
         # coolserve's job priority needs vLLM's priority scheduling (without it vLLM ignores
         # the priority, or refuses it as its API documents); a policy named in extra_args or

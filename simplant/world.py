@@ -83,6 +83,8 @@ class SimWorld:
         self.gpu_slot = np.full(n_gpus, -1, dtype=np.int64)
         self.slot_clock_mhz = np.full(max_pools, float(default_clock_mhz))
         self.slot_starting = np.zeros(max_pools, dtype=bool)
+        # busy fraction of GPUs serving outside the bank (HTTP simulated pools), per GPU
+        self.external_util = np.zeros(n_gpus)
         self.supply_c = initial_supply_c
         self.airflow_m3s = initial_airflow_m3s
         self.starting_pool_utilization = starting_pool_utilization
@@ -125,6 +127,11 @@ class SimWorld:
     def set_server_on(self, server: int, on: bool) -> None:
         self.server_on[server] = on
 
+    def set_gpu_utilization(self, gpu_indices: tuple[int, ...], utilization: float) -> None:
+        """Busy fraction of GPUs whose work is served outside the bank (HTTP simulated pools);
+        the GPU power model takes the larger of it and the bank's."""
+        self.external_util[list(gpu_indices)] = utilization
+
     def bind_pool(self, slot: int, gpu_indices: tuple[int, ...], tp: int, starting: bool) -> None:
         self.gpu_slot[list(gpu_indices)] = slot
         self.slot_starting[slot] = starting
@@ -149,6 +156,7 @@ class SimWorld:
         util = np.where(self.slot_starting, self.starting_pool_utilization, util)
         self.slot_util = util
         g_util = np.where(self.gpu_slot >= 0, util[np.maximum(self.gpu_slot, 0)], 0.0)
+        g_util = np.maximum(g_util, self.external_util)
         p = gpu_power_w(self.gpu_clock_mhz, g_util, self.params.gpu_power)  # clamped there
         on_gpu = np.repeat(self.server_on, self.gpus_per_server)
         p = np.where(on_gpu, p, 0.0)

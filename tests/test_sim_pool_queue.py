@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 
 import aiohttp
+import numpy as np
 import pytest
 
 from adapters.serving.metrics_scrape import parse_vllm_metrics
@@ -123,3 +124,34 @@ def test_composed_sim_pools_run_at_the_clock_dvfs_sets_on_their_simulated_gpus()
         per_token_s[mhz] = (timing.ttft_s(1000, 8), timing.token_s(1000, 8))
     assert per_token_s[997][0] > per_token_s[1530][0] * 1.2  # prefill follows the clock
     assert per_token_s[997][1] > per_token_s[1530][1]  # and so does decode, a little
+
+
+async def test_composed_sim_pools_load_the_simulated_rack_while_they_serve() -> None:
+    """serving.backend sim on simulated GPUs: a pool's GPUs draw serving power while it runs a
+    request and fall back to idle power when it is done (the plant, MPC and metrics see it)."""
+    from adapters.serving.base import PoolSpec
+    from daemon.compose import compose
+    from daemon.config import config_from_mapping
+
+    comp = compose(config_from_mapping({"plant": {"rack": {"n_servers": 2}}}))
+    serving, world = comp.adapters.serving, comp.world
+    spec = PoolSpec("p", 2, (8, 9), 1)
+    await serving.start_pool(spec)
+    status = await serving.wait_ready("p", 10.0)
+    world.step(1.0)
+    idle = world.gpu_power_w[[8, 9]].copy()
+    async with aiohttp.ClientSession() as s:
+        body = {"model": comp.cfg.serving.served_model_name, "prompt": "x", "max_tokens": 60}
+        req = asyncio.create_task(s.post(status.base_url + "/v1/completions", json=body))
+        await _wait_for(lambda: serving.apps["p"].counters.running == 1)
+        world.step(1.0)
+        busy = world.gpu_power_w[[8, 9]].copy()
+        others = world.gpu_power_w[[10, 11]].copy()
+        resp = await req
+        assert resp.status == 200
+        resp.release()
+    world.step(1.0)
+    after = world.gpu_power_w[[8, 9]].copy()
+    await serving.close()
+    assert (busy > idle + 20.0).all() and (others < busy).all()
+    assert np.allclose(after, idle)

@@ -132,8 +132,13 @@ FAIL_MODES = ("status_500", "drop_before_first_byte", "drop_mid_stream", "end_mi
 class SimPoolApp:
     """The ASGI app of one simulated pool."""
 
-    def __init__(self, config: SimPoolConfig | None = None) -> None:
+    def __init__(
+        self,
+        config: SimPoolConfig | None = None,
+        on_running: Callable[[int], None] | None = None,
+    ) -> None:
         self.config = config or SimPoolConfig()
+        self.on_running = on_running  # called with the running count whenever it changes
         self.counters = SimCounters()
         self._ids = itertools.count(1)
         self._faults: deque[str] = deque()
@@ -253,6 +258,7 @@ class SimPoolApp:
             if admitted:
                 c.running -= 1
                 self._start_next()
+                self._running_changed()
             if not watcher.done():
                 watcher.cancel()
 
@@ -261,6 +267,7 @@ class SimPoolApp:
         c, limit = self.counters, self.config.max_num_seqs
         if limit is None or (c.running < limit and not self._queue):
             c.running += 1
+            self._running_changed()
             return
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         key = priority if self.config.scheduling_policy == "priority" else 0
@@ -272,10 +279,15 @@ class SimPoolApp:
             if fut.done() and not fut.cancelled():  # started just as its client left
                 c.running -= 1
                 self._start_next()
+                self._running_changed()
             else:
                 fut.cancel()  # _start_next skips it
                 c.waiting -= 1
             raise
+
+    def _running_changed(self) -> None:
+        if self.on_running is not None:
+            self.on_running(self.counters.running)
 
     def _start_next(self) -> None:
         """A slot freed: start the first waiting request whose client is still there."""
@@ -434,7 +446,9 @@ class SimServerBackend(ServingBackend):
     Each pool is a :class:`SimPoolApp` on its own port in this event loop, ready after
     ``startup_s`` (a vLLM server loading its weights); ``timing_for(spec)`` gives its timing
     (default: :class:`ModelTiming` at ``clock_of(spec)`` MHz, read at every step, or at the
-    model's fixed clock without ``clock_of``).
+    model's fixed clock without ``clock_of``). ``busy_to(spec, u)`` is told the busy fraction of
+    the pool's GPUs (1 while it runs a request, 0 when idle or stopped), e.g. for the
+    simulated rack's GPU power.
     """
 
     def __init__(
@@ -448,8 +462,10 @@ class SimServerBackend(ServingBackend):
         scheduling_policy: str = "fcfs",
         max_num_seqs: int | None = None,
         clock_of: Callable[[PoolSpec], float] | None = None,
+        busy_to: Callable[[PoolSpec, float], None] | None = None,
     ) -> None:
         self.model = model
+        self.busy_to = busy_to
         self.scheduling_policy = scheduling_policy
         self.max_num_seqs = max_num_seqs
         self.startup_s = startup_s
@@ -486,7 +502,8 @@ class SimServerBackend(ServingBackend):
                 time_scale=self.time_scale,
                 scheduling_policy=self.scheduling_policy,
                 max_num_seqs=self.max_num_seqs,
-            )
+            ),
+            on_running=None if self.busy_to is None else self._busy_reporter(spec),
         )
         handle = ServerHandle(app, self.host, 0)  # bound now: the URL is known at once
         self.apps[spec.pool_id] = app
@@ -502,6 +519,12 @@ class SimServerBackend(ServingBackend):
 
         self._tasks[spec.pool_id] = asyncio.create_task(boot())
         return self._status[spec.pool_id]
+
+    def _busy_reporter(self, spec: PoolSpec) -> Callable[[int], None]:
+        """The pool's GPUs are busy (U = 1) while it runs a request, idle (0) otherwise."""
+        busy_to = self.busy_to
+        assert busy_to is not None
+        return lambda running: busy_to(spec, 1.0 if running > 0 else 0.0)
 
     async def wait_ready(self, pool_id: str, timeout_s: float) -> PoolStatus:
         if pool_id not in self._ready:
@@ -525,6 +548,8 @@ class SimServerBackend(ServingBackend):
         if not task.done():
             task.cancel()
         await self._handles.pop(pool_id).stop(force=True)
+        if self.busy_to is not None:
+            self.busy_to(self._status[pool_id].spec, 0.0)
         self._set(pool_id, PoolState.STOPPED)
         del self._status[pool_id], self._ready[pool_id], self.apps[pool_id]
 
