@@ -1,10 +1,14 @@
 """The coolserve daemon: the four layers on their timescales, against three adapters.
 
-* sizing every ``sizing.period_s`` (30 min): servers to keep on, hence the GPU budget;
-* TP window every ``tp.window_s`` (5 min): pool mix (MILP), placement plan, executed on idle GPUs;
-* cooling every ``mpc.sample_s`` (60 s) / ``pid.sample_s`` (30 s): RCU setpoints;
+* sizing every ``sizing.period_s`` (30 min): servers to keep on, hence the GPU budget
+  (``sizing_layer.py``);
+* TP window every ``tp.window_s`` (5 min): pool mix (MILP), placement plan (``tp_layer.py``),
+  executed on idle GPUs (``switch_layer.py``);
+* cooling every ``mpc.sample_s`` (60 s) / ``pid.sample_s`` (30 s): RCU setpoints
+  (``cooling_layer.py``);
 * per job (:class:`daemon.core.job_path.JobPath`): pool and clock;
-* telemetry every ``telemetry_s``: GPU temperatures for the DVFS thermal bound, safety checks.
+* telemetry every ``telemetry_s``: GPU temperatures for the DVFS thermal bound, safety checks,
+  the queue guard and boost (``queue_layer.py``).
 
 It only sees adapters through their interfaces and time through :class:`daemon.core.clock.Clock`,
 so the dry run is this same object on simulated adapters and a virtual-time loop. Every layer
@@ -40,8 +44,6 @@ from daemon.controllers.queue_boost import (
     BoostState,
     CompletionRate,
     QueueBoostParams,
-    decide_boost,
-    expected_wait_s,
 )
 from daemon.controllers.queue_guard import GuardState, decide_queue_guard
 from daemon.controllers.scale_in import ScaleInStabiliser
@@ -398,61 +400,9 @@ class Daemon:
 
     # --- sizing (30 min) -------------------------------------------------------------------
     def _size(self, initial: bool = False) -> int:
-        from daemon.controllers.sizing import size_cluster
+        from daemon.core.sizing_layer import decide_servers
 
-        now = self.clock.now_s() if self._has_loop() else 0.0
-        period = self.cfg.sizing.period_s
-        t0 = time.perf_counter()
-        tokens, source = self.forecast(now, period)
-        self.status.forecast_source = source
-        if not math.isfinite(tokens):
-            self._record(
-                "sizing",
-                {"forecast_tokens": None, "source": source},
-                {"n_servers": self.n_servers},
-                reason="no forecast yet: all servers on",
-            )
-            return self.n_servers
-        c8 = (
-            self.profile.pool(8).capacity_tokens_per_s * period
-            if 8 in self.profile.tps
-            else (
-                max(
-                    self.profile.pool(m).capacity_tokens_per_s * (self.gpus_per_server // m)
-                    for m in self.profile.tps
-                )
-                * period
-            )
-        )
-        own = self.demand_tokens(now, period, tokens)
-        planned, held = self.sizing_scale_in.plan(now, own)
-        d = size_cluster(
-            forecast_tokens_30min=planned,
-            c8_tokens_per_30min=c8,
-            n_available=self.n_servers,
-            headroom_frac=self.cfg.sizing.headroom_frac,
-            min_servers=max(1, self.cfg.sizing.min_servers),
-            gpus_per_server=self.gpus_per_server,
-            current_servers=sum(self.active_servers) if not initial else None,
-            hysteresis_frac=self.cfg.sizing.scale_down_hysteresis_frac,
-        )
-        n = d.n_servers
-        if self.overrides.servers is not None:
-            n = max(1, min(self.n_servers, self.overrides.servers))
-        self._record(
-            "sizing",
-            {
-                "forecast_tokens": tokens,
-                "source": source,
-                "c8_tokens": c8,
-                "own_tokens": own,
-                "planned_tokens": planned,
-            },
-            {"n_servers": n, "gpu_budget": n * self.gpus_per_server},
-            solve_ms=(time.perf_counter() - t0) * 1e3,
-            reason=d.reason + held,
-        )
-        return n
+        return decide_servers(self, initial)
 
     def _set_active_servers(self, n: int, initial: bool = False) -> None:
         """Keep the n servers nearest the RCU on (they get the coldest air)."""
@@ -760,43 +710,9 @@ class Daemon:
         return waiting, len(pools)
 
     def _queue_boost(self, now: float, waiting: float, n_pools: int) -> None:
-        """Raise / lower every pool's clock floor with the queues (per-job DVFS policies)."""
-        if self._boost_params is None:
-            return
-        if self.safe_mode_holds() or self.overrides.clock_mhz is not None or not n_pools:
-            self._boost = BoostState()
-            self.jobs.set_clock_floor(None)
-            return
-        can_add = self.policy.sizing == "forecast" and sum(self._target_servers) < self.n_servers
-        pressure = waiting / n_pools
-        if self.cfg.dvfs.boost_trigger == "expected_wait":
-            self._completion = self._completion.update(self.jobs.finished, now)
-            pressure = expected_wait_s(waiting, self._completion.rate_per_s)
-        new = decide_boost(
-            self._boost,
-            pressure,
-            can_add,
-            self.clock_map.applied_mhz[0],
-            self.clock_map.applied_mhz,  # the profiled levels, not every supported clock
-            self._boost_params,
-            now,
-        )
-        if new.floor_mhz != self._boost.floor_mhz:
-            self._record(
-                "queue_boost",
-                {
-                    "waiting_per_pool": waiting / n_pools,
-                    "trigger": self.cfg.dvfs.boost_trigger,
-                    "pressure": pressure if math.isfinite(pressure) else None,
-                    "can_add_servers": can_add,
-                },
-                {"floor_mhz": new.floor_mhz, "previous_mhz": self._boost.floor_mhz},
-                reason="jobs queueing with every server on"
-                if (new.floor_mhz or 0) > (self._boost.floor_mhz or 0)
-                else "queues short again",
-            )
-        self._boost = new
-        self.jobs.set_clock_floor(new.floor_mhz)
+        from daemon.core.queue_layer import apply_queue_boost
+
+        apply_queue_boost(self, now, waiting, n_pools)
 
     async def _queue_guard(self, now: float) -> None:
         """Jobs piling up in the pools mean the plan is short of capacity: re-plan at once."""

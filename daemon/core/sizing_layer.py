@@ -1,0 +1,76 @@
+"""The sizing layer as the daemon runs it (every ``sizing.period_s``, 30 min): servers to keep on.
+
+Demand is the forecast over the next period, never less than what the last period actually
+served (:meth:`Daemon.demand_tokens`), held up for ``sizing.scale_in_stabilization_s`` by the
+scale-in stabiliser; the pure decision is :func:`daemon.controllers.sizing.size_cluster` against
+the TP8 pool capacity (or, without a TP8 profile, the largest whole-server mix of the profiled
+TP degrees). No forecast yet means every server on; an operator override wins within the rack.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING
+
+from daemon.controllers.sizing import size_cluster
+
+if TYPE_CHECKING:
+    from daemon.core.service import Daemon
+
+
+def server_capacity_tokens(d: Daemon, period_s: float) -> float:
+    """Tokens one server serves in ``period_s``: its TP8 pool, else its best whole-server mix."""
+    prof = d.profile
+    if 8 in prof.tps:
+        return prof.pool(8).capacity_tokens_per_s * period_s
+    per_s = max(prof.pool(m).capacity_tokens_per_s * (d.gpus_per_server // m) for m in prof.tps)
+    return per_s * period_s
+
+
+def decide_servers(d: Daemon, initial: bool = False) -> int:
+    """The number of servers to keep on for the next sizing period (a ``sizing`` decision)."""
+    now = d.clock.now_s() if d._has_loop() else 0.0
+    period = d.cfg.sizing.period_s
+    t0 = time.perf_counter()
+    tokens, source = d.forecast(now, period)
+    d.status.forecast_source = source
+    if not math.isfinite(tokens):
+        d._record(
+            "sizing",
+            {"forecast_tokens": None, "source": source},
+            {"n_servers": d.n_servers},
+            reason="no forecast yet: all servers on",
+        )
+        return d.n_servers
+    c8 = server_capacity_tokens(d, period)
+    own = d.demand_tokens(now, period, tokens)
+    planned, held = d.sizing_scale_in.plan(now, own)
+    s = d.cfg.sizing
+    dec = size_cluster(
+        forecast_tokens_30min=planned,
+        c8_tokens_per_30min=c8,
+        n_available=d.n_servers,
+        headroom_frac=s.headroom_frac,
+        min_servers=max(1, s.min_servers),
+        gpus_per_server=d.gpus_per_server,
+        current_servers=sum(d.active_servers) if not initial else None,
+        hysteresis_frac=s.scale_down_hysteresis_frac,
+    )
+    n = dec.n_servers
+    if d.overrides.servers is not None:
+        n = max(1, min(d.n_servers, d.overrides.servers))
+    d._record(
+        "sizing",
+        {
+            "forecast_tokens": tokens,
+            "source": source,
+            "c8_tokens": c8,
+            "own_tokens": own,
+            "planned_tokens": planned,
+        },
+        {"n_servers": n, "gpu_budget": n * d.gpus_per_server},
+        solve_ms=(time.perf_counter() - t0) * 1e3,
+        reason=dec.reason + held,
+    )
+    return n
