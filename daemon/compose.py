@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from adapters.cooling.base import CoolingUnit, CoolingUnitError, CoolingUnitUnreachable
-from adapters.gpu.base import Gpu, GpuBackend, GpuError, GpuReading
+from adapters.gpu.base import Gpu, GpuBackend, GpuError, WrappedGpu
 from adapters.serving.base import PoolSpec, ServingBackend, ServingError
 from daemon.config import CoolserveConfig
 from daemon.core.service import Adapters
@@ -82,28 +82,18 @@ def build_world(cfg: CoolserveConfig) -> SimWorld:
 
 
 # --- GPU writes through the GEOPM-style control session ---------------------------------------
-class SessionGpu(Gpu):
+class SessionGpu(WrappedGpu):
     """A GPU whose clock writes go through a :class:`GpuControlSession` (restored on close)."""
 
     def __init__(self, inner: Gpu, session: GpuControlSession) -> None:
-        self.inner = inner
-        self.index = inner.index
+        super().__init__(inner)
         self._session = session
-
-    def supported_graphics_clocks_mhz(self) -> tuple[int, ...]:
-        return self.inner.supported_graphics_clocks_mhz()
-
-    def default_clock_mhz(self) -> int:
-        return self.inner.default_clock_mhz()
 
     def set_locked_clocks_mhz(self, min_mhz: int, max_mhz: int) -> None:
         self._session.set_locked_clocks_mhz(self.index, min_mhz, max_mhz)
 
     def reset_locked_clocks(self) -> None:
         self._session.reset_locked_clocks(self.index)
-
-    def read(self) -> GpuReading:
-        return self.inner.read()
 
 
 class SessionGpuBackend(GpuBackend):
@@ -314,7 +304,12 @@ def compose(
     try:
         gpu = _gpu_backend(cfg, world)
         opened.append(gpu.close)
-        _check_gpus(cfg, gpu)
+        _check_gpus(cfg, gpu)  # synchronous: a GPU that refuses writes fails the start here
+        if cfg.gpu.adapter != "sim" and cfg.gpu.background_writes:
+            from adapters.gpu.background import BackgroundGpuBackend
+
+            gpu = BackgroundGpuBackend(gpu)
+            opened[-1] = gpu.close
         cooling = _cooling_unit(cfg, world)
         opened.append(cooling.close)
         serving = _serving(cfg, world, dry_run)

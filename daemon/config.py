@@ -359,6 +359,10 @@ class GpuAdapterConfig(_Section):
     memory_clock_mhz: int | None = Field(None, ge=100, le=20_000)
     # Restore every GPU control the daemon changed when it stops (GpuControlSession).
     restore_on_exit: bool = True
+    # Real GPUs: clock writes on a worker thread (adapters/gpu/background.py), newest per GPU
+    # wins, so NVML calls never stall the event loop the proxy shares; a refused write is
+    # raised by the next write to that GPU.
+    background_writes: bool = True
 
 
 class CoolingAdapterConfig(_Section):

@@ -11,6 +11,7 @@ import pynvml
 import pytest
 
 import daemon.compose as compose_mod
+from adapters.gpu.background import BackgroundGpuBackend
 from adapters.gpu.base import Gpu, GpuBackend, GpuReading
 from adapters.gpu.sim import SimGpuBackend
 from daemon.cli import main
@@ -150,7 +151,7 @@ def test_unreachable_modbus_unit_closes_gpus_first(fake_nvml):
 
 
 def test_nvml_writes_go_through_the_restoring_session(fake_nvml):
-    comp = compose(_cfg(gpu={"adapter": "nvml"}))
+    comp = compose(_cfg(gpu={"adapter": "nvml", "background_writes": False}))
     gpu = comp.adapters.gpu
     assert isinstance(gpu, SessionGpuBackend)
     gpu.gpus()[5].set_locked_clocks_mhz(1312, 1312)
@@ -161,8 +162,23 @@ def test_nvml_writes_go_through_the_restoring_session(fake_nvml):
     assert fake_nvml.instances[-1].closed
 
 
+def test_nvml_writes_run_off_the_loop_and_are_applied_and_restored_at_close(fake_nvml):
+    comp = compose(_cfg(gpu={"adapter": "nvml"}))  # background_writes: the default
+    gpu = comp.adapters.gpu
+    assert isinstance(gpu, BackgroundGpuBackend) and isinstance(gpu.inner, SessionGpuBackend)
+    inner = fake_nvml.instances[-1]._gpus[5]
+    assert inner.resets == 1  # the start-up permission probe ran synchronously, unwrapped
+    gpu.gpus()[5].set_locked_clocks_mhz(1312, 1312)
+    assert gpu.writer.drain(5.0) and inner.locked == (1312, 1312)
+    gpu.gpus()[5].set_locked_clocks_mhz(1530, 1530)  # queued; close applies it, then restores
+    asyncio.run(comp.aclose())
+    assert inner.locked is None and inner.resets == 2
+    assert fake_nvml.instances[-1].closed
+
+
 def test_restore_on_exit_false_uses_the_bare_backend(fake_nvml):
-    comp = compose(_cfg(gpu={"adapter": "nvml", "restore_on_exit": False}))
+    cfg = _cfg(gpu={"adapter": "nvml", "restore_on_exit": False, "background_writes": False})
+    comp = compose(cfg)
     assert isinstance(comp.adapters.gpu, FakeNvml)
     asyncio.run(comp.aclose())
 

@@ -71,6 +71,30 @@ class Gpu(abc.ABC):
         """Current power, temperature, clock, utilisation and energy counter."""
 
 
+class WrappedGpu(Gpu):
+    """A GPU that passes every call to ``inner``; wrappers override what they change (the
+    restoring session's and the background writer's GPUs override the two writes)."""
+
+    def __init__(self, inner: Gpu) -> None:
+        self.inner = inner
+        self.index = inner.index
+
+    def supported_graphics_clocks_mhz(self) -> tuple[int, ...]:
+        return self.inner.supported_graphics_clocks_mhz()
+
+    def default_clock_mhz(self) -> int:
+        return self.inner.default_clock_mhz()
+
+    def set_locked_clocks_mhz(self, min_mhz: int, max_mhz: int) -> None:
+        self.inner.set_locked_clocks_mhz(min_mhz, max_mhz)
+
+    def reset_locked_clocks(self) -> None:
+        self.inner.reset_locked_clocks()
+
+    def read(self) -> GpuReading:
+        return self.inner.read()
+
+
 class GpuBackend(abc.ABC):
     """All GPUs of the node."""
 

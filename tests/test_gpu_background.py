@@ -1,0 +1,131 @@
+"""GPU clock writes on a worker thread: the caller never waits for the device, the newest write
+per GPU wins, a refused write is raised by the next write to that GPU, close applies the rest."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from adapters.gpu.background import BackgroundGpuBackend, ClockWriter
+from adapters.gpu.base import Gpu, GpuBackend, GpuError, GpuPermissionError, GpuReading
+
+
+class SlowGpu(Gpu):
+    """Each write takes ``write_s``; ``gate`` (if set) holds writes until it opens."""
+
+    def __init__(self, index: int, write_s: float = 0.0, gate: threading.Event | None = None):
+        self.index = index
+        self.write_s = write_s
+        self.gate = gate
+        self.writes: list[tuple[int, int] | None] = []
+        self.refuse = False
+
+    def supported_graphics_clocks_mhz(self) -> tuple[int, ...]:
+        return (1530, 1312, 997)
+
+    def default_clock_mhz(self) -> int:
+        return 1312
+
+    def _write(self, value: tuple[int, int] | None) -> None:
+        if self.gate is not None:
+            self.gate.wait(10)
+        time.sleep(self.write_s)
+        if self.refuse:
+            raise GpuPermissionError(f"GPU {self.index}: no permission to set clocks")
+        self.writes.append(value)
+
+    def set_locked_clocks_mhz(self, min_mhz: int, max_mhz: int) -> None:
+        self._write((min_mhz, max_mhz))
+
+    def reset_locked_clocks(self) -> None:
+        self._write(None)
+
+    def read(self) -> GpuReading:
+        return GpuReading(self.index, 100.0, 40.0, 1312, 0.0, 0.0, False)
+
+
+class Backend(GpuBackend):
+    def __init__(self, gpus: list[Gpu]) -> None:
+        self._gpus = gpus
+        self.closed_after: list[list] = []
+
+    def gpus(self) -> list[Gpu]:
+        return self._gpus
+
+    def close(self) -> None:  # records what each GPU had applied when the backend closed
+        self.closed_after = [list(g.writes) for g in self._gpus]  # type: ignore[attr-defined]
+
+    def temperatures_c(self) -> list[float]:
+        return [40.0] * len(self._gpus)
+
+
+def test_a_write_returns_before_the_device_has_applied_it() -> None:
+    gpus = [SlowGpu(i, write_s=0.2) for i in range(8)]
+    be = BackgroundGpuBackend(Backend(gpus))
+    t0 = time.perf_counter()
+    for g in be.gpus():  # a TP8 pool's clock: eight device calls
+        g.set_locked_clocks_mhz(997, 997)
+    assert time.perf_counter() - t0 < 0.1  # 1.6 s of device time, not waited for
+    assert be.writer.drain(10.0)
+    assert all(g.writes == [(997, 997)] for g in gpus)
+    assert be.temperatures_c() == [40.0] * 8  # the backend's fast paths pass through
+    be.close()
+
+
+def test_the_newest_write_per_gpu_wins_and_none_is_reordered() -> None:
+    gate = threading.Event()
+    g0, g1 = SlowGpu(0, gate=gate), SlowGpu(1, gate=gate)
+    be = BackgroundGpuBackend(Backend([g0, g1]))
+    a, b = be.gpus()
+    a.set_locked_clocks_mhz(997, 997)  # the worker takes it and waits at the gate
+    time.sleep(0.05)
+    a.set_locked_clocks_mhz(1200, 1200)  # pending: replaced by the next one
+    b.set_locked_clocks_mhz(1312, 1312)
+    a.reset_locked_clocks()
+    gate.set()
+    assert be.writer.drain(10.0)
+    assert g0.writes == [(997, 997), None]  # 1200 never applied, nothing after the reset
+    assert g1.writes == [(1312, 1312)]
+    be.close()
+
+
+def test_a_refused_write_is_raised_by_the_next_write_to_that_gpu() -> None:
+    g = SlowGpu(3)
+    g.refuse = True
+    be = BackgroundGpuBackend(Backend([g]))
+    (bg,) = be.gpus()
+    bg.set_locked_clocks_mhz(997, 997)  # accepted for the worker; the device refuses it
+    assert be.writer.drain(10.0)
+    g.refuse = False
+    with pytest.raises(GpuPermissionError, match="no permission"):
+        bg.set_locked_clocks_mhz(1312, 1312)  # still queued and applied
+    assert be.writer.drain(10.0) and g.writes == [(1312, 1312)]
+    bg.set_locked_clocks_mhz(997, 997)  # the error was reported once
+    be.close()
+
+
+def test_close_applies_every_queued_write_before_the_inner_backend_closes() -> None:
+    gpus = [SlowGpu(i, write_s=0.02) for i in range(4)]
+    inner = Backend(gpus)
+    be = BackgroundGpuBackend(inner)
+    for g in be.gpus():
+        g.reset_locked_clocks()  # the fail-safe writes at stop
+    be.close()
+    assert inner.closed_after == [[None]] * 4
+    with pytest.raises(Exception, match="closed"):
+        be.gpus()[0].set_locked_clocks_mhz(997, 997)
+
+
+def test_a_write_that_raises_an_untyped_error_comes_back_typed() -> None:
+    w = ClockWriter()
+
+    def boom() -> None:
+        raise RuntimeError("driver went away")
+
+    w.submit(0, boom)
+    assert w.drain(5.0)
+    with pytest.raises(GpuError, match="driver went away"):
+        w.submit(0, lambda: None)
+    w.close()
