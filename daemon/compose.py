@@ -234,12 +234,9 @@ def _cooling_unit(cfg: CoolserveConfig, world: SimWorld | None) -> CoolingUnit:
     return unit
 
 
-def _sim_gpu_clock(world: SimWorld | None) -> Callable[[PoolSpec], float] | None:
+def _sim_gpu_clock(world: SimWorld) -> Callable[[PoolSpec], float]:
     """The clock of a pool's simulated GPUs now (the first of the pool: the daemon locks a
-    pool's GPUs together), so HTTP sim pools on simulated GPUs run at what DVFS sets; None on
-    real GPUs (the pools' timing then has a fixed clock)."""
-    if world is None:
-        return None
+    pool's GPUs together), so HTTP sim pools on simulated GPUs run at what DVFS sets."""
     return lambda spec: float(world.gpu_clock_mhz[spec.gpu_indices[0] if spec.gpu_indices else 0])
 
 
@@ -264,7 +261,8 @@ def _serving(cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool) -> Ser
                 model=cfg.serving.served_model_name,
                 scheduling_policy=policy,
                 max_num_seqs=cfg.plant.serving.max_num_seqs,  # as vLLM's and the dry run's
-                clock_of=_sim_gpu_clock(sim_gpus),
+                # on real GPUs the pools keep a fixed clock and load nothing
+                clock_of=None if sim_gpus is None else _sim_gpu_clock(sim_gpus),
                 busy_to=None if sim_gpus is None else _sim_gpu_busy(sim_gpus),
             )
         # coolserve's job priority needs vLLM's priority scheduling (without it vLLM ignores

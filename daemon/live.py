@@ -30,6 +30,7 @@ import numpy as np
 
 from adapters.serving.base import PoolState
 from daemon.classify.confusion import measured_confusion, sample_predicted
+from daemon.classify.reclassify import outgrown_class
 from daemon.compose import Composition, StartupError
 from daemon.config import CoolserveConfig
 from daemon.core.demand import DemandHistory
@@ -270,7 +271,7 @@ class WorldStepper:
             if true_cls is None or info is None:
                 continue
             pool_id, jc, c, g = info
-            grown = max(jc, generated_class(int(g - left_tokens), d.cfg.classes))
+            grown = outgrown_class(jc, int(g - left_tokens), d.cfg.classes)
             if grown > jc:
                 d.jobs.reclassify(j, grown, now)
                 self._jobs[j] = (pool_id, grown, c, g)

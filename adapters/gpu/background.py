@@ -41,7 +41,6 @@ class ClockWriter:
         self._errors: dict[int, GpuError] = {}
         self._busy = False
         self._stop = False
-        self.applied = 0  # writes the worker ran (tests, diagnostics)
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -94,7 +93,6 @@ class ClockWriter:
             finally:
                 with self._cond:
                     self._busy = False
-                    self.applied += 1
                     self._cond.notify_all()
 
 

@@ -256,9 +256,7 @@ class SimPoolApp:
             c.cancelled_total += 1
         finally:
             if admitted:
-                c.running -= 1
-                self._start_next()
-                self._running_changed()
+                self._release()
             if not watcher.done():
                 watcher.cancel()
 
@@ -277,9 +275,7 @@ class SimPoolApp:
             await fut  # _start_next counted it running
         except asyncio.CancelledError:
             if fut.done() and not fut.cancelled():  # started just as its client left
-                c.running -= 1
-                self._start_next()
-                self._running_changed()
+                self._release()
             else:
                 fut.cancel()  # _start_next skips it
                 c.waiting -= 1
@@ -288,6 +284,12 @@ class SimPoolApp:
     def _running_changed(self) -> None:
         if self.on_running is not None:
             self.on_running(self.counters.running)
+
+    def _release(self) -> None:
+        """A running request ended: its slot goes to the next waiting one."""
+        self.counters.running -= 1
+        self._start_next()
+        self._running_changed()
 
     def _start_next(self) -> None:
         """A slot freed: start the first waiting request whose client is still there."""
