@@ -14,6 +14,7 @@ from adapters.serving.base import PoolSpec, PoolState, ServingError
 from adapters.serving.pool_manager import PoolManager
 from adapters.serving.vllm_process import VllmProcessBackend, _Pool
 from daemon.proxy import DispatchRouter
+from tests.ports import free_base_port
 
 SIM = (sys.executable, "-m", "daemon", "sim-pool", "--host", "{host}", "--port", "{port}")
 SIM_ARGS = ("--timing", "fixed", "--token-ms", "0", "--model", "{served_model_name}")
@@ -26,7 +27,7 @@ def backend(tmp_path, command=SIM, **kw) -> VllmProcessBackend:
         launch_command=command,
         extra_args=SIM_ARGS if command is SIM else (),
         append_standard_args=False,
-        base_port=_base_port(),
+        base_port=free_base_port(),
         log_dir=tmp_path / "logs",
         health_timeout_s=30.0,
         health_interval_s=0.2,
@@ -36,16 +37,6 @@ def backend(tmp_path, command=SIM, **kw) -> VllmProcessBackend:
     )
     args.update(kw)
     return VllmProcessBackend(**args)
-
-
-def _base_port() -> int:
-    import socket
-
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p if p < 64000 else 20000 + p % 1000
 
 
 def test_command_env_and_placeholders(tmp_path):

@@ -10,9 +10,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import os
-import random
 import signal
-import socket
 import time
 from pathlib import Path
 
@@ -26,45 +24,12 @@ from adapters.serving.vllm_process import VllmProcessBackend
 from daemon.controllers.smart_switch import PlanStep, SwitchPlan
 from daemon.proxy import DispatchRouter, create_app
 from daemon.proxy.server import ServerHandle
+from tests.ports import free_base_port
 from tests.vllm_env import VLLM_CPU_ARGS, ensure_vllm_venv, make_tiny_llama, vllm_cpu_env
 
 pytestmark = [pytest.mark.slow, pytest.mark.asyncio(loop_scope="module")]
 MODEL = "tiny"
 START_TIMEOUT_S = 420.0
-
-
-def _ephemeral_low() -> int:
-    """Lowest port of the kernel's ephemeral range (where bind(0) and connect() draw from)."""
-    try:
-        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
-    except (OSError, ValueError, IndexError):
-        return 32768
-
-
-def _free_base_port(n: int = 4) -> int:
-    """n consecutive free ports below the ephemeral range. vLLM opens its own internal ports
-    (engine-core sockets) from that range; the likely cause of a seventh-session flake (pool b:
-    "Address already in use" at its start) is one of them landing on a port probed free for the
-    next pool while the range was drawn from there too (not reproduced)."""
-    hi = _ephemeral_low() - n
-    lo = max(1024, hi - 12000)
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(lo, hi)
-        ok = True
-        for p in range(base, base + n):
-            t = socket.socket()
-            try:
-                t.bind(("127.0.0.1", p))
-            except OSError:
-                ok = False
-            finally:
-                t.close()
-            if not ok:
-                break
-        if ok:
-            return base
-    raise RuntimeError(f"no {n} free consecutive ports in {lo}..{hi + n}")
 
 
 class Stack:
@@ -104,7 +69,7 @@ async def stack(vllm_python, tiny_model, tmp_path_factory):
         launch_command=(str(vllm_python), "-m", "vllm.entrypoints.openai.api_server"),
         extra_args=VLLM_CPU_ARGS,
         env_by_tp={1: vllm_cpu_env(1), 2: vllm_cpu_env(2)},
-        base_port=_free_base_port(),
+        base_port=free_base_port(),
         log_dir=logs,
         health_timeout_s=START_TIMEOUT_S,
         health_interval_s=1.0,
