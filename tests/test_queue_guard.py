@@ -1,5 +1,5 @@
-"""The queue guard (decide_queue_guard), its re-plan and deferred TP re-plans (Daemon._queue_guard,
-Daemon._window)."""
+"""The queue guard (decide_queue_guard), its re-plan (queue_layer.run_queue_guard) and deferred
+TP re-plans (Daemon._window)."""
 
 from __future__ import annotations
 
@@ -8,14 +8,13 @@ import asyncio
 from daemon.config import config_from_mapping
 from daemon.controllers.queue_guard import GuardState, decide_queue_guard
 from daemon.core.policy import COOLSERVE
+from daemon.core.queue_layer import run_queue_guard
 from daemon.core.service import Daemon
 
 
 class _Guarded:
-    """Just what _queue_guard touches: 10 servers, sizing released 6 -> 4 a few minutes ago
+    """Just what run_queue_guard touches: 10 servers, sizing released 6 -> 4 a few minutes ago
     (servers 4 and 5 still on, draining), jobs queueing now and the guard sizing for 6."""
-
-    _queue_guard = Daemon._queue_guard
 
     def __init__(self, sized: int) -> None:
         self.cfg = config_from_mapping({})
@@ -58,7 +57,7 @@ class _Guarded:
 
 def test_guard_raises_the_target_of_servers_that_are_still_on():
     g = _Guarded(sized=6)
-    asyncio.run(g._queue_guard(100.0))
+    asyncio.run(run_queue_guard(g, 100.0))
     # the re-plan keeps servers 4-5 (still on, no wake needed) instead of letting the window
     # stop their pools for the stale target of 4 (seed-2 day, 02:03: 6 pools cut to 4)
     assert g.calls == [("servers", 6), ("spawn", "_window")]
@@ -67,13 +66,13 @@ def test_guard_raises_the_target_of_servers_that_are_still_on():
 
 def test_guard_wakes_servers_when_more_are_needed_than_are_on():
     g = _Guarded(sized=8)
-    asyncio.run(g._queue_guard(100.0))
+    asyncio.run(run_queue_guard(g, 100.0))
     assert g.calls == [("servers", 8), ("spawn", "_wake_then_window")]
 
 
 def test_guard_never_lowers_the_target():
     g = _Guarded(sized=3)
-    asyncio.run(g._queue_guard(100.0))
+    asyncio.run(run_queue_guard(g, 100.0))
     assert g.calls == [("spawn", "_window")] and sum(g._target_servers) == 4
 
 

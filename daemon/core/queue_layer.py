@@ -1,11 +1,17 @@
-"""The queue boost as the daemon runs it (every telemetry tick, per-job DVFS policies only).
+"""The queue boost and the queue guard as the daemon runs them (every telemetry tick).
 
-With every server on (or sizing unable to add one) and jobs waiting in the pools, the pure
-:func:`daemon.controllers.queue_boost.decide_boost` raises every pool's clock floor one profiled
-level per trigger, and lowers it once the queues are short again. The trigger is the expected
-wait of a job joining the queues (jobs waiting / the rack's completion rate) or the jobs waiting
-per pool (``dvfs.boost_trigger``). Safe mode and an operator clock override clear the floor:
-thermal limits and the operator outrank the boost. Each change is a ``queue_boost`` decision.
+Boost (per-job DVFS policies only): with every server on (or sizing unable to add one) and jobs
+waiting in the pools, the pure :func:`daemon.controllers.queue_boost.decide_boost` raises every
+pool's clock floor one profiled level per trigger, and lowers it once the queues are short
+again. The trigger is the expected wait of a job joining the queues (jobs waiting / the rack's
+completion rate) or the jobs waiting per pool (``dvfs.boost_trigger``). Safe mode and an
+operator clock override clear the floor: thermal limits and the operator outrank the boost.
+Each change is a ``queue_boost`` decision.
+
+Guard (forecast sizing or MILP TP policies): jobs waiting beyond
+``sizing.queue_guard_waiting_per_pool`` per pool re-plan at once with boosted demand
+(:func:`daemon.controllers.queue_guard.decide_queue_guard`); each firing is a ``queue_guard``
+decision.
 """
 
 from __future__ import annotations
@@ -13,7 +19,9 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+from adapters.serving.base import ServingError
 from daemon.controllers.queue_boost import BoostState, decide_boost, expected_wait_s
+from daemon.controllers.queue_guard import decide_queue_guard
 
 if TYPE_CHECKING:
     from daemon.core.service import Daemon
@@ -57,3 +65,59 @@ def apply_queue_boost(d: Daemon, now: float, waiting: float, n_pools: int) -> No
         )
     d._boost = new
     d.jobs.set_clock_floor(new.floor_mhz)
+
+
+async def pool_waiting(d: Daemon) -> tuple[float, int]:
+    """(jobs waiting in the ready pools, number of those pools) from the serving adapter; a
+    pool whose stats cannot be read counts as a pool with none waiting."""
+    pools = [p for p in d.jobs.pools.values() if p.ready and not p.draining]
+    waiting = 0.0
+    for p in pools:
+        try:
+            waiting += (await d.a.serving.scrape(p.pool_id)).waiting
+        except ServingError:
+            continue
+    return waiting, len(pools)
+
+
+async def run_queue_guard(d: Daemon, now: float) -> None:
+    """One telemetry tick of the queue boost and guard. Jobs piling up in the pools mean the
+    plan is short of capacity: the guard (:func:`decide_queue_guard`) boosts the planned demand
+    and re-plans at once: sizing first (raising the target of servers, waking any that are
+    off before the window runs), then the TP window."""
+    waiting, n_pools = await d._pool_waiting()
+    d._queue_boost(now, waiting, n_pools)
+    if d.policy.sizing != "forecast" and d.policy.tp != "milp":
+        return
+    g = decide_queue_guard(
+        d._guard,
+        waiting,
+        n_pools,
+        now,
+        waiting_per_pool=d.cfg.sizing.queue_guard_waiting_per_pool,
+        hold_s=d.cfg.tp.window_s,
+        switching=d._switch_lock.locked(),
+    )
+    d._guard = g.state
+    if not g.fired:
+        return
+    d._record(
+        "queue_guard",
+        {"waiting": waiting, "limit": g.limit, "pools": n_pools},
+        {"boost_frac": d.pressure_boost_frac, "until_s": g.state.boost_until_s},
+        reason="jobs queueing beyond the guard: re-planning with boosted demand",
+    )
+    if not g.replan:
+        return
+    if d.policy.sizing == "forecast":
+        n = d._size()
+        if n > sum(d._target_servers):
+            # raise the target even when those servers are still on (being released): the
+            # window that follows plans for the target, and would otherwise stop their pools
+            grow = n > sum(d.active_servers)
+            d._set_active_servers(n)
+            if grow:
+                d._spawn("tp_window", d._wake_then_window)
+                return
+    if d.policy.tp == "milp":
+        d._spawn("tp_window", d._window)

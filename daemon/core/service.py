@@ -7,8 +7,8 @@
 * cooling every ``mpc.sample_s`` (60 s) / ``pid.sample_s`` (30 s): RCU setpoints
   (``cooling_layer.py``);
 * per job (:class:`daemon.core.job_path.JobPath`): pool and clock;
-* telemetry every ``telemetry_s``: GPU temperatures for the DVFS thermal bound, safety checks,
-  the queue guard and boost (``queue_layer.py``).
+* telemetry every ``telemetry_s``: GPU temperatures for the DVFS thermal bound, safety checks
+  and safe mode (``safety_layer.py``), the queue guard and boost (``queue_layer.py``).
 
 It only sees adapters through their interfaces and time through :class:`daemon.core.clock.Clock`,
 so the dry run is this same object on simulated adapters and a virtual-time loop. Every layer
@@ -34,7 +34,7 @@ import numpy as np
 
 from adapters.cooling.base import CoolingUnit, CoolingUnitError
 from adapters.gpu.base import GpuBackend, GpuError
-from adapters.serving.base import PoolSpec, ServingBackend, ServingError
+from adapters.serving.base import PoolSpec, ServingBackend
 from daemon.config import CoolserveConfig
 from daemon.controllers.clock_map import build_clock_map, snap_down_mhz
 from daemon.controllers.clock_precedence import job_clock_mhz
@@ -45,9 +45,8 @@ from daemon.controllers.queue_boost import (
     CompletionRate,
     QueueBoostParams,
 )
-from daemon.controllers.queue_guard import GuardState, decide_queue_guard
+from daemon.controllers.queue_guard import GuardState
 from daemon.controllers.scale_in import ScaleInStabiliser
-from daemon.controllers.thermal_trip import hard_limit_trip
 from daemon.core.clock import Clock
 from daemon.core.decision_log import Decision, DecisionLog
 from daemon.core.demand import DemandHistory
@@ -660,54 +659,16 @@ class Daemon:
 
     # --- telemetry and safety --------------------------------------------------------------
     async def _telemetry_loop(self) -> None:
-        lim = self.cfg.limits
+        from daemon.core.safety_layer import telemetry_tick
+
         while True:
             await self.clock.sleep(self.telemetry_s)
-            now = self.clock.now_s()
-            self.jobs.tick(now)
-            temps_fn = getattr(self.a.gpu, "temperatures_c", None)
-            try:
-                temps = (
-                    np.asarray(temps_fn())
-                    if temps_fn is not None
-                    else np.array([g.read().temperature_c for g in self._gpus])
-                )
-            except GpuError as e:
-                self._record(
-                    "safety",
-                    {},
-                    {"safe_mode": True},
-                    feasible=False,
-                    reason=f"GPU telemetry failed: {e}",
-                )
-                self._enter_safe_mode(now, "GPU telemetry failed")
-                continue
-            temps_list = temps.tolist()
-            for p in self.jobs.pools.values():
-                t_max = max(temps_list[g] for g in p.gpu_indices)
-                p.temp_offset_k = self.dvfs.temp_offset_k(p.tp, p.clock_mhz, t_max)
-            if self.status.safe_mode and now >= self._safe_until_s:
-                self.status.safe_mode = False
-                self._record(
-                    "safety", {}, {"safe_mode": False}, reason="temperatures back in range"
-                )
-            await self._queue_guard(now)
-            trip = hard_limit_trip(
-                temps, np.array(self.active_servers), self.gpus_per_server, lim.gpu_hard_max_c
-            )
-            if trip is not None:
-                self._enter_safe_mode(now, trip)
+            await telemetry_tick(self, self.clock.now_s())
 
     async def _pool_waiting(self) -> tuple[float, int]:
-        """(jobs waiting in the ready pools, number of those pools) from the serving adapter."""
-        pools = [p for p in self.jobs.pools.values() if p.ready and not p.draining]
-        waiting = 0.0
-        for p in pools:
-            try:
-                waiting += (await self.a.serving.scrape(p.pool_id)).waiting
-            except ServingError:
-                continue
-        return waiting, len(pools)
+        from daemon.core.queue_layer import pool_waiting
+
+        return await pool_waiting(self)
 
     def _queue_boost(self, now: float, waiting: float, n_pools: int) -> None:
         from daemon.core.queue_layer import apply_queue_boost
@@ -715,43 +676,9 @@ class Daemon:
         apply_queue_boost(self, now, waiting, n_pools)
 
     async def _queue_guard(self, now: float) -> None:
-        """Jobs piling up in the pools mean the plan is short of capacity: re-plan at once."""
-        waiting, n_pools = await self._pool_waiting()
-        self._queue_boost(now, waiting, n_pools)
-        if self.policy.sizing != "forecast" and self.policy.tp != "milp":
-            return
-        g = decide_queue_guard(
-            self._guard,
-            waiting,
-            n_pools,
-            now,
-            waiting_per_pool=self.cfg.sizing.queue_guard_waiting_per_pool,
-            hold_s=self.cfg.tp.window_s,
-            switching=self._switch_lock.locked(),
-        )
-        self._guard = g.state
-        if not g.fired:
-            return
-        self._record(
-            "queue_guard",
-            {"waiting": waiting, "limit": g.limit, "pools": n_pools},
-            {"boost_frac": self.pressure_boost_frac, "until_s": g.state.boost_until_s},
-            reason="jobs queueing beyond the guard: re-planning with boosted demand",
-        )
-        if not g.replan:
-            return
-        if self.policy.sizing == "forecast":
-            n = self._size()
-            if n > sum(self._target_servers):
-                # raise the target even when those servers are still on (being released): the
-                # window that follows plans for the target, and would otherwise stop their pools
-                grow = n > sum(self.active_servers)
-                self._set_active_servers(n)
-                if grow:
-                    self._spawn("tp_window", self._wake_then_window)
-                    return
-        if self.policy.tp == "milp":
-            self._spawn("tp_window", self._window)
+        from daemon.core.queue_layer import run_queue_guard
+
+        await run_queue_guard(self, now)
 
     def _spawn(self, name: str, fn: Callable[[], Awaitable[None]]) -> None:
         """A one-off supervised task (a re-plan), kept until it is done so stop() can cancel it."""
@@ -773,18 +700,6 @@ class Daemon:
             return True
 
     def _enter_safe_mode(self, now: float, reason: str) -> None:
-        first = now >= self._safe_until_s
-        self._safe_until_s = now + self.cfg.limits.safe_mode_hold_s
-        self.status.safe_mode = True
-        self._boost = BoostState()
-        self.jobs.set_clock_floor(None)  # thermal limits outrank the queue boost
-        self._apply_cooling(self.cfg.limits.supply_min_c, self.cfg.limits.airflow_max_m3s, reason)
-        low = self.clock_map.applied_mhz[0]
-        for p in self.jobs.pools.values():  # cap every pool at the lowest clock while hot
-            if p.clock_mhz > low:
-                p.clock_mhz = low
-                self._set_pool_clock(p, low)
-        if first:
-            self._record(
-                "safety", {}, {"safe_mode": True, "until_s": self._safe_until_s}, reason=reason
-            )
+        from daemon.core.safety_layer import enter_safe_mode
+
+        enter_safe_mode(self, now, reason)
