@@ -303,10 +303,16 @@ def compose(
         gpu = _gpu_backend(cfg, world)
         opened.append(gpu.close)
         _check_gpus(cfg, gpu)  # synchronous: a GPU that refuses writes fails the start here
-        if cfg.gpu.adapter != "sim" and cfg.gpu.background_writes:
+        g = cfg.gpu
+        if g.adapter != "sim" and (g.background_writes or g.read_poll_s > 0):
             from adapters.gpu.background import BackgroundGpuBackend
 
-            gpu = BackgroundGpuBackend(gpu)
+            gpu = BackgroundGpuBackend(
+                gpu,
+                writes=g.background_writes,
+                read_poll_s=g.read_poll_s,
+                read_stale_s=g.read_stale_s,
+            )
             opened[-1] = gpu.close
         cooling = _cooling_unit(cfg, world)
         opened.append(cooling.close)

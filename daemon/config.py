@@ -363,6 +363,20 @@ class GpuAdapterConfig(_Section):
     # wins, so NVML calls never stall the event loop the proxy shares; a refused write is
     # raised by the next write to that GPU.
     background_writes: bool = True
+    # Real GPUs: readings (power, temperature, clock, utilisation, energy: six NVML calls per
+    # GPU) taken on a worker thread every read_poll_s; the daemon reads the newest. 0: read on
+    # the caller's thread. A reading older than read_stale_s counts as failed telemetry.
+    read_poll_s: float = Field(1.0, ge=0.0, le=60.0)
+    read_stale_s: float = Field(10.0, gt=0.0, le=600.0)
+
+    @model_validator(mode="after")
+    def _stale_after_poll(self) -> GpuAdapterConfig:
+        if self.read_poll_s > 0 and self.read_stale_s <= self.read_poll_s:
+            raise ValueError(
+                f"gpu.read_stale_s ({self.read_stale_s:g} s) must exceed gpu.read_poll_s "
+                f"({self.read_poll_s:g} s)"
+            )
+        return self
 
 
 class CoolingAdapterConfig(_Section):

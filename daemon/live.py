@@ -484,6 +484,9 @@ class LiveRuntime:
             errors.append(f"daemon stop: {e}")
             self.daemon.fail_safe(f"stop failed: {e}")
         clocks: dict[int, int] = {}
+        settle = getattr(self.composition.adapters.gpu, "settle", None)
+        if settle is not None:  # background GPU I/O: the resets applied, the readings fresh
+            settle()
         for g in self.composition.adapters.gpu.gpus():
             try:
                 c = int(g.read().graphics_clock_mhz)

@@ -147,6 +147,9 @@ gpu:
   device_indices: null      # null: every GPU of the host
   memory_clock_mhz: null    # null: the highest memory clock's graphics-clock list
   restore_on_exit: true     # restore every GPU control the daemon changed when it stops
+  background_writes: true   # clock writes on a worker thread, off the proxy's event loop
+  read_poll_s: 1.0          # readings polled on a worker thread every 1 s (0: on the loop)
+  read_stale_s: 10.0        # a reading older than this is failed telemetry (safe mode)
 
 # --- cooling unit (Modbus TCP; defaults: Vertiv Liebert iCOM v4 map, docs/cooling-unit.md) ---------
 cooling_unit:

@@ -151,7 +151,7 @@ def test_unreachable_modbus_unit_closes_gpus_first(fake_nvml):
 
 
 def test_nvml_writes_go_through_the_restoring_session(fake_nvml):
-    comp = compose(_cfg(gpu={"adapter": "nvml", "background_writes": False}))
+    comp = compose(_cfg(gpu={"adapter": "nvml", "background_writes": False, "read_poll_s": 0}))
     gpu = comp.adapters.gpu
     assert isinstance(gpu, SessionGpuBackend)
     gpu.gpus()[5].set_locked_clocks_mhz(1312, 1312)
@@ -171,13 +171,32 @@ def test_nvml_writes_run_off_the_loop_and_are_applied_and_restored_at_close(fake
     gpu.gpus()[5].set_locked_clocks_mhz(1312, 1312)
     assert gpu.writer.drain(5.0) and inner.locked == (1312, 1312)
     gpu.gpus()[5].set_locked_clocks_mhz(1530, 1530)  # queued; close applies it, then restores
+    assert gpu.poller is not None and gpu.gpus()[5].read().temperature_c == 40.0  # polled
     asyncio.run(comp.aclose())
     assert inner.locked is None and inner.resets == 2
     assert fake_nvml.instances[-1].closed
 
 
+def test_nvml_reads_alone_can_be_polled_with_writes_in_place(fake_nvml):
+    comp = compose(_cfg(gpu={"adapter": "nvml", "background_writes": False, "read_poll_s": 0.5}))
+    gpu = comp.adapters.gpu
+    assert isinstance(gpu, BackgroundGpuBackend) and gpu.writer is None
+    assert gpu.poller is not None and gpu.poller.poll_s == 0.5
+    gpu.gpus()[2].set_locked_clocks_mhz(1312, 1312)  # applied at once, on this thread
+    assert fake_nvml.instances[-1]._gpus[2].locked == (1312, 1312)
+    asyncio.run(comp.aclose())
+    assert fake_nvml.instances[-1]._gpus[2].locked is None
+
+
 def test_restore_on_exit_false_uses_the_bare_backend(fake_nvml):
-    cfg = _cfg(gpu={"adapter": "nvml", "restore_on_exit": False, "background_writes": False})
+    cfg = _cfg(
+        gpu={
+            "adapter": "nvml",
+            "restore_on_exit": False,
+            "background_writes": False,
+            "read_poll_s": 0,
+        }
+    )
     comp = compose(cfg)
     assert isinstance(comp.adapters.gpu, FakeNvml)
     asyncio.run(comp.aclose())

@@ -1,5 +1,7 @@
 """GPU clock writes on a worker thread: the caller never waits for the device, the newest write
-per GPU wins, a refused write is raised by the next write to that GPU, close applies the rest."""
+per GPU wins, a refused write is raised by the next write to that GPU, close applies the rest.
+GPU readings polled on another thread: the caller gets the newest, typed failures, and a stale
+reading is a failure."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import time
 
 import pytest
 
-from adapters.gpu.background import BackgroundGpuBackend, ClockWriter
+from adapters.gpu.background import BackgroundGpuBackend, ClockWriter, ReadingPoller
 from adapters.gpu.base import Gpu, GpuBackend, GpuError, GpuPermissionError, GpuReading
 
 
@@ -44,6 +46,21 @@ class SlowGpu(Gpu):
 
     def read(self) -> GpuReading:
         return GpuReading(self.index, 100.0, 40.0, 1312, 0.0, 0.0, False)
+
+
+class ReadGpu(SlowGpu):
+    """Records which thread read it; its temperature is the number of reads so far."""
+
+    def __init__(self, index: int) -> None:
+        super().__init__(index)
+        self.readers: list[int] = []
+        self.fail: GpuError | Exception | None = None
+
+    def read(self) -> GpuReading:
+        self.readers.append(threading.get_ident())
+        if self.fail is not None:
+            raise self.fail
+        return GpuReading(self.index, 100.0, float(len(self.readers)), 1312, 0.0, 0.0, False)
 
 
 class Backend(GpuBackend):
@@ -129,3 +146,74 @@ def test_a_write_that_raises_an_untyped_error_comes_back_typed() -> None:
     with pytest.raises(GpuError, match="driver went away"):
         w.submit(0, lambda: None)
     w.close()
+
+
+def test_reads_come_from_the_poller_thread_never_the_callers() -> None:
+    gpus = [ReadGpu(i) for i in range(8)]
+    be = BackgroundGpuBackend(Backend(gpus), read_poll_s=0.02)
+    me = threading.get_ident()
+    first = [g.read().temperature_c for g in be.gpus()]  # the constructor's round
+    assert first == [1.0] * 8
+    time.sleep(0.2)
+    later = [g.read().temperature_c for g in be.gpus()]
+    assert all(t > 1.0 for t in later)  # newer rounds, taken by the poller
+    be.close()
+    assert all(set(g.readers[1:]) and me not in g.readers[1:] for g in gpus)
+    n = len(gpus[0].readers)
+    time.sleep(0.1)
+    assert len(gpus[0].readers) == n  # the poller stopped at close
+
+
+def test_a_failed_poll_is_raised_typed_until_the_next_good_read() -> None:
+    g = ReadGpu(4)
+    t = [0.0]
+    p = ReadingPoller([g], poll_s=1.0, stale_s=5.0, clock=lambda: t[0])
+    g.fail = GpuPermissionError("GPU 4: reading power: no permission")
+    p.poll_once()
+    with pytest.raises(GpuPermissionError, match="no permission"):
+        p.latest(4)
+    g.fail = RuntimeError("driver went away")  # not the adapter's error: comes back typed
+    p.poll_once()
+    with pytest.raises(GpuError, match="driver went away"):
+        p.latest(4)
+    g.fail = None
+    p.poll_once()
+    assert p.latest(4).temperature_c == 4.0
+    p.close()
+
+
+def test_a_stale_reading_is_failed_telemetry() -> None:
+    g = ReadGpu(0)
+    t = [100.0]
+    p = ReadingPoller([g], poll_s=1.0, stale_s=5.0, clock=lambda: t[0])
+    p.close()  # no more rounds: the driver "hangs"
+    t[0] = 104.9
+    assert p.latest(0).temperature_c == 1.0
+    t[0] = 105.1
+    with pytest.raises(GpuError, match=r"5\.1 s old .*not answering"):
+        p.latest(0)
+
+
+def test_the_poller_refuses_a_stale_limit_below_its_period() -> None:
+    with pytest.raises(ValueError, match="poll_s < stale_s"):
+        ReadingPoller([ReadGpu(0)], poll_s=2.0, stale_s=2.0)
+
+
+def test_config_refuses_a_stale_limit_below_the_poll_period() -> None:
+    from daemon.config import ConfigError, config_from_mapping
+
+    with pytest.raises(ConfigError, match="read_stale_s"):
+        config_from_mapping({"gpu": {"read_poll_s": 5, "read_stale_s": 5}})
+    assert config_from_mapping({"gpu": {"read_poll_s": 0, "read_stale_s": 1}}).gpu.read_poll_s == 0
+
+
+def test_settle_applies_the_queued_writes_and_refreshes_the_readings() -> None:
+    g = ReadGpu(0)
+    g.write_s = 0.1
+    be = BackgroundGpuBackend(Backend([g]), read_poll_s=30.0, read_stale_s=60.0)
+    (bg,) = be.gpus()
+    bg.reset_locked_clocks()  # queued on the writer
+    assert bg.read().temperature_c == 1.0  # the constructor's round; the next is 30 s away
+    assert be.settle(5.0)
+    assert g.writes == [None] and bg.read().temperature_c == 2.0
+    be.close()
