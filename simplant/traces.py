@@ -300,10 +300,60 @@ def _try_datetimes(values: list[str], strict: bool) -> np.ndarray | None:
 
 
 _TZ_OFFSET = re.compile(r"(?:[+-]\d{2}:?\d{2}|Z)$")
+_ISO_DATE = re.compile(r"\s*(\d{4})-\d{2}-\d{2}(?:[ T]|\s*$)")
+# datetime64[ns] holds years 1678-2262 only; numpy wraps what lies outside without a word
+_YEARS_NS = (1678, 2261)
+
+
+def _check_iso_shape(table: _Table, col: str) -> None:
+    """Every value starts with a date YYYY-MM-DD in the years nanoseconds can hold (numpy
+    reads a bare number as a year and wraps dates out of range silently)."""
+
+    def check(v: str) -> str | None:
+        m = _ISO_DATE.match(v)
+        if m is None:
+            return (
+                f"column {col!r}: bad timestamp {v!r}; expected YYYY-MM-DD HH:MM:SS[.fffffff] "
+                "(numbers: --format csv --time-format seconds|milliseconds)"
+            )
+        year = int(m.group(1))
+        if not _YEARS_NS[0] <= year <= _YEARS_NS[1]:
+            return (
+                f"column {col!r}: timestamp {v!r} out of range "
+                f"(years {_YEARS_NS[0]}-{_YEARS_NS[1]})"
+            )
+        return None
+
+    values = table.columns[col]
+    if values and _iso_shape_ok(values):
+        return
+    bad = _first_failure(values, check)
+    if bad is not None:
+        i, why = bad
+        raise TraceError(f"{table.path}: line {table.line_no[i]}: {why}")
+
+
+def _iso_shape_ok(values: list[str]) -> bool:
+    """Fast (vectorised) form of the check: at least a date's 10 characters, and every year in
+    range when read at microseconds (which hold any year numpy parses here)."""
+    arr = np.strings.strip(np.array(values))
+    if (np.strings.str_len(arr) < 10).any():
+        return False
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        try:
+            years = np.array(arr, dtype="datetime64[us]").astype("datetime64[Y]")
+        except (ValueError, OverflowError):
+            return False
+    if np.isnat(years).any():
+        return False
+    y = years.astype(np.int64) + 1970
+    return bool((y >= _YEARS_NS[0]).all() and (y <= _YEARS_NS[1]).all())
 
 
 def _parse_iso(table: _Table, col: str) -> tuple[np.ndarray, datetime]:
     values = table.columns[col]
+    _check_iso_shape(table, col)
     ts = _try_datetimes(values, strict=True)
     if ts is None:  # retry without surrounding spaces before scanning for the bad row
         stripped = [v.strip() for v in values]
@@ -462,8 +512,9 @@ def _percentiles(x: np.ndarray) -> dict[str, float]:
 def summarize(trace: Trace, thresholds: ClassThresholds = DEFAULT_THRESHOLDS) -> dict[str, Any]:
     """Span, rates, token percentiles and S/M/L shares (Table III) of a trace, JSON-ready.
 
-    The peak 1-minute rate is the largest count over whole 60 s windows from the origin (the
-    last, partial window is left out unless the trace is shorter than a minute).
+    The peak 1-minute rate is the largest count over whole 60 s windows from the origin, per
+    60 s (the last, partial window is left out unless the trace is shorter than a minute: then
+    its one window). Mean rates of a trace with no span (one timestamp) are NaN.
     """
     n = len(trace)
     span = trace.span_s
@@ -471,7 +522,7 @@ def summarize(trace: Trace, thresholds: ClassThresholds = DEFAULT_THRESHOLDS) ->
     full = int(span // 60.0)
     counts = minutes.requests[:full] if full >= 1 else minutes.requests
     tok_min = (minutes.context_tokens + minutes.generated_tokens)[: max(full, 1)]
-    window_s = 60.0 if full >= 1 else max(span, 1e-9)
+    window_s = 60.0
     codes = classify_tokens_array(trace.context_tokens, trace.generated_tokens, thresholds)
     share = np.bincount(codes, minlength=3) / n if n else np.full(3, math.nan)
     total = float(trace.total_tokens.sum())

@@ -237,3 +237,50 @@ def test_cli_trace_stats_generic_and_errors(
     assert main(["trace", "stats", str(bad), "--json"]) == 2
     assert "line 3:" in capsys.readouterr().err
     assert main(["trace", "stats", "--json"]) == 2
+
+
+@pytest.mark.parametrize(
+    ("rows", "why"),
+    [
+        (["0,1,1", "5,1,1", "3599,1,1"], "line 2: column 'TIMESTAMP': bad timestamp '0'"),
+        (["2023-11-16 18:00:00,1,1", "1234567890,1,1"], "line 3: .* bad timestamp '1234567890'"),
+        (
+            ["1600-01-01 00:00:00,1,1", "1600-01-01 00:00:10,1,1"],
+            "line 2: .* out of range \\(years 1678-2261\\)",
+        ),
+        (["2023-11-16 18:00:00,1,1", "2300-01-01 00:00:00,1,1"], "line 3: .* out of range"),
+    ],
+)
+def test_numbers_and_dates_numpy_would_wrap_are_refused(
+    tmp_path: Path, rows: list[str], why: str
+) -> None:
+    """numpy reads a bare number as a year and wraps dates outside 1678-2262 silently."""
+    p = tmp_path / "t.csv"
+    p.write_text("TIMESTAMP,ContextTokens,GeneratedTokens\n" + "\n".join(rows) + "\n")
+    with pytest.raises(TraceError, match=why):
+        read_azure_csv(p)
+
+
+def test_a_one_row_trace_has_a_one_minute_peak_and_no_mean_rate(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    p = tmp_path / "one.csv"
+    p.write_text("TIMESTAMP,ContextTokens,GeneratedTokens\n2023-11-16 18:15:46.68,374,44\n")
+    assert main(["trace", "stats", str(p), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert s["peak_1min_rate_req_per_s"] == pytest.approx(1 / 60)
+    assert s["peak_1min_total_tokens_per_s"] == pytest.approx(418 / 60)
+    assert s["mean_rate_req_per_s"] is None and s["total_tokens_per_s"] is None
+    assert main(["trace", "stats", str(p)]) == 0  # the text form prints n/a
+    assert "mean n/a req/s" in capsys.readouterr().out
+
+
+def test_csv_mapping_flags_are_refused_with_the_azure_format(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    p = tmp_path / "s.csv"
+    p.write_text("TIMESTAMP,ContextTokens,GeneratedTokens\n0,1,1\n5,1,1\n")
+    assert main(["trace", "stats", str(p), "--time-format", "seconds"]) == 2
+    assert "--time-format apply with --format csv" in capsys.readouterr().err
+    args = ["trace", "stats", str(p), "--format", "csv", "--time-format", "seconds", "--json"]
+    assert main(args) == 0

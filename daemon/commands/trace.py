@@ -45,6 +45,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     sy.set_defaults(func=run_synth)
 
 
+# the column mapping of --format csv, and its defaults (refused with --format azure)
+_CSV_ONLY = {
+    "time_col": "TIMESTAMP",
+    "context_col": "ContextTokens",
+    "generated_col": "GeneratedTokens",
+    "time_format": "iso",
+}
+
+
 def _synth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hours", type=float, default=24.0)
     p.add_argument(
@@ -83,6 +92,17 @@ def _load(args: argparse.Namespace) -> Trace:
     if args.synthetic:
         return _synth(args)
     order = "sort" if args.sort else "error"
+    if args.format == "azure":
+        given = [
+            f"--{k.replace('_', '-')}"
+            for k, default in _CSV_ONLY.items()
+            if getattr(args, k) != default
+        ]
+        if given:
+            raise CommandError(
+                f"{', '.join(given)} apply with --format csv (the Azure format has fixed "
+                "columns and ISO timestamps)"
+            )
     try:
         if args.format == "azure":
             return read_azure_csv(args.file, on_unsorted=order)
@@ -107,22 +127,30 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
+def _num(v: float | None, spec: str) -> str:
+    """``v`` formatted, or n/a for a value the trace does not define (None after _clean)."""
+    return "n/a" if v is None else format(v, spec)
+
+
 def _print_text(s: dict[str, Any]) -> None:
     print(f"source      {s['source']}")
     print(f"requests    {s['requests']}  over {s['span_s']:.1f} s")
     print(
-        f"rate        mean {s['mean_rate_req_per_s']:.3f} req/s, "
-        f"peak 1-min {s['peak_1min_rate_req_per_s']:.3f} req/s"
+        f"rate        mean {_num(s['mean_rate_req_per_s'], '.3f')} req/s, "
+        f"peak 1-min {_num(s['peak_1min_rate_req_per_s'], '.3f')} req/s"
     )
     print(
-        f"tokens/s    mean {s['total_tokens_per_s']:.1f}, "
-        f"peak 1-min {s['peak_1min_total_tokens_per_s']:.1f}"
+        f"tokens/s    mean {_num(s['total_tokens_per_s'], '.1f')}, "
+        f"peak 1-min {_num(s['peak_1min_total_tokens_per_s'], '.1f')}"
     )
     for k in ("context_tokens", "generated_tokens"):
         q = s[k]
-        print(f"{k:<17} p50 {q['p50']:.0f}  p90 {q['p90']:.0f}  p99 {q['p99']:.0f}")
+        print(
+            f"{k:<17} p50 {_num(q['p50'], '.0f')}  p90 {_num(q['p90'], '.0f')}  "
+            f"p99 {_num(q['p99'], '.0f')}"
+        )
     c = s["class_shares"]
-    print(f"classes     S {c['S']:.3f}  M {c['M']:.3f}  L {c['L']:.3f}")
+    print(f"classes     S {_num(c['S'], '.3f')}  M {_num(c['M'], '.3f')}  L {_num(c['L'], '.3f')}")
 
 
 def run_stats(args: argparse.Namespace) -> int:
