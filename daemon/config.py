@@ -28,7 +28,8 @@ class ConfigError(ValueError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN and inf are refused everywhere (an unbounded float field would take them silently)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class LimitsConfig(_Section):
@@ -102,7 +103,7 @@ class DvfsConfig(_Section):
 
 class TpConfig(_Section):
     window_s: float = Field(300.0, ge=10.0, le=3600.0)
-    modes: tuple[int, ...] = (2, 4, 8)
+    modes: tuple[int, ...] = Field((2, 4, 8), min_length=1)
     solver: Literal["cbc", "highs", "auto"] = "auto"
     # Time a pool needs to start (vLLM server restart), charged against a switch's saving.
     reconfig_cost_s: float = Field(60.0, ge=0.0, le=3600.0)
@@ -120,6 +121,12 @@ class TpConfig(_Section):
     # A window plans for the highest demand planned over this many seconds, so pools are
     # stopped only after demand stayed lower that long (0: plan each window for its own demand).
     scale_in_stabilization_s: float = Field(1800.0, ge=0.0, le=86400.0)
+
+    @model_validator(mode="after")
+    def _distinct_modes(self) -> TpConfig:
+        if len(set(self.modes)) != len(self.modes):
+            raise ValueError(f"tp.modes lists a TP degree twice: {list(self.modes)}")
+        return self
 
 
 class LanesConfig(_Section):
@@ -528,6 +535,24 @@ def _plant_problems(plant: PlantParams, limits: LimitsConfig, tp_modes: list[int
             f"plant.cooling_power.cop_a2/cop_a1/cop_a0 give COP {cop(bad[0], cp):.3g} <= 0 at "
             f"{bad[0]:.3g} C, within limits.supply_min_c..supply_max_c ({lo:g}..{hi:g} C)"
         )
+    if cp.fan_model == "quadratic":  # the paper's fan fit: no negative power in the range
+        flows = [limits.airflow_min_m3s, limits.airflow_max_m3s]
+        lo_q, hi_q = flows
+        if cp.fan_quad_d2_w_per_m3s2 != 0.0:
+            vertex = -cp.fan_quad_d1_w_per_m3s / (2.0 * cp.fan_quad_d2_w_per_m3s2)
+            if lo_q < vertex < hi_q:
+                flows.append(vertex)
+        fan = [
+            cp.fan_quad_d0_w + cp.fan_quad_d1_w_per_m3s * q + cp.fan_quad_d2_w_per_m3s2 * q * q
+            for q in flows
+        ]
+        if min(fan) < 0.0:
+            q = flows[fan.index(min(fan))]
+            out.append(
+                f"plant.cooling_power.fan_quad_d0_w/d1/d2 give fan power {min(fan):.3g} W < 0 at "
+                f"{q:.3g} m3/s, within limits.airflow_min_m3s..airflow_max_m3s "
+                f"({lo_q:g}..{hi_q:g} m3/s)"
+            )
     gp = plant.gpu_power
     if gp.min_power_w > gp.max_power_w:
         out.append("plant.gpu_power.min_power_w must be <= plant.gpu_power.max_power_w")
@@ -606,9 +631,14 @@ def load_config(
     if path is not None:
         p = Path(path)
         try:
-            text = p.read_text()
+            text = p.read_text(encoding="utf-8")
         except OSError as e:
             raise ConfigError(f"cannot read config file {p}: {e.strerror}") from None
+        except UnicodeDecodeError as e:
+            line = e.object[: e.start].count(b"\n") + 1
+            raise ConfigError(
+                f"config file {p}: line {line}: not UTF-8 text (byte 0x{e.object[e.start]:02x})"
+            ) from None
         try:
             loaded = yaml.safe_load(text)
         except yaml.YAMLError as e:

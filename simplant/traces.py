@@ -425,8 +425,8 @@ def _order(table: _Table, t_s: np.ndarray, on_unsorted: OnUnsorted) -> np.ndarra
     raise TraceError(
         f"{table.path}: line {table.line_no[i]}: arrival time goes back "
         f"{t_s[i - 1] - t_s[i]:.6f} s from line {table.line_no[i - 1]}; rows must be sorted "
-        f"by time (sort the file, or read it with `coolserve trace stats --sort` / "
-        f"on_unsorted='sort')"
+        f"by time (sort the file, or pass --sort to `coolserve simulate` / `coolserve trace "
+        f"stats`; on_unsorted='sort' in Python)"
     )
 
 

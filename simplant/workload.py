@@ -387,6 +387,9 @@ def _params(params: Mapping[str, Any] | None) -> Mapping[str, Any]:
     return PARAMS
 
 
+MAX_HOURS = 744.0  # longest synthetic trace (31 days; memory grows with the requests)
+
+
 def synthetic_day(
     hours: float = 24.0,
     peak_total_tokens_per_s: float = 20_000.0,
@@ -404,8 +407,12 @@ def synthetic_day(
     multipliers of equal slots over 24 h. ``mix``: ``"azure-2023"`` (conv + code at their real
     rates), ``"azure-2023-conv"``, ``"azure-2023-code"`` or a fitted source mapping.
     """
-    if not (hours > 0 and math.isfinite(hours)):
-        raise ValueError(f"hours must be > 0; got {hours!r}")
+    if not (0 < hours <= MAX_HOURS):
+        raise ValueError(f"hours must be > 0 and at most {MAX_HOURS:g} (31 days); got {hours!r}")
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0; got {seed!r}")
+    if not math.isfinite(start_tod_h):
+        raise ValueError(f"start_tod_h must be finite; got {start_tod_h!r}")
     if not (peak_total_tokens_per_s > 0 and math.isfinite(peak_total_tokens_per_s)):
         raise ValueError(f"peak_total_tokens_per_s must be > 0; got {peak_total_tokens_per_s!r}")
     p = _params(params)

@@ -86,3 +86,38 @@ def test_cli_config_check_reports_error(tmp_path, capsys):
     assert main(["--config", str(f), "config", "check"]) == 2
     err = capsys.readouterr().err
     assert "limits.gpu_max_c" in err and "le 95" in err
+
+
+def test_a_config_file_that_is_not_utf8_names_its_line(tmp_path):
+    f = tmp_path / "latin1.yaml"
+    f.write_bytes(b"limits:\n  supply_min_c: \xff\n")
+    with pytest.raises(ConfigError, match=r"latin1.yaml: line 2: not UTF-8 text \(byte 0xff\)"):
+        load_config(f, environ={})
+
+
+@pytest.mark.parametrize(
+    ("env", "why"),
+    [
+        ({"COOLSERVE__PLANT__GPU_POWER__A0_W": ".nan"}, "a0_w: Input should be a finite number"),
+        ({"COOLSERVE__PLANT__COOLING_POWER__COP_A0": ".inf"}, "cop_a0: Input should be a finite"),
+        ({"COOLSERVE__LIMITS__SUPPLY_MIN_C": ".inf"}, "supply_min_c: Input should be a finite"),
+        ({"COOLSERVE__TP__MODES": "[]"}, "tp.modes: Tuple should have at least 1 item"),
+        ({"COOLSERVE__TP__MODES": "[8, 8]"}, r"tp.modes lists a TP degree twice: \[8, 8\]"),
+        (
+            {
+                "COOLSERVE__PLANT__COOLING_POWER__FAN_MODEL": "quadratic",
+                "COOLSERVE__PLANT__COOLING_POWER__FAN_QUAD_D0_W": "-1",
+            },
+            r"fan power -439 W < 0 at 0.918 m3/s",
+        ),
+    ],
+)
+def test_values_that_would_break_the_first_step_are_refused(env, why):
+    """NaN and inf in unbounded fields, no TP degree, a degree twice, a negative fan fit."""
+    with pytest.raises(ConfigError, match=why):
+        load_config(None, environ=env)
+
+
+def test_the_papers_quadratic_fan_fit_is_accepted():
+    env = {"COOLSERVE__PLANT__COOLING_POWER__FAN_MODEL": "quadratic"}
+    assert load_config(None, environ=env).plant.cooling_power.fan_model == "quadratic"

@@ -16,8 +16,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Replay a day (default: the built-in synthetic diurnal workload) through "
         "the simulated rack under each policy, from the same initial state and workload.",
     )
-    p.add_argument("--hours", type=float, default=24.0, help="simulated hours (default 24)")
+    p.add_argument(
+        "--hours",
+        type=float,
+        default=24.0,
+        help="simulated hours (default 24, at most 744); with --trace: at most this much of the "
+        "trace, from its first request (the run covers the trace's span when it is shorter)",
+    )
     p.add_argument("--trace", metavar="FILE", help="Azure-format CSV trace to replay instead")
+    p.add_argument(
+        "--sort", action="store_true", help="--trace: sort unsorted rows by time (else refused)"
+    )
     p.add_argument(
         "--policies",
         default="baseline,coolserve",
@@ -28,13 +37,53 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--peak-frac",
         type=float,
-        default=0.6,
-        help="synthetic day: peak demand as a share of the rack's TP8 capacity",
+        default=None,
+        help="synthetic day: peak demand as a share of the rack's TP8 capacity (default 0.6; "
+        "not with --trace)",
     )
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: cores)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     p.add_argument("--quiet", action="store_true", help="no progress bar or table")
     p.set_defaults(func=run)
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Refuse flag values the run cannot use, naming the flag (before any work)."""
+    from daemon.cli import CommandError
+    from simplant.workload import MAX_HOURS
+
+    if not 0 < args.hours <= MAX_HOURS:
+        raise CommandError(f"--hours must be > 0 and at most {MAX_HOURS:g}; got {args.hours:g}")
+    if args.seed < 0:
+        raise CommandError(f"--seed must be >= 0; got {args.seed}")
+    if args.workers is not None and args.workers < 1:
+        raise CommandError(f"--workers must be >= 1; got {args.workers}")
+    if args.peak_frac is not None:
+        if args.trace:
+            raise CommandError("--peak-frac sets the synthetic day's load; not with --trace")
+        if not 0 < args.peak_frac <= 10:
+            raise CommandError(f"--peak-frac must be > 0 and at most 10; got {args.peak_frac:g}")
+    if args.sort and not args.trace:
+        raise CommandError("--sort applies with --trace")
+
+
+def _report_dir(path: str) -> str:
+    """Create the report directory and prove it writable; CommandError naming why not."""
+    import os
+    import tempfile
+
+    from daemon.cli import CommandError
+
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise CommandError(f"--report {path}: is a file, not a directory")
+    try:
+        os.makedirs(path, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as e:
+        why = e.strerror or str(e)
+        raise CommandError(f"--report {path}: cannot write there: {why}") from None
+    return path
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,13 +111,13 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(
             f"unknown policy {', '.join(bad) or '(none)'}; choose from {', '.join(ALL_NAMES)}"
         )
-    if not args.hours > 0:
-        raise CommandError("--hours must be > 0")
+    _check_args(args)
+    log_dir = _report_dir(args.report) if args.report else None  # before minutes of work
     if args.trace:
         from simplant.traces import TraceError, read_azure_csv
 
         try:
-            trace = read_azure_csv(args.trace)
+            trace = read_azure_csv(args.trace, on_unsorted="sort" if args.sort else "error")
         except (OSError, TraceError) as e:
             raise CommandError(str(e)) from None
         if args.hours:
@@ -84,17 +133,12 @@ def run(args: argparse.Namespace) -> int:
                 )
         work = Workload(trace, None, trace.source)
     else:
-        work = default_workload(cfg, profile, args.hours, args.seed, args.peak_frac)
+        peak_frac = 0.6 if args.peak_frac is None else args.peak_frac
+        work = default_workload(cfg, profile, args.hours, args.seed, peak_frac)
     from daemon.classify.confusion import measured_confusion
 
     confusion = measured_confusion(cfg.classifier)
     policies = resolve_policies(names, cfg, profile, work.trace)
-    log_dir = None
-    if args.report:
-        import os
-
-        os.makedirs(args.report, exist_ok=True)
-        log_dir = args.report
     results = run_policies(
         cfg,
         policies,
@@ -113,7 +157,10 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         from daemon.sim.report import write_report
 
-        write_report(args.report, cfg, results, summary, profile)
+        try:
+            write_report(args.report, cfg, results, summary, profile)
+        except OSError as e:
+            raise CommandError(f"--report {args.report}: cannot write the report: {e}") from None
         summary["report"] = args.report
     summary["wall_s"] = time.perf_counter() - t0
     if not args.quiet and not args.json:

@@ -70,7 +70,16 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
 
 def _synth(args: argparse.Namespace) -> Trace:
     from daemon.cli import CommandError
+    from simplant.workload import MAX_HOURS
 
+    if not 0 < args.hours <= MAX_HOURS:
+        raise CommandError(f"--hours must be > 0 and at most {MAX_HOURS:g}; got {args.hours:g}")
+    if not 0 < args.peak_tokens_per_s < math.inf:
+        raise CommandError(f"--peak-tokens-per-s must be > 0; got {args.peak_tokens_per_s:g}")
+    if args.seed < 0:
+        raise CommandError(f"--seed must be >= 0; got {args.seed}")
+    if not math.isfinite(args.start_hour):
+        raise CommandError(f"--start-hour must be finite; got {args.start_hour:g}")
     try:
         return synthetic_day(
             hours=args.hours,
