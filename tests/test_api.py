@@ -123,6 +123,59 @@ def test_override_type_unknown_and_empty_bodies_are_422(live):
     assert c.delete("/overrides/fan_pct").status_code == 404
 
 
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ('{"servers": true}', "servers"),
+        ('{"servers": "3"}', "servers"),
+        ('{"supply_c": "20"}', "supply_c"),
+        ('{"clock_mhz": "1200"}', "clock_mhz"),
+        ('{"servers": 2.0}', "servers"),
+    ],
+)
+def test_override_values_of_the_wrong_json_type_are_refused(live, body, field):
+    """Strict types: true is not 1, "20" is not 20 (lax parsing accepted both)."""
+    _, c = live
+    r = c.put("/overrides", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == field
+    assert c.get("/overrides").json()["overrides"][field] is None
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        '{"supply_c": NaN}',
+        '{"supply_c": Infinity}',
+        '{"airflow_m3s": -Infinity}',
+        '{"supply_c": 1e400}',
+    ],
+)
+def test_a_non_finite_override_is_a_422_naming_the_field(live, body):
+    """JSON has no NaN: the error body carries the value as a string (was a 500)."""
+    _, c = live
+    r = c.put("/overrides", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    (e,) = r.json()["detail"]
+    assert e["field"] in ("supply_c", "airflow_m3s") and isinstance(e["value"], str)
+
+
+def test_errors_say_what_is_wrong_with_the_request(live):
+    _, c = live
+    r = c.put("/overrides", content='{"supply_c": 20', headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["msg"].startswith("body is not valid JSON")
+    r = c.put("/overrides", content='{"supply_c": 20}')  # curl -d without a content type
+    assert r.status_code == 422 and "Content-Type: application/json" in r.json()["detail"][0]["msg"]
+    r = c.get("/nope")
+    assert r.status_code == 404 and r.json()["error"] == "not found"
+    assert "GET /status" in r.json()["detail"][0]["msg"]
+    r = c.patch("/overrides", json={})
+    assert r.status_code == 405 and r.json()["detail"][0]["msg"].startswith("PATCH is not allowed")
+    assert "allow" in {k.lower() for k in r.headers}
+    r = c.get("/decisions", params={"layer": "bogus"}).json()
+    assert r["n"] == 0 and "layers logged: " in r["note"]
+
+
 def test_override_set_clear_and_logged(live):
     rt, c = live
     r = c.put("/overrides", json={"supply_c": 22.0, "clock_mhz": 1000})

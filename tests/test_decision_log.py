@@ -64,3 +64,15 @@ def test_a_live_log_appends_a_simulated_runs_log_starts_afresh(tmp_path):
         log.record(Decision(1.0, "cooling", {}, {}))
         log.close()
     assert [r["layer"] for r in read_decisions(p)] == ["cooling"]
+
+
+def test_a_live_log_is_on_disk_after_each_record_a_simulated_one_buffers(tmp_path):
+    live = DecisionLog(tmp_path / "live.jsonl")  # read with tail -f; must survive a SIGKILL
+    live.record(Decision(1.0, "override", {"supply_c": 22.0}))
+    assert [r["layer"] for r in read_decisions(tmp_path / "live.jsonl")] == ["override"]
+    sim = DecisionLog(tmp_path / "sim.jsonl", append=False, flush_each=False)
+    sim.record(Decision(1.0, "cooling", {"supply_c": 22.0}))
+    assert (tmp_path / "sim.jsonl").read_text() == ""
+    sim.close()
+    live.close()
+    assert len(list(read_decisions(tmp_path / "sim.jsonl"))) == 1

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import TYPE_CHECKING, Any
@@ -22,12 +23,22 @@ from typing import TYPE_CHECKING, Any
 from fastapi import Body, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from daemon.api import overrides as ov
 from daemon.metrics import CONTENT_TYPE
 
 if TYPE_CHECKING:
     from daemon.live import LiveRuntime
+
+ROUTES = (
+    "GET /status",
+    "GET /decisions",
+    "GET|PUT|DELETE /overrides",
+    "DELETE /overrides/{field}",
+    "GET /healthz",
+    "GET /metrics",
+)
 
 
 def status_of(runtime: LiveRuntime) -> dict[str, Any]:
@@ -114,8 +125,41 @@ def _forecast_status(d: Any) -> dict[str, Any] | None:
         return {"error": f"{type(e).__name__}: {e}"}
 
 
+def _json_safe(v: Any) -> Any:
+    """``v`` with non-finite floats as strings ("nan", "inf": JSON has no such numbers) and
+    anything else JSON cannot hold as its ``str``."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else str(v)
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    if v is None or isinstance(v, (str, int, bool)):
+        return v
+    return str(v)
+
+
 def _error(status: int, error: str, detail: list[dict[str, Any]]) -> JSONResponse:
-    return JSONResponse({"error": error, "detail": detail}, status_code=status)
+    return JSONResponse({"error": error, "detail": _json_safe(detail)}, status_code=status)
+
+
+def _validation_detail(request: Request, e: dict[str, Any]) -> dict[str, Any]:
+    """One request-validation error as ``{"field", "msg", "value"}``, in the operator's terms
+    for the common mistakes (a body that is not JSON, or not sent as JSON)."""
+    loc = [str(p) for p in e.get("loc", ()) if p not in ("body", "query", "path")]
+    kind = e.get("type", "")
+    if kind == "json_invalid":
+        pos = e.get("loc", ("body", "?"))[-1]
+        why = (e.get("ctx") or {}).get("error", "")
+        return {"field": "(body)", "msg": f"body is not valid JSON: {why} at character {pos}"}
+    content_type = request.headers.get("content-type", "")
+    if e.get("loc", ())[:1] == ("body",) and "json" not in content_type and not loc:
+        return {
+            "field": "(body)",
+            "msg": "send the body as JSON with the header Content-Type: application/json "
+            f"(got {content_type or 'no content type'})",
+        }
+    return {"field": ".".join(loc) or "(body)", "msg": e.get("msg", ""), "value": e.get("input")}
 
 
 def create_api(
@@ -167,17 +211,25 @@ def create_api(
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        detail = []
-        for e in exc.errors():
-            loc = [str(p) for p in e.get("loc", ()) if p not in ("body", "query", "path")]
-            detail.append(
-                {
-                    "field": ".".join(loc) or "(body)",
-                    "msg": e.get("msg", ""),
-                    "value": e.get("input"),
-                }
-            )
-        return _error(422, "invalid request", json.loads(json.dumps(detail, default=str)))
+        detail = [_validation_detail(request, e) for e in exc.errors()]
+        return _error(422, "invalid request", detail)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        """404 / 405 (and any other HTTP error) in the same body as every other error."""
+        if exc.status_code in (204, 304) or exc.status_code < 400:
+            return Response(status_code=exc.status_code, headers=exc.headers)
+        msg = str(exc.detail)
+        if exc.status_code == 404:
+            msg = f"no route {request.url.path}; routes: {', '.join(ROUTES)}"
+        elif exc.status_code == 405:
+            msg = f"{request.method} is not allowed on {request.url.path}"
+        resp = _error(
+            exc.status_code, str(exc.detail).lower(), [{"field": request.url.path, "msg": msg}]
+        )
+        for k, v in (exc.headers or {}).items():
+            resp.headers[k] = v
+        return resp
 
     @app.get("/healthz")
     async def healthz() -> JSONResponse:
@@ -199,7 +251,11 @@ def create_api(
     ) -> dict[str, Any]:
         log = runtime.daemon.decisions
         items = [json.loads(d.to_json()) for d in log.tail(layer, n)]
-        return {"layer": layer, "n": len(items), "layers": sorted(log.counts), "decisions": items}
+        out = {"layer": layer, "n": len(items), "layers": sorted(log.counts), "decisions": items}
+        if layer is not None and layer not in log.counts:  # a typo, or none logged yet
+            logged = ", ".join(out["layers"])
+            out["note"] = f"no {layer!r} decisions so far; layers logged: {logged}"
+        return out
 
     @app.get("/overrides")
     async def get_overrides() -> dict[str, Any]:

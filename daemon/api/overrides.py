@@ -33,9 +33,10 @@ EFFECT = {
 
 
 class OverridesBody(BaseModel):
-    """PUT /overrides body: fields given are set (``null`` clears one); others stay."""
+    """PUT /overrides body: fields given are set (``null`` clears one); others stay. Strict
+    types: ``true`` or ``"20"`` is a wrong type, not 1 or 20."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     supply_c: float | None = None
     airflow_m3s: float | None = None

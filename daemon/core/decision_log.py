@@ -63,10 +63,14 @@ class DecisionLog:
         path: str | os.PathLike[str] | None = None,
         keep_last: int = 10_000,
         append: bool = True,
+        flush_each: bool = True,
     ):
         """``append``: a live daemon's log goes on across restarts; a simulated run's log
-        (``append=False``) holds that run only."""
+        (``append=False``) holds that run only. ``flush_each``: every record reaches the file
+        at once (a live log is read with ``tail -f`` and must survive a SIGKILL); a simulated
+        run, which writes thousands per second, buffers."""
         self.path = Path(path) if path is not None else None
+        self._flush_each = flush_each
         self._tail: deque[Decision] = deque(maxlen=keep_last)
         self._fh: IO[str] | None = None
         self.counts: dict[str, int] = {}
@@ -79,6 +83,8 @@ class DecisionLog:
         self.counts[d.layer] = self.counts.get(d.layer, 0) + 1
         if self._fh is not None:
             self._fh.write(d.to_json() + "\n")
+            if self._flush_each:
+                self._fh.flush()
         return d
 
     def tail(self, layer: str | None = None, n: int = 100) -> list[Decision]:

@@ -197,7 +197,7 @@ async def _run(
         for k in range(tot_c.size):
             history.observe((b0 + k) * history.step_s, tot_c[k], tot_g[k])
     oracle = OracleDemand(trace.arrival_s, trace.total_tokens) if policy.oracle else None
-    log = DecisionLog(opts.decision_log_path, append=False)
+    log = DecisionLog(opts.decision_log_path, append=False, flush_each=False)
     clock = Clock()
     daemon = Daemon(
         cfg, policy, Adapters(gpu, cooling, serving), profile,
