@@ -511,6 +511,20 @@ class CoolserveConfig(_Section):
                 )
         if self.sizing.min_servers > self.plant.rack.n_servers:
             raise ValueError("sizing.min_servers must be <= plant.rack.n_servers")
+        cu, lim = self.cooling_unit, self.limits
+        if cu.adapter == "modbus":  # every setpoint within the limits must be writable
+            if lim.airflow_max_m3s > cu.max_airflow_m3s:
+                raise ValueError(
+                    f"limits.airflow_max_m3s ({lim.airflow_max_m3s:g}) exceeds "
+                    f"cooling_unit.max_airflow_m3s ({cu.max_airflow_m3s:g}, 100 % fan): the "
+                    "safe setpoint (most airflow) could never be written"
+                )
+            low_pct = 100.0 * lim.airflow_min_m3s / cu.max_airflow_m3s
+            if low_pct < cu.min_fan_pct:
+                raise ValueError(
+                    f"limits.airflow_min_m3s ({lim.airflow_min_m3s:g}) is {low_pct:.1f} % fan, "
+                    f"below cooling_unit.min_fan_pct ({cu.min_fan_pct:g} %)"
+                )
         problems = _plant_problems(self.plant, self.limits, self.tp.modes)
         if problems:
             raise ValueError("; ".join(problems))

@@ -121,3 +121,20 @@ def test_values_that_would_break_the_first_step_are_refused(env, why):
 def test_the_papers_quadratic_fan_fit_is_accepted():
     env = {"COOLSERVE__PLANT__COOLING_POWER__FAN_MODEL": "quadratic"}
     assert load_config(None, environ=env).plant.cooling_power.fan_model == "quadratic"
+
+
+def test_a_modbus_unit_must_accept_every_airflow_within_the_limits():
+    """The safe setpoint is the most airflow: a unit whose 100 % fan is less refuses it."""
+    env = {
+        "COOLSERVE__COOLING_UNIT__ADAPTER": "modbus",
+        "COOLSERVE__LIMITS__AIRFLOW_MAX_M3S": "4.0",
+        "COOLSERVE__COOLING_UNIT__MAX_AIRFLOW_M3S": "3.0",
+    }
+    with pytest.raises(ConfigError, match=r"airflow_max_m3s \(4\) exceeds .*max_airflow_m3s \(3"):
+        load_config(None, environ=env)
+    env["COOLSERVE__LIMITS__AIRFLOW_MAX_M3S"] = "3.0"
+    env["COOLSERVE__COOLING_UNIT__MIN_FAN_PCT"] = "40"
+    with pytest.raises(ConfigError, match=r"airflow_min_m3s \(0.9\) is 30.0 % fan, below"):
+        load_config(None, environ=env)
+    env["COOLSERVE__COOLING_UNIT__MIN_FAN_PCT"] = "30"
+    assert load_config(None, environ=env).cooling_unit.min_fan_pct == 30
