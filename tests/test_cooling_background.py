@@ -12,6 +12,7 @@ from adapters.cooling.base import (
     CoolingReading,
     CoolingUnit,
     CoolingUnitError,
+    CoolingUnitRejected,
     CoolingUnitUnreachable,
 )
 
@@ -155,3 +156,51 @@ def test_a_stale_reading_is_an_error_and_close_restores_and_refuses() -> None:
     with pytest.raises(CoolingUnitError, match="closed"):
         unit.write_setpoints(20.0, 2.0)
     unit.close()  # idempotent
+
+
+class RefusingUnit(FakeUnit):
+    """Refuses any airflow above ``max_m3s`` (as a Modbus unit past 100 % fan does)."""
+
+    def __init__(self, max_m3s: float = 3.0) -> None:
+        super().__init__()
+        self.max_m3s = max_m3s
+
+    def write_setpoints(self, supply_c: float, airflow_m3s: float) -> None:
+        if airflow_m3s > self.max_m3s:
+            raise CoolingUnitRejected(f"airflow {airflow_m3s:g} m3/s is above 100 % fan")
+        super().write_setpoints(supply_c, airflow_m3s)
+
+
+def _results(bg: BackgroundCoolingUnit) -> tuple[list, threading.Event]:
+    got: list[tuple] = []
+    evt = threading.Event()
+
+    def listener(setpoints, error) -> None:
+        got.append((setpoints, error))
+        evt.set()
+
+    assert bg.set_write_listener(listener)
+    return got, evt
+
+
+def test_each_write_is_reported_with_its_own_result_and_none_raises_late() -> None:
+    bg = BackgroundCoolingUnit(RefusingUnit(), poll_s=60.0)
+    got, evt = _results(bg)
+    bg.write_setpoints(18.0, 4.0)  # refused by the unit
+    assert evt.wait(WAIT_S)
+    evt.clear()
+    assert got == [((18.0, 4.0), "airflow 4 m3/s is above 100 % fan")]
+    bg.write_setpoints(26.0, 1.4)  # no late error for the previous write: the listener has it
+    assert evt.wait(WAIT_S)
+    assert got[-1] == ((26.0, 1.4), None)
+    bg.close()  # the last write succeeded: nothing to report
+
+
+def test_close_raises_when_the_last_setpoints_were_not_written() -> None:
+    unit = RefusingUnit()
+    bg = BackgroundCoolingUnit(unit, poll_s=60.0)
+    _results(bg)
+    bg.write_setpoints(18.0, 4.0)  # the fail-safe setpoint at stop, refused
+    with pytest.raises(CoolingUnitError, match=r"last write .*\(18 C / 4 m3/s\) failed: airflow"):
+        bg.close()
+    assert unit.closed  # the inner unit is closed all the same

@@ -9,15 +9,19 @@ request for that long. :class:`BackgroundCoolingUnit` wraps any blocking
   poll, or a reading older than ``stale_s``, raises :class:`CoolingUnitUnreachable` (with the
   unit's own message), so the daemon's fault handling sees the loss as before;
 * ``write_setpoints()`` and ``heartbeat()`` hand the request to the worker and return at once;
-  the newest setpoints win (older pending ones are dropped, never reordered). A failure of the
-  worker's last write or heartbeat is raised by the next call (the request is still queued and
-  retried), so a lost unit is never a silent success;
+  the newest setpoints win (older pending ones are dropped, never reordered). Each write's
+  own result goes to the listener set by ``set_write_listener`` (the daemon's: it updates the
+  status and logs a refused write against the setpoints that were refused); without one, a
+  failure of the worker's last write or heartbeat is raised by the next call. Either way a
+  failed write is retried, and a lost unit is never a silent success;
 * ``close()`` lets the worker finish what is queued (the fail-safe setpoints written at stop
-  included), then closes the inner unit, which restores the controls it saved.
+  included), then closes the inner unit, which restores the controls it saved, and raises
+  when those last setpoints were not written.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -27,7 +31,10 @@ from adapters.cooling.base import (
     CoolingUnit,
     CoolingUnitError,
     CoolingUnitUnreachable,
+    WriteListener,
 )
+
+log = logging.getLogger(__name__)
 
 
 class BackgroundCoolingUnit(CoolingUnit):
@@ -57,6 +64,8 @@ class BackgroundCoolingUnit(CoolingUnit):
         self._read_at: float = -float("inf")
         self._read_error: str | None = None
         self._write_error: str | None = None
+        self._last_job: tuple[float, float] | None = None  # the newest setpoints attempted
+        self._listener: WriteListener | None = None
         self._closed = False
         self._poll_once()  # the first reading, synchronously (at start-up, before the loop)
         self._thread = threading.Thread(target=self._run, name="cooling-unit-io", daemon=True)
@@ -99,19 +108,26 @@ class BackgroundCoolingUnit(CoolingUnit):
                 next_poll = self._clock() + self.poll_s
 
     def _write(self, job: tuple[float, float] | None, beat: bool) -> None:
+        error: str | None = None
         try:
             if job is not None:
                 self.inner.write_setpoints(*job)
             if beat or job is not None:
                 self.inner.heartbeat()
         except CoolingUnitError as e:
-            with self._cv:
-                self._write_error = str(e)
-                if job is not None and self._pending is None:
-                    self._retry = job  # retried at the next poll (or superseded)
-            return
+            error = str(e)
         with self._cv:
-            self._write_error = None
+            self._write_error = error
+            if job is not None:
+                self._last_job = job
+                if error is not None and self._pending is None:
+                    self._retry = job  # retried at the next poll (or superseded)
+            listener = self._listener
+        if listener is not None:
+            try:
+                listener(job, error)
+            except Exception:  # the listener's loop may be gone (at stop): keep writing
+                log.debug("cooling write listener failed", exc_info=True)
 
     # -- CoolingUnit ---------------------------------------------------------------------------
 
@@ -128,8 +144,14 @@ class BackgroundCoolingUnit(CoolingUnit):
             )
         return r
 
+    def set_write_listener(self, listener: WriteListener) -> bool:
+        with self._cv:
+            self._listener = listener
+        return True
+
     def _request(self, setpoints: tuple[float, float] | None) -> None:
-        """Queue setpoints (newest wins) or a heartbeat; raise the last write's failure."""
+        """Queue setpoints (newest wins) or a heartbeat; without a listener, raise the last
+        write's failure (with one, the listener has been told)."""
         with self._cv:
             if self._closed:
                 raise CoolingUnitError("cooling unit is closed")
@@ -137,7 +159,7 @@ class BackgroundCoolingUnit(CoolingUnit):
                 self._beat = True
             else:
                 self._pending = setpoints
-            err = self._write_error
+            err = None if self._listener is not None else self._write_error
             self._cv.notify()
         if err is not None:
             raise CoolingUnitUnreachable(f"last write to the cooling unit failed: {err}")
@@ -149,15 +171,28 @@ class BackgroundCoolingUnit(CoolingUnit):
         self._request(None)
 
     def close(self) -> None:
-        """Flush queued writes (up to ``close_timeout_s``), then close the inner unit."""
+        """Flush queued writes (up to ``close_timeout_s``), then close the inner unit. Raises
+        :class:`CoolingUnitError` when the last setpoints (the fail-safe ones at stop) were
+        not written, or the flush did not finish, after closing the inner unit all the same."""
         with self._cv:
             if self._closed:
                 return
             self._closed = True
             self._stop = True
+            self._listener = None  # the daemon's loop is stopping; close reports instead
             self._cv.notify()
         self._thread.join(self.close_timeout_s)
+        with self._cv:
+            flushed = not self._thread.is_alive() and self._pending is None
+            err, job = self._write_error, self._last_job
         self.inner.close()
+        if not flushed:
+            raise CoolingUnitUnreachable(
+                f"cooling unit writes still queued after {self.close_timeout_s:g} s at close"
+            )
+        if err is not None:
+            what = f"{job[0]:g} C / {job[1]:g} m3/s" if job is not None else "the heartbeat"
+            raise CoolingUnitUnreachable(f"last write to the cooling unit ({what}) failed: {err}")
 
     def __getattr__(self, name: str):
         # save()/restore() and other adapter-specific calls go to the inner unit

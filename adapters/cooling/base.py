@@ -7,6 +7,7 @@ Loss of the unit is a fault (:class:`CoolingUnitUnreachable`), never silent succ
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
 from dataclasses import dataclass
 
 
@@ -32,9 +33,21 @@ class CoolingReading:
     power_w: float | None = None
 
 
+WriteListener = Callable[[tuple[float, float] | None, str | None], None]
+"""``(setpoints attempted or None for a heartbeat alone, error or None)`` after each write."""
+
+
 class CoolingUnit(abc.ABC):
     @abc.abstractmethod
     def read(self) -> CoolingReading: ...
+
+    def set_write_listener(self, listener: WriteListener) -> bool:
+        """Ask to be told each write's own result as it completes. Units that write later
+        (on a worker thread) call ``listener`` from that thread and return True; their
+        ``write_setpoints`` / ``heartbeat`` then only queue and never raise an earlier write's
+        failure. The default (a unit that writes in the call, raising its own failure) keeps
+        no listener and returns False."""
+        return False
 
     @abc.abstractmethod
     def write_setpoints(self, supply_c: float, airflow_m3s: float) -> None:

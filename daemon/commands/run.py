@@ -194,5 +194,8 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
         runtime.start_error, asyncio.CancelledError
     ):
         raise runtime.start_error
-    sys.stderr.write("coolserve: stopped; GPU clocks reset, cooling at its safe setpoint\n")
+    if summary.get("errors"):  # each one follows as "restore failed: ..."
+        sys.stderr.write("coolserve: stopped; not everything was restored\n")
+    else:
+        sys.stderr.write("coolserve: stopped; GPU clocks reset, cooling at its safe setpoint\n")
     return summary

@@ -198,8 +198,10 @@ class Daemon:
         self._switch_lock = asyncio.Lock()
         self._tasks: list[asyncio.Task] = []
         self._safe_until_s = -math.inf
-        self._supply_c = cfg.limits.supply_min_c
+        self._supply_c = cfg.limits.supply_min_c  # the setpoints last written (or queued)
         self._airflow_m3s = cfg.limits.airflow_max_m3s
+        self._cooling_acks_later = False  # the unit reports writes later (set at start)
+        self._cooling_failed_last: tuple[Any, str] | None = None  # last refusal logged
         self._cooling_ctl: Any = None
         self._cooling_last_s: float | None = None  # time of the last cooling decision
         self._last_tp: dict[int, int] = {}
@@ -316,6 +318,7 @@ class Daemon:
         from daemon.core.cooling_layer import make_cooling_controller
 
         self._cooling_ctl = make_cooling_controller(self.cfg, self.policy)
+        self._listen_to_cooling_writes()
         self._apply_cooling(*self._cooling_ctl.initial_setpoint(), reason="start-up")
         if self.policy.sizing == "static" and self.policy.static_servers is not None:
             n = self.policy.static_servers
@@ -539,7 +542,10 @@ class Daemon:
         await self.switcher.execute(plan)
 
     # --- cooling (30 s) --------------------------------------------------------------------
-    def _apply_cooling(self, supply_c: float, airflow_m3s: float, reason: str) -> None:
+    def _apply_cooling(self, supply_c: float, airflow_m3s: float, reason: str) -> bool:
+        """Write the setpoints after the precedence rules; False (logged) when the unit refused
+        them or could not be reached. ``status.supply_c`` / ``airflow_m3s`` show what the unit
+        last accepted: at once for a unit that writes in the call, else when it reports."""
         supply_c, airflow_m3s = setpoint_to_write(
             supply_c,
             airflow_m3s,
@@ -548,33 +554,61 @@ class Daemon:
             override_supply_c=self.overrides.supply_c,
             override_airflow_m3s=self.overrides.airflow_m3s,
         )
+        self._supply_c, self._airflow_m3s = supply_c, airflow_m3s
         try:
             self.a.cooling.write_setpoints(supply_c, airflow_m3s)
             self.a.cooling.heartbeat()
         except CoolingUnitError as e:
-            if self.status.cooling_unit_error is None:  # once per outage, not every decision
-                log.warning(
-                    "cooling unit: %s; its last setpoints stay in force (a unit with a BMS "
-                    "timeout returns to local control after it); retrying at every cooling "
-                    "decision",
-                    e,
-                )
-            self.status.cooling_unit_error = str(e)
-            self._record(
-                "cooling",
-                {},
-                {"supply_c": supply_c, "airflow_m3s": airflow_m3s},
-                feasible=False,
-                reason=f"cooling unit: {e}",
-            )
-            return
+            self._cooling_write_failed((supply_c, airflow_m3s), str(e), reason)
+            return False
+        if not self._cooling_acks_later:  # written in the call (else: when the unit says so)
+            self._cooling_write_ok((supply_c, airflow_m3s))
+        return True
+
+    def _listen_to_cooling_writes(self) -> None:
+        """Have a unit that writes on its own thread report each write's own result here,
+        on the loop (so a refused write is logged against the setpoints refused)."""
+        loop = asyncio.get_running_loop()
+
+        def listener(setpoints: tuple[float, float] | None, error: str | None) -> None:
+            with contextlib.suppress(RuntimeError):  # the loop is closed: close() reports
+                loop.call_soon_threadsafe(self._cooling_write_result, setpoints, error)
+
+        self._cooling_acks_later = self.a.cooling.set_write_listener(listener)
+
+    def _cooling_write_result(self, setpoints: tuple[float, float] | None, error: str | None):
+        if error is None:
+            self._cooling_write_ok(setpoints)
+        else:
+            self._cooling_write_failed(setpoints, error, None)
+
+    def _cooling_write_ok(self, setpoints: tuple[float, float] | None) -> None:
+        """The unit accepted ``setpoints`` (None: a heartbeat alone)."""
+        self._cooling_failed_last = None
         if self.status.cooling_unit_error is not None:
-            log.warning(
-                "cooling unit answers again: %.4g C / %.4g m3/s written", supply_c, airflow_m3s
-            )
+            log.warning("cooling unit answers again")
             self.status.cooling_unit_error = None
-        self._supply_c, self._airflow_m3s = supply_c, airflow_m3s
-        self.status.supply_c, self.status.airflow_m3s = supply_c, airflow_m3s
+        if setpoints is not None:
+            self.status.supply_c, self.status.airflow_m3s = setpoints
+
+    def _cooling_write_failed(
+        self, setpoints: tuple[float, float] | None, error: str, reason: str | None
+    ) -> None:
+        """The unit did not take ``setpoints``: warn once per outage, log the decision (once
+        per refused setpoints and error, not at every retry)."""
+        if self.status.cooling_unit_error is None:
+            log.warning(
+                "cooling unit: %s; its last setpoints stay in force (a unit with a BMS "
+                "timeout returns to local control after it); retrying",
+                error,
+            )
+        self.status.cooling_unit_error = error
+        if (setpoints, error) == self._cooling_failed_last and reason is None:
+            return
+        self._cooling_failed_last = (setpoints, error)
+        out = {} if setpoints is None else {"supply_c": setpoints[0], "airflow_m3s": setpoints[1]}
+        why = f"cooling unit: {error}" + (f" (decided: {reason})" if reason else "")
+        self._record("cooling", {}, out, feasible=False, reason=why)
 
     async def _cooling_loop(self) -> None:
         period = self._cooling_ctl.sample_s
@@ -612,7 +646,8 @@ class Daemon:
             return
         ms = (time.perf_counter() - t0) * 1e3
         reason = d.reason if why is None else f"{why}: {d.reason}"
-        self._apply_cooling(d.supply_c, d.airflow_m3s, reason)
+        if not self._apply_cooling(d.supply_c, d.airflow_m3s, reason):
+            return  # logged, with this decision's reason, as a refused write
         self._record(
             "cooling",
             {"return_c": round(obs.return_c, 3), "max_gpu_c": round(float(obs.gpu_c.max()), 3)},
