@@ -145,3 +145,53 @@ def test_servegen_m_small_30min_has_masked_gaps() -> None:
     assert 0 < s.gap.sum() < 40
     with pytest.raises(SeriesError, match="no rows for model"):
         load_series(csv, 1800.0, "m-nope")
+
+
+SG = "model,t_start_s,input_tokens,output_tokens,gap\n"
+GEN = "t_start_s,context_tokens,generated_tokens,gap\n"
+
+
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        (SG + "m-small,0,abc,1,0\nm-small,600,1,1,0\n", "line 2: input_tokens 'abc' is not a"),
+        (SG + "m-small,0,1,1,0\nm-small,0x,1,1,0\n", "line 3: t_start_s '0x' is not a number"),
+        (SG + "m-small,0,1\nm-small,600,1,1,0\n", "line 2: 3 fields, the header has 5"),
+        (GEN + "0,1,1\n1800,1,1,0\n", "line 2: 3 fields, the header has 4"),
+        (GEN + "0,1,1,0\n\n1800,x,1,0\n", "line 4: context_tokens 'x' is not a number"),
+        (GEN + "nan,1,1,0\n1800,1,1,0\n3600,1,1,0\n", "line 2: t_start_s 'nan' is not a finite"),
+        (GEN + "0,1,1,0\ninf,1,1,0\n", "line 3: t_start_s 'inf' is not a finite"),
+    ],
+)
+def test_bad_series_rows_are_refused_with_their_line(
+    tmp_path: Path, text: str, message: str
+) -> None:
+    f = tmp_path / "s.csv"
+    f.write_text(text)
+    with pytest.raises(SeriesError, match=message):
+        load_series(f, 1800.0)
+
+
+def test_non_utf8_series_file_is_refused_with_its_line(tmp_path: Path) -> None:
+    f = tmp_path / "s.csv"
+    f.write_bytes(b"TIMESTAMP,ContextTokens,GeneratedTokens\n2023-11-16 18:15:46.68,\xff,1\n")
+    with pytest.raises(SeriesError, match="line 2: not UTF-8 text"):
+        load_series(f, 1800.0)
+
+
+def test_series_with_a_bom_reads(tmp_path: Path) -> None:
+    f = tmp_path / "s.csv"
+    f.write_text("\ufeff" + GEN + "0,1,1,0\n600,2,2,0\n", encoding="utf-8")
+    assert len(load_series(f, 600.0)) == 2
+
+
+@pytest.mark.parametrize("step_s", [float("nan"), float("inf"), 0.0, -600.0])
+def test_a_bad_step_is_refused(tmp_path: Path, step_s: float) -> None:
+    f = tmp_path / "s.csv"
+    f.write_text(GEN + "0,1,1,0\n600,2,2,0\n")
+    with pytest.raises(SeriesError, match="step_s must be a finite number > 0"):
+        load_series(f, step_s)
+    a = tmp_path / "a.csv"
+    a.write_text("TIMESTAMP,ContextTokens,GeneratedTokens\n2023-11-16 18:15:46.68,1,1\n")
+    with pytest.raises(SeriesError, match="step_s must be a finite number > 0"):
+        load_series(a, step_s)

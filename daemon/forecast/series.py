@@ -14,6 +14,8 @@ step), and a generic CSV ``t_start_s,context_tokens,generated_tokens[,gap]``.
 from __future__ import annotations
 
 import csv
+import io
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,8 +43,7 @@ class TokenSeries:
         n = len(self.context_tokens)
         if len(self.generated_tokens) != n or len(self.gap) != n:
             raise SeriesError("context, generated and gap arrays must have the same length")
-        if self.step_s <= 0:
-            raise SeriesError(f"step_s must be > 0, got {self.step_s}")
+        _check_step(self.step_s)
 
     def __len__(self) -> int:
         return len(self.context_tokens)
@@ -67,6 +68,11 @@ class TokenSeries:
         }
 
 
+def _check_step(step_s: float) -> None:
+    if not (math.isfinite(step_s) and step_s > 0):
+        raise SeriesError(f"step_s must be a finite number > 0, got {step_s:g}")
+
+
 def time_of_day_features(t_start_s: np.ndarray, step_s: float) -> np.ndarray:
     """sin/cos of the time of day at the middle of each step, shape (n, 2)."""
     phase = 2.0 * np.pi * ((np.asarray(t_start_s, dtype=float) + step_s / 2.0) % DAY_S) / DAY_S
@@ -79,6 +85,7 @@ def aggregate(series: TokenSeries, step_s: float) -> TokenSeries:
     ``step_s`` must be a whole multiple of the series step. An output step is a gap if any of
     its sub-steps is a gap or lies outside the series (partial coverage would look like a lull).
     """
+    _check_step(step_s)
     ratio = step_s / series.step_s
     k = round(ratio)
     if k < 1 or abs(ratio - k) > 1e-9:
@@ -150,15 +157,51 @@ def step_origins(step_start_s: np.ndarray, input_series: TokenSeries) -> np.ndar
 # ---------------------------------------------------------------------------------- readers
 
 
-def _open_csv(path: Path) -> tuple[list[str], list[list[str]]]:
+def _open_csv(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    """(header, [(file line, row)] of the non-blank rows); a row shorter than the header is
+    refused with its line number."""
     try:
-        with path.open(newline="") as f:
-            rows = list(csv.reader(f))
+        data = path.read_bytes()
     except OSError as e:
         raise SeriesError(f"cannot read series file {path}: {e.strerror}") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        raise SeriesError(
+            f"{path}: line {line}: not UTF-8 text ({e.reason} at byte {e.start})"
+        ) from None
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        rows = [(reader.line_num, r) for r in reader]
+    except csv.Error as e:
+        raise SeriesError(f"{path}: line {reader.line_num}: {e}") from None
     if not rows:
         raise SeriesError(f"series file {path} is empty")
-    return [h.strip() for h in rows[0]], rows[1:]
+    header = [h.strip() for h in rows[0][1]]
+    body = [(n, r) for n, r in rows[1:] if r]
+    for n, r in body:
+        if len(r) < len(header):
+            raise SeriesError(
+                f"{path}: line {n}: {len(r)} fields, the header has {len(header)} "
+                f"({','.join(header)})"
+            )
+    return header, body
+
+
+def _numbers(
+    rows: list[tuple[int, list[str]]], i: int, name: str, path: Path, finite: bool = False
+) -> np.ndarray:
+    """Column ``i`` (``name``) of ``rows`` as floats; a bad cell is refused with its line."""
+    out = np.empty(len(rows))
+    for k, (n, r) in enumerate(rows):
+        try:
+            out[k] = float(r[i])
+        except ValueError:
+            raise SeriesError(f"{path}: line {n}: {name} {r[i]!r} is not a number") from None
+        if finite and not math.isfinite(out[k]):
+            raise SeriesError(f"{path}: line {n}: {name} {r[i]!r} is not a finite number")
+    return out
 
 
 def _col(header: list[str], name: str, path: Path) -> int:
@@ -177,14 +220,14 @@ def read_servegen_csv(path: str | Path, model_name: str = "m-small") -> TokenSer
     header, rows = _open_csv(p)
     ci = {c: _col(header, c, p) for c in ("model", "t_start_s", "input_tokens", "output_tokens")}
     gi = header.index("gap") if "gap" in header else None
-    sel = [r for r in rows if r and r[ci["model"]] == model_name]
+    sel = [(n, r) for n, r in rows if r[ci["model"]] == model_name]
     if not sel:
-        models = sorted({r[ci["model"]] for r in rows if r})
+        models = sorted({r[ci["model"]] for _, r in rows})
         raise SeriesError(f"{p}: no rows for model {model_name!r} (models: {', '.join(models)})")
-    t = np.array([float(r[ci["t_start_s"]]) for r in sel])
-    ctx = np.array([float(r[ci["input_tokens"]]) for r in sel])
-    gen = np.array([float(r[ci["output_tokens"]]) for r in sel])
-    gap = np.array([gi is not None and r[gi].strip() not in ("", "0") for r in sel])
+    t = _numbers(sel, ci["t_start_s"], "t_start_s", p, finite=True)
+    ctx = _numbers(sel, ci["input_tokens"], "input_tokens", p)
+    gen = _numbers(sel, ci["output_tokens"], "output_tokens", p)
+    gap = np.array([gi is not None and r[gi].strip() not in ("", "0") for _, r in sel])
     return _to_grid(t, ctx, gen, gap, f"servegen:{p.name}:{model_name}", p)
 
 
@@ -194,14 +237,10 @@ def read_generic_csv(path: str | Path) -> TokenSeries:
     header, rows = _open_csv(p)
     ti, ci, gi_ = (_col(header, c, p) for c in ("t_start_s", "context_tokens", "generated_tokens"))
     gapi = header.index("gap") if "gap" in header else None
-    rows = [r for r in rows if r]
-    try:
-        t = np.array([float(r[ti]) for r in rows])
-        ctx = np.array([float(r[ci]) for r in rows])
-        gen = np.array([float(r[gi_]) for r in rows])
-    except (ValueError, IndexError) as e:
-        raise SeriesError(f"{p}: bad numeric value: {e}") from None
-    gap = np.array([gapi is not None and r[gapi].strip() not in ("", "0") for r in rows])
+    t = _numbers(rows, ti, "t_start_s", p, finite=True)
+    ctx = _numbers(rows, ci, "context_tokens", p)
+    gen = _numbers(rows, gi_, "generated_tokens", p)
+    gap = np.array([gapi is not None and r[gapi].strip() not in ("", "0") for _, r in rows])
     return _to_grid(t, ctx, gen, gap, f"csv:{p.name}", p)
 
 
@@ -238,6 +277,8 @@ def read_azure_csv(path: str | Path, step_s: float) -> TokenSeries:
     step, which the trace covers only in part, are gaps.
     """
     from simplant.traces import TraceError
+
+    _check_step(step_s)
     from simplant.traces import read_azure_csv as read_trace
 
     p = Path(path)
