@@ -124,3 +124,66 @@ def test_cli_train_and_eval_json(tmp_path: Path, capsys: pytest.CaptureFixture[s
     # A model that does not match the requested lookback is refused with the reason.
     assert main(["forecast", "eval", *common(16), "--model", str(model)]) == 2
     assert "lookback_steps is 8 in the model, 16" in capsys.readouterr().err
+
+
+def _generic_csv(path: Path, n: int) -> Path:
+    s = synthetic_series(n)
+    rows = ["t_start_s,context_tokens,generated_tokens,gap"]
+    rows += [f"{i * STEP_S},{s.context_tokens[i]},{s.generated_tokens[i]},0" for i in range(n)]
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_cli_eval_of_a_short_series_names_the_file_and_the_minimum(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from daemon.cli import main
+
+    f = tmp_path / "a.csv"
+    f.write_text(
+        "TIMESTAMP,ContextTokens,GeneratedTokens\n"
+        "2023-11-16 18:15:46.68,10,1\n2023-11-16 18:45:46.68,10,1\n2023-11-16 19:15:46.68,10,1\n"
+    )
+    assert main(["forecast", "eval", "--series", str(f), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert f"series file {f}: 3 steps of 1800 s are too short" in err
+    assert "need at least 10 steps (5 h)" in err
+    short = _generic_csv(tmp_path / "s.csv", 9)
+    assert main(["forecast", "eval", "--series", str(short), "--json"]) == 2
+    assert "9 steps of 1800 s are too short" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "flag,value,message",
+    [
+        ("--step-s", "nan", "argument --step-s: must be a finite number > 0, got 'nan'"),
+        ("--step-s", "-600", "argument --step-s: must be a finite number > 0"),
+        ("--input-step-s", "inf", "argument --input-step-s: must be a finite number > 0"),
+        ("--lookback", "1", "argument --lookback: must be >= 2, got 1"),
+        ("--epochs", "0", "argument --epochs: must be >= 1"),
+        ("--n-seeds", "0", "argument --n-seeds: must be >= 1"),
+        ("--hidden", "x", "argument --hidden: must be an integer, got 'x'"),
+    ],
+)
+def test_cli_bad_numeric_flags_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flag: str, value: str, message: str
+) -> None:
+    from daemon.cli import main
+
+    f = _generic_csv(tmp_path / "s.csv", 20)
+    with pytest.raises(SystemExit) as e:
+        main(["forecast", "eval", "--series", str(f), flag, value, "--json"])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_cli_missing_model_names_the_path_given(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from daemon.cli import main
+
+    f = _generic_csv(tmp_path / "s.csv", 20)
+    given = tmp_path / "x.csv"
+    for action in ("eval", "reblend"):
+        assert main(["forecast", action, "--series", str(f), "--model", str(given)]) == 2
+        err = capsys.readouterr().err
+        assert f"forecast model {given}: its metadata file {tmp_path / 'x.json'} not found" in err

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from daemon.cli import CommandError
+from daemon.cli import CommandError, int_at_least, positive_float
 
 DEFAULT_OUT = "runs/forecast/lstm_30min.json"
 # = daemon.forecast.blend's constants (not imported at start: the CLI starts without numpy)
@@ -36,17 +36,19 @@ def register(sub: argparse._SubParsersAction) -> None:
             "generated_tokens[,gap] CSV",
         )
         q.add_argument("--model-name", default="m-small", help="ServeGen model rows to use")
-        q.add_argument("--step-s", type=float, default=None, help="forecast step (default: config)")
+        q.add_argument(
+            "--step-s", type=positive_float, default=None, help="forecast step (default: config)"
+        )
         q.add_argument(
             "--input-step-s",
-            type=float,
+            type=positive_float,
             default=None,
             help="LSTM input step (default: config, else 600 s if it divides the step and the "
             "data has that resolution, else the step)",
         )
         q.add_argument(
             "--lookback",
-            type=int,
+            type=int_at_least(2),
             default=None,
             help="input steps in the window (default: config, else one day)",
         )
@@ -55,15 +57,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         )
         q.add_argument(
             "--hidden",
-            type=int,
+            type=int_at_least(1),
             default=None,
             help="LSTM units (default: 32 with a finer input step, else 64; chosen by rolling "
             "validation folds, docs/predictors.md)",
         )
-        q.add_argument("--epochs", type=int, default=150)
-        q.add_argument("--patience", type=int, default=25)
-        q.add_argument("--seed", type=int, default=0, help="first seed of the ensemble")
-        q.add_argument("--n-seeds", type=int, default=3, help="ensemble size")
+        q.add_argument("--epochs", type=int_at_least(1), default=150)
+        q.add_argument("--patience", type=int_at_least(0), default=25)
+        q.add_argument("--seed", type=int_at_least(0), default=0, help="first seed of the ensemble")
+        q.add_argument("--n-seeds", type=int_at_least(1), default=3, help="ensemble size")
         q.add_argument("--loss", choices=["mse", "l1", "huber"], default="l1")
         q.add_argument(
             "--normalization",
@@ -71,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             default="window_mean",
             help="input reference (zscore = absolute levels, target the level)",
         )
-        q.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+        q.add_argument("--threads", type=int_at_least(1), default=1, help="torch CPU threads")
         q.add_argument(
             "--ridge-blend-weight",
             type=float,
@@ -133,6 +135,21 @@ def _load(args: argparse.Namespace, step_s: float):
         return load_series(args.series, step_s, args.model_name)
     except SeriesError as e:
         raise CommandError(str(e)) from None
+
+
+def _split(args: argparse.Namespace, series):
+    """The chronological split of ``series``; a series too short for one is a CommandError."""
+    from daemon.forecast.evaluate import chronological_split, min_split_steps
+
+    try:
+        return chronological_split(len(series))
+    except ValueError:
+        m = min_split_steps()
+        raise CommandError(
+            f"series file {args.series}: {len(series)} steps of {series.step_s:g} s are too "
+            f"short for a held-out test tail: need at least {m} steps "
+            f"({m * series.step_s / 3600:g} h)"
+        ) from None
 
 
 def _input_series(args: argparse.Namespace, fc, step_s: float, features: tuple[str, ...]):
@@ -213,7 +230,7 @@ def _attach_blend(args: argparse.Namespace, model, series, inp, train_end: int) 
 def run_reblend(args: argparse.Namespace) -> int:
     """Refit the blend of ``--model`` on the steps before its ``training.train_end_s``."""
     from daemon.cli import print_json
-    from daemon.forecast.evaluate import chronological_split, evaluate
+    from daemon.forecast.evaluate import evaluate
     from daemon.forecast.model_file import ModelFileError, load_model, save_model
 
     _, step_s, _ = _settings(args)
@@ -239,7 +256,7 @@ def run_reblend(args: argparse.Namespace) -> int:
         "ridge_blend_weight": args.ridge_blend_weight,
         "ridge_blend_kind": args.ridge_blend_kind,
     }
-    split = chronological_split(len(series))
+    split = _split(args, series)
     held_out = bool(training.get("held_out_test")) and train_end <= split.train_end
     metrics = evaluate(series, model, split, inp) if held_out else {}
     model.info = training  # save_model writes the model's own training record
@@ -259,14 +276,14 @@ def run_reblend(args: argparse.Namespace) -> int:
 
 def run_train(args: argparse.Namespace) -> int:
     from daemon.cli import print_json
-    from daemon.forecast.evaluate import chronological_split, evaluate, input_train_end
+    from daemon.forecast.evaluate import evaluate, input_train_end
     from daemon.forecast.model_file import save_model
     from daemon.forecast.series import aggregate
 
     fc, step_s, features = _settings(args)
     in_step, inp = _input_series(args, fc, step_s, features)
     series = aggregate(inp, step_s)  # the scored steps, from the data already read
-    split = chronological_split(len(series))
+    split = _split(args, series)
     train_end = len(inp) if args.all else input_train_end(series, split, inp)
     model = _train(args, inp, step_s, _lookback(args, fc, in_step), features, train_end)
     _attach_blend(args, model, series, inp, len(series) if args.all else split.train_end)
@@ -321,16 +338,21 @@ def run_train(args: argparse.Namespace) -> int:
 
 def run_eval(args: argparse.Namespace) -> int:
     from daemon.cli import print_json
-    from daemon.forecast.evaluate import chronological_split, evaluate, input_train_end
+    from daemon.forecast.evaluate import evaluate, input_train_end
     from daemon.forecast.forecaster import resolve_model_path
-    from daemon.forecast.model_file import ModelFileError, load_model, model_paths
+    from daemon.forecast.model_file import (
+        ModelFileError,
+        load_model,
+        model_paths,
+        not_found_message,
+    )
 
     fc, step_s, features = _settings(args)
     lookback = args.lookback if args.lookback is not None else fc.lookback_steps
     in_step_req = args.input_step_s if args.input_step_s is not None else fc.input_step_s
     series = _load(args, step_s)
     inp = None
-    split = chronological_split(len(series))
+    split = _split(args, series)
     path = Path(args.model) if args.model else resolve_model_path(fc)
     note: dict[str, object] = {}
     model = None
@@ -351,7 +373,7 @@ def run_eval(args: argparse.Namespace) -> int:
                 "test_tail_seen_in_training": bool(seen and same),
             }
     elif args.model:
-        raise CommandError(f"forecast model {model_paths(path)[0]} not found")
+        raise CommandError(not_found_message(path))
     if model is None:
         in_step, inp = _input_series(args, fc, step_s, features)
         end = input_train_end(series, split, inp)

@@ -38,10 +38,26 @@ class Split:
         return np.arange(1, self.val_start)
 
 
+MIN_TRAIN_STEPS = 8  # steps before the test tail
+
+
+def min_split_steps(test_frac: float = 0.2) -> int:
+    """The fewest steps :func:`chronological_split` accepts."""
+    if not 0.0 < test_frac < 1.0:
+        raise ValueError(f"test_frac must be in (0, 1), got {test_frac}")
+    n = MIN_TRAIN_STEPS + 1
+    while round(n * test_frac) < 1 or n - round(n * test_frac) < MIN_TRAIN_STEPS:
+        n += 1
+    return n
+
+
 def chronological_split(n: int, test_frac: float = 0.2, val_frac: float = 0.15) -> Split:
     n_test = round(n * test_frac)
-    if n_test < 1 or n - n_test < 8:
-        raise ValueError(f"series of {n} steps is too short for a {test_frac:.0%} test tail")
+    if n_test < 1 or n - n_test < MIN_TRAIN_STEPS:
+        raise ValueError(
+            f"series of {n} steps is too short for a {test_frac:.0%} test tail "
+            f"(at least {min_split_steps(test_frac)} steps)"
+        )
     train_end = n - n_test
     n_val = max(1, round((train_end - 1) * val_frac))
     return Split(train_end, train_end - n_val, np.arange(train_end, n))

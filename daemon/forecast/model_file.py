@@ -37,6 +37,14 @@ def model_paths(path: str | Path) -> tuple[Path, Path]:
     return p.with_suffix(".json"), p.with_suffix(".safetensors")
 
 
+def not_found_message(path: str | Path) -> str:
+    """The error for a model whose metadata file is missing, naming the path as given."""
+    meta_p = model_paths(path)[0]
+    if meta_p == Path(path):
+        return f"forecast model metadata {meta_p} not found"
+    return f"forecast model {path}: its metadata file {meta_p} not found"
+
+
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -93,8 +101,8 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     try:
         meta = json.loads(meta_p.read_text())
     except FileNotFoundError:
-        raise ModelFileError(f"forecast model metadata {meta_p} not found") from None
-    except (OSError, json.JSONDecodeError) as e:
+        raise ModelFileError(not_found_message(path)) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ModelFileError(f"forecast model metadata {meta_p} is unreadable: {e}") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ModelFileError(f"{meta_p} is not a coolserve forecast model (format != {FORMAT!r})")
@@ -159,7 +167,7 @@ def _open(
 ) -> tuple[dict[str, Any], Path, Path]:
     """Metadata (checked against the given settings) and the verified weights path."""
     meta_p, w_p = model_paths(path)
-    meta = read_metadata(meta_p)
+    meta = read_metadata(path)
     if step_s is not None or lookback_steps is not None or features is not None:
         check_compatible(
             meta,
