@@ -406,3 +406,28 @@ def test_cli_train_tfidf_then_eval_json(tmp_path, capsys):
     assert (
         main(["classifier", "eval", "--data", str(data), "--model", str(tmp_path / "x.npz")]) == 2
     )
+
+
+@pytest.mark.parametrize(
+    "line,message",
+    [
+        (b'{"prompt": "a", "generated_tokens": -5}', "'generated_tokens' must be a non-negative"),
+        (b'{"prompt": "a", "generated_tokens": 2.9}', "integer, got 2.9"),
+        (b'{"prompt": "a", "generated_tokens": Infinity}', "integer, got Infinity"),
+        (b'{"prompt": "a", "generated_tokens": NaN}', "integer, got NaN"),
+        (b'{"prompt": "a", "generated_tokens": true}', "integer, got true"),
+        (b'{"prompt": "a", "generated_tokens": "12"}', 'integer, got "12"'),
+        (b'{"prompt": "a", "generated_tokens": 3, "prompt_tokens": -1}', "'prompt_tokens' must"),
+        (b'{"prompt": 7, "generated_tokens": 3}', "'prompt' must be a string"),
+        (b'["prompt", "generated_tokens"]', "expected a JSON object"),
+        (b'{"prompt": "\xff", "generated_tokens": 3}', "not UTF-8 text"),
+        (b"{", "not JSON"),
+    ],
+)
+def test_bad_example_values_are_refused_with_the_line(tmp_path, line, message):
+    p = tmp_path / "bad.jsonl"
+    p.write_bytes(b'{"prompt": "a", "generated_tokens": 3.0}\n' + line + b"\n")
+    with pytest.raises(DataError, match=rf"bad.jsonl:2: .*{message}"):
+        load_examples(p)
+    assert load_examples(p, max_examples=1)[0].generated_tokens == 3
+
