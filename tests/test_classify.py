@@ -431,3 +431,22 @@ def test_bad_example_values_are_refused_with_the_line(tmp_path, line, message):
         load_examples(p)
     assert load_examples(p, max_examples=1)[0].generated_tokens == 3
 
+
+def test_cli_eval_flags_and_bad_model_file(tmp_path, capsys):
+    data = _write_jsonl(tmp_path / "d.jsonl", _toy_examples()[:6])
+    rc = main(["classifier", "eval", "--data", str(data), "--latency-examples", "0", "--json"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["n"] == 6 and res["latency_n"] == 0
+    assert res["latency_p50_ms"] is None and res["cpu_p99_ms"] is None
+    assert main(["classifier", "eval", "--data", str(data), "--max-examples", "2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["n"] == 2
+    for flag, value in (("--max-examples", "0"), ("--latency-examples", "-3")):
+        with pytest.raises(SystemExit) as e:
+            main(["classifier", "eval", "--data", str(data), flag, value])
+        assert e.value.code == 2 and f"argument {flag}: must be >=" in capsys.readouterr().err
+    for name, body in (("g.json", b"garbage"), ("g.npz", b"garbage"), ("h.json", b"[1]")):
+        bad = tmp_path / name
+        bad.write_bytes(body)
+        assert main(["classifier", "eval", "--data", str(data), "--model", str(bad)]) == 2
+        assert f"classifier model file {bad}" in capsys.readouterr().err

@@ -29,12 +29,19 @@ def evaluate(
     latency_examples: int | None = None,
     warmup: int = 5,
 ) -> tuple[dict[str, Any], np.ndarray]:
-    """Metrics at batch 1 over ``examples``; returns (result dict, probabilities n x 3)."""
+    """Metrics at batch 1 over ``examples``; returns (result dict, probabilities n x 3).
+
+    Latency is timed over the first ``latency_examples`` (None: all; 0: none, and the latency
+    and CPU figures are NaN)."""
+    if not examples:
+        raise ValueError("no examples to evaluate")
+    if latency_examples is not None and latency_examples < 0:
+        raise ValueError(f"latency_examples must be >= 0, got {latency_examples}")
     rc = RequestClassifier(clf, None, thresholds)
     reqs = [RequestFeatures(text=e.prompt, prompt_tokens=e.prompt_tokens) for e in examples]
-    for r in reqs[:warmup]:
-        rc.classify(r)
     n_lat = len(reqs) if latency_examples is None else min(latency_examples, len(reqs))
+    for r in reqs[: warmup if n_lat else 0]:
+        rc.classify(r)
     probs = np.zeros((len(reqs), 3))
     lat_ms = np.zeros(n_lat)
     cpu_ms = np.zeros(n_lat)
@@ -46,15 +53,19 @@ def evaluate(
             cpu_ms[i] = (time.thread_time() - c0) * 1000.0
     y = labels(list(examples), thresholds)
     out: dict[str, Any] = metrics(y, probs.argmax(axis=1))
-    out["latency_p50_ms"] = float(np.percentile(lat_ms, 50))
-    out["latency_p99_ms"] = float(np.percentile(lat_ms, 99))
+    out["latency_p50_ms"] = _percentile(lat_ms, 50)
+    out["latency_p99_ms"] = _percentile(lat_ms, 99)
     out["latency_n"] = n_lat
     # CPU time of the calling thread: separates the classifier's cost from waiting for a core on
     # a loaded machine (torch's intra-op threads are not counted; wall latency is the target).
-    out["cpu_p50_ms"] = float(np.percentile(cpu_ms, 50))
-    out["cpu_p99_ms"] = float(np.percentile(cpu_ms, 99))
+    out["cpu_p50_ms"] = _percentile(cpu_ms, 50)
+    out["cpu_p99_ms"] = _percentile(cpu_ms, 99)
     out["majority_accuracy"] = float(np.bincount(y, minlength=3).max() / len(y))
     return out, probs
+
+
+def _percentile(x: np.ndarray, q: float) -> float:
+    return float(np.percentile(x, q)) if len(x) else float("nan")
 
 
 def simulate_max_tokens(

@@ -17,6 +17,7 @@ import itertools
 import json
 import math
 import re
+import zipfile
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
@@ -167,7 +168,16 @@ class TfidfClassifier:
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> TfidfClassifier:
-        return cls(read_model_dict(Path(path) if path else DEFAULT_MODEL_PATH))
+        """Load a model file; a missing one is FileNotFoundError, an unreadable or foreign one
+        ValueError, both naming the file."""
+        p = Path(path) if path else DEFAULT_MODEL_PATH
+        model = read_model_dict(p)
+        try:
+            return cls(model)
+        except KeyError as e:
+            raise ValueError(f"classifier model file {p}: missing {e}") from None
+        except (AttributeError, TypeError, ValueError) as e:
+            raise ValueError(f"classifier model file {p}: {e}") from None
 
 
 # --- file format -----------------------------------------------------------------------------
@@ -209,14 +219,24 @@ def read_model_dict(path: Path) -> dict[str, Any]:
     """Read a ``.npz`` or ``.json`` model file into a plain dict (no pickle is ever loaded)."""
     if not path.is_file():
         raise FileNotFoundError(f"classifier model file {path} does not exist")
-    if path.suffix == ".json":
-        return json.loads(path.read_text())
-    with np.load(path, allow_pickle=False) as z:
-        out: dict[str, Any] = {"meta": json.loads(z["meta_json"].tobytes().decode())}
-        out["word_vocab"] = _split_vocab(z["word_vocab"])
-        out["char_vocab"] = _split_vocab(z["char_vocab"])
-        for k in _ARRAYS:
-            out[k] = z[k]
+    try:
+        if path.suffix == ".json":
+            out = json.loads(path.read_bytes())
+        elif not zipfile.is_zipfile(path):
+            raise ValueError("not an .npz (zip) archive")
+        else:
+            with np.load(path, allow_pickle=False) as z:
+                out = {"meta": json.loads(z["meta_json"].tobytes().decode())}
+                out["word_vocab"] = _split_vocab(z["word_vocab"])
+                out["char_vocab"] = _split_vocab(z["char_vocab"])
+                for k in _ARRAYS:
+                    out[k] = z[k]
+    except KeyError as e:
+        raise ValueError(f"classifier model file {path}: missing {e}") from None
+    except (OSError, ValueError, zipfile.BadZipFile) as e:  # JSON, UTF-8, npz
+        raise ValueError(f"classifier model file {path} is unreadable: {e}") from None
+    if not isinstance(out, dict):
+        raise ValueError(f"classifier model file {path}: not a JSON object")
     return out
 
 

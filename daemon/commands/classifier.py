@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from daemon.cli import int_at_least, positive_float
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("classifier", help="train / evaluate the job classifier (S/M/L)")
@@ -23,29 +25,38 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--base", metavar="MODEL_DIR", help="local model dir or cached hub id")
     t.add_argument("--out", metavar="PATH", help="output dir (transformer) or .npz/.json (tfidf)")
     t.add_argument("--val", metavar="FILE.jsonl", help="default: val.jsonl beside --data")
-    t.add_argument("--epochs", type=float, default=1.0)
-    t.add_argument("--max-examples", type=int, default=None)
-    t.add_argument("--max-length", type=int, default=128, help="transformer input tokens")
-    t.add_argument("--batch-size", type=int, default=16)
-    t.add_argument("--lr", type=float, default=5e-5)
+    t.add_argument("--epochs", type=positive_float, default=1.0)
+    t.add_argument("--max-examples", type=int_at_least(1), default=None, help="read the first N")
+    t.add_argument(
+        "--max-length", type=int_at_least(1), default=128, help="transformer input tokens"
+    )
+    t.add_argument("--batch-size", type=int_at_least(1), default=16)
+    t.add_argument("--lr", type=positive_float, default=5e-5)
     t.add_argument("--l2", type=float, default=1e-4, help="tfidf L2 penalty")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    t.add_argument("--seed", type=int_at_least(0), default=0)
+    t.add_argument("--threads", type=int_at_least(0), default=0, help="torch threads (0: default)")
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=run_train)
 
     e = sp.add_parser("eval", help="accuracy, macro F1, confusion and batch-1 latency")
     e.add_argument("--data", required=True, metavar="FILE.jsonl")
     e.add_argument("--model", metavar="PATH_OR_DIR", help="default: the configured classifier")
-    e.add_argument("--max-examples", type=int, default=None)
+    e.add_argument(
+        "--max-examples", type=int_at_least(1), default=None, help="evaluate the first N"
+    )
     e.add_argument(
         "--latency-examples",
-        type=int,
+        type=int_at_least(0),
         default=None,
-        help="time only the first N requests (default: all)",
+        help="time only the first N requests (default: all; 0: no timing, the latency and CPU "
+        "figures are null)",
     )
-    e.add_argument("--max-length", type=int, default=None, help="transformer input tokens")
-    e.add_argument("--threads", type=int, default=None, help="torch threads")
+    e.add_argument(
+        "--max-length", type=int_at_least(1), default=None, help="transformer input tokens"
+    )
+    e.add_argument(
+        "--threads", type=int_at_least(0), default=None, help="torch threads (0: default)"
+    )
     e.add_argument(
         "--simulate",
         action="store_true",
@@ -57,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q = sp.add_parser("predict", help="class probabilities of one prompt")
     q.add_argument("text")
     q.add_argument("--model", metavar="PATH_OR_DIR")
-    q.add_argument("--max-tokens", type=int, default=None)
+    q.add_argument("--max-tokens", type=int_at_least(0), default=None)
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=run_predict)
 
