@@ -122,6 +122,9 @@ def main() -> int:
     ap.add_argument("--n-tp", type=int, default=100, help="TP MILP solves")
     ap.add_argument("--n-mpc", type=int, default=100, help="MPC steps")
     args = ap.parse_args()
+    for flag in ("n", "n_milp", "n_tp", "n_mpc"):
+        if getattr(args, flag) < 1:
+            ap.error(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
     rng = np.random.default_rng(0)
     out: dict[str, float] = {}
     out.update(bench_dvfs(args.n, args.n_milp, rng))

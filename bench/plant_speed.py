@@ -17,6 +17,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -66,7 +67,7 @@ def run(seconds: int, setpoint_period_s: int, with_zones: bool, seed: int = 0) -
         "sim_seconds_per_wall_second": seconds / wall,
         "us_per_step": wall / seconds * 1e6,
         "cpu_s": cpu,
-        "sim_seconds_per_cpu_second": seconds / cpu,
+        "sim_seconds_per_cpu_second": seconds / cpu if cpu > 0 else float("inf"),
         "final_gpu_max_c": float(state.gpu_c.max()),
         "mean_return_c": ret_sum / seconds if with_zones else None,
     }
@@ -78,6 +79,10 @@ def main() -> int:
     ap.add_argument("--setpoint-period-s", type=int, default=30)
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     args = ap.parse_args()
+    if not (math.isfinite(args.hours) and args.hours * 3600 >= 1):
+        ap.error(f"--hours must be finite and cover one 1-s step at least, got {args.hours}")
+    if args.setpoint_period_s < 1:
+        ap.error(f"--setpoint-period-s must be >= 1, got {args.setpoint_period_s}")
     seconds = int(args.hours * 3600)
     main_run = run(seconds, args.setpoint_period_s, with_zones=True)
     step_only = run(seconds, args.setpoint_period_s, with_zones=False)

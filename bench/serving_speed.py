@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 
 import numpy as np
@@ -61,17 +62,26 @@ def _run(
     return times, cpu, ref, in_flight / steps
 
 
+WARMUP_STEPS = 200  # left out of the figures while the queues fill
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
-    ap.add_argument("--steps", type=int, default=1500)
-    ap.add_argument("--load", type=float, default=0.85)
+    ap.add_argument(
+        "--steps", type=int, default=1500, help=f"steps per run (> {WARMUP_STEPS} of warm-up)"
+    )
+    ap.add_argument("--load", type=float, default=0.85, help="arrivals / capacity")
     args = ap.parse_args()
+    if args.steps <= WARMUP_STEPS:
+        ap.error(f"--steps must be > {WARMUP_STEPS} (the first {WARMUP_STEPS} are warm-up)")
+    if not (math.isfinite(args.load) and args.load > 0):
+        ap.error(f"--load must be a finite number > 0, got {args.load}")
     out: dict[str, float] = {}
     all_t, all_c, all_r = [], [], []
     for n in (10, 20, 40):
         t, c, r, jobs = _run(n, args.steps, args.load, seed=n)
-        t, c, r = t[200:], c[200:], r[200:]  # skip the warm-up while queues fill
+        t, c, r = t[WARMUP_STEPS:], c[WARMUP_STEPS:], r[WARMUP_STEPS:]
         all_r.append(r)
         all_t.append(t)
         all_c.append(c)

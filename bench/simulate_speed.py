@@ -17,6 +17,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -36,8 +37,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="one JSON object as the last line")
     args = ap.parse_args(argv)
-    if not args.hours > 0:
-        ap.error("--hours must be > 0")
+    if not (math.isfinite(args.hours) and args.hours > 0):
+        ap.error("--hours must be a finite number > 0")
+    from daemon.core.policy import ALL_NAMES
+
+    names = [n.strip() for n in args.policies.split(",") if n.strip()]
+    bad = [n for n in names if n not in ALL_NAMES]
+    if bad or not names:
+        ap.error(
+            f"--policies: unknown policy {', '.join(bad) or '(none)'}; "
+            f"choose from {', '.join(ALL_NAMES)}"
+        )
 
     from daemon.classify.confusion import measured_confusion
     from daemon.config import load_config
@@ -56,7 +66,6 @@ def main(argv: list[str] | None = None) -> int:
     t_setup = time.perf_counter()
     work = default_workload(cfg, profile, args.hours, args.seed)
     confusion = measured_confusion(cfg.classifier)
-    names = [n.strip() for n in args.policies.split(",") if n.strip()]
     policies = resolve_policies(names, cfg, profile, work.trace)
     setup_s = time.perf_counter() - t_setup
     wall: dict[str, float] = {}
