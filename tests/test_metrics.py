@@ -198,3 +198,16 @@ def test_grafana_dashboard_queries_only_exposed_series(rt):
         }
         assert g["x"] + g["w"] <= 24 and not mine & cells, p["title"]
         cells |= mine
+
+
+def test_dashboard_sums_survive_a_cooling_unit_without_a_power_point():
+    """coolserve_cooling_power_watts is absent then (docs/operations.md); in PromQL a sum plus
+    an empty vector is empty, so a total must fall back to 0 for that term."""
+    import json
+
+    dash = json.loads((ROOT / "deploy" / "grafana" / "coolserve.json").read_text())
+    for p in dash["panels"]:
+        for t in p.get("targets", []):
+            e = t["expr"]
+            if "coolserve_cooling_power_watts" in e and re.search(r"\)\s*[+\-*/]|[+\-*/]\s*\(", e):
+                assert "or vector(0)" in e, (p.get("title"), e)
