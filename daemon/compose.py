@@ -264,6 +264,11 @@ def _serving(cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool) -> Ser
                 # on real GPUs the pools keep a fixed clock and load nothing
                 clock_of=None if sim_gpus is None else _sim_gpu_clock(sim_gpus),
                 busy_to=None if sim_gpus is None else _sim_gpu_busy(sim_gpus),
+                host=cfg.serving.host,
+                # the ports vLLM pools would take when base_port is set, else free ports
+                base_port=(
+                    cfg.serving.base_port if "base_port" in cfg.serving.model_fields_set else None
+                ),
             )
         # coolserve's job priority needs vLLM's priority scheduling (without it vLLM ignores
         # the priority, or refuses it as its API documents); a policy named in extra_args or

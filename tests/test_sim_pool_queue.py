@@ -155,3 +155,51 @@ async def test_composed_sim_pools_load_the_simulated_rack_while_they_serve() -> 
     await serving.close()
     assert (busy > idle + 20.0).all() and (others < busy).all()
     assert np.allclose(after, idle)
+
+
+async def test_a_request_past_the_context_length_is_a_400_as_vllm_answers() -> None:
+    """Was silently cut to max_model_len: a 4,095-token reply to max_tokens 1e20."""
+    app, h = await _pool(None, token_s=0.0)
+    try:
+        async with aiohttp.ClientSession() as s:
+            url = h.url + "/v1/completions"
+            for max_tokens in (10**20, 4096):
+                body = {"model": "m", "prompt": "x", "max_tokens": max_tokens}
+                async with s.post(url, json=body) as r:
+                    err = (await r.json())["error"]
+                    assert r.status == 400 and err["param"] == "max_tokens"
+                    assert "maximum context length is 4096 tokens" in err["message"]
+            body = {"model": "m", "prompt": "x", "max_tokens": 4000}
+            async with s.post(url, json=body) as r:
+                assert r.status == 200
+        assert app.counters.requests_total == 1
+    finally:
+        await h.stop(force=True)
+
+
+async def test_sim_pools_take_the_configured_base_port_and_free_their_slot() -> None:
+    import socket
+
+    from adapters.serving.base import PoolSpec, ServingError
+    from adapters.serving.sim_server import SimServerBackend
+    from tests.ports import free_base_port
+
+    base = free_base_port(3)
+    be = SimServerBackend("m", base_port=base, timing_for=lambda spec: FixedTiming(0.0, 0.0))
+    try:
+        a = await be.start_pool(PoolSpec("a", 2, (0, 1), 0))
+        b = await be.start_pool(PoolSpec("b", 2, (2, 3), 0))
+        assert (a.base_url, b.base_url) == (
+            f"http://127.0.0.1:{base}",
+            f"http://127.0.0.1:{base + 1}",
+        )
+        await be.drain_and_stop("a", 1.0)
+        c = await be.start_pool(PoolSpec("c", 2, (0, 1), 0))
+        assert c.base_url.endswith(f":{base}")  # a's slot, freed
+        with socket.socket() as taken:  # the next slot's port is held by something else
+            taken.bind(("127.0.0.1", base + 2))
+            why = f"pool d: cannot listen on 127.0.0.1:{base + 2}"
+            with pytest.raises(ServingError, match=why):
+                await be.start_pool(PoolSpec("d", 2, (4, 5), 0))
+    finally:
+        await be.close()

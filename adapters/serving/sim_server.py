@@ -223,8 +223,19 @@ class SimPoolApp:
             self.counters.failed_total += 1  # headers, then the connection drops
             await send({"type": "http.response.start", "status": 200, "headers": _SSE})
             raise ConnectionAbortedError("injected: drop before first byte")
+        n_prompt = req.prompt_tokens_est
+        if n_prompt >= cfg.max_model_len or (
+            req.max_tokens is not None and n_prompt + req.max_tokens > cfg.max_model_len
+        ):  # as vLLM answers: a 400, never a silently shortened reply
+            asked = "" if req.max_tokens is None else f" and {req.max_tokens} in the completion"
+            raise bad_request(
+                f"This model's maximum context length is {cfg.max_model_len} tokens. However, "
+                f"you requested {n_prompt} tokens in the prompt{asked}. Please reduce the "
+                "length of the prompt or completion.",
+                param="max_tokens" if req.max_tokens is not None else "messages",
+            )
         n_gen = req.max_tokens if req.max_tokens is not None else cfg.default_max_tokens
-        n_gen = max(0, min(n_gen, cfg.max_model_len - req.prompt_tokens_est))
+        n_gen = max(0, min(n_gen, cfg.max_model_len - n_prompt))
         c = self.counters
         c.requests_total += 1
         task = asyncio.current_task()
@@ -465,8 +476,11 @@ class SimServerBackend(ServingBackend):
         max_num_seqs: int | None = None,
         clock_of: Callable[[PoolSpec], float] | None = None,
         busy_to: Callable[[PoolSpec, float], None] | None = None,
+        base_port: int | None = None,
     ) -> None:
         self.model = model
+        self.base_port = base_port  # pool i on base_port + i, as vLLM pools; None: any free port
+        self._slots: dict[str, int] = {}
         self.busy_to = busy_to
         self.scheduling_policy = scheduling_policy
         self.max_num_seqs = max_num_seqs
@@ -507,7 +521,16 @@ class SimServerBackend(ServingBackend):
             ),
             on_running=None if self.busy_to is None else self._busy_reporter(spec),
         )
-        handle = ServerHandle(app, self.host, 0)  # bound now: the URL is known at once
+        used = set(self._slots.values())
+        slot = next(i for i in range(len(used) + 1) if i not in used)
+        port = 0 if self.base_port is None else self.base_port + slot
+        try:
+            handle = ServerHandle(app, self.host, port)  # bound now: the URL is known at once
+        except OSError as e:
+            raise ServingError(
+                f"pool {spec.pool_id}: cannot listen on {self.host}:{port}: {e.strerror or e}"
+            ) from None
+        self._slots[spec.pool_id] = slot
         self.apps[spec.pool_id] = app
         self._handles[spec.pool_id] = handle
         self._status[spec.pool_id] = PoolStatus(spec, PoolState.STARTING, handle.url)
@@ -554,6 +577,7 @@ class SimServerBackend(ServingBackend):
             self.busy_to(self._status[pool_id].spec, 0.0)
         self._set(pool_id, PoolState.STOPPED)
         del self._status[pool_id], self._ready[pool_id], self.apps[pool_id]
+        self._slots.pop(pool_id, None)
 
     def pools(self) -> list[PoolStatus]:
         return list(self._status.values())

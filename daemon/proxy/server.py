@@ -61,8 +61,11 @@ class ServerHandle:
         return self
 
     async def stop(self, force: bool = False) -> None:
-        """Stop serving; ``force`` skips waiting for open connections and tasks."""
+        """Stop serving; ``force`` skips waiting for open connections and tasks. A handle
+        never started still closes its socket (bound at construction)."""
         if self._task is None:
+            with contextlib.suppress(OSError):
+                self._sock.close()
             return
         self._server.should_exit = True
         self._server.force_exit = force
