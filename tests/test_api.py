@@ -193,6 +193,20 @@ def test_override_set_clear_and_logged(live):
     assert all(v is None for v in r["overrides"].values())
 
 
+def test_a_cooling_decision_under_an_override_logs_the_proposal_and_why(live):
+    rt, c = live
+    d = rt.daemon
+    assert c.put("/overrides", json={"airflow_m3s": 2.9}).status_code == 200
+    try:
+        d._decide_cooling()
+        rec = c.get("/decisions", params={"layer": "cooling", "n": 1}).json()["decisions"][0]
+        assert rec["output"]["airflow_m3s"] == 2.9  # the MPC's own choice is another value
+        assert rec["output"]["proposed"]["airflow_m3s"] != 2.9
+        assert "written instead: operator override airflow_m3s" in rec["reason"]
+    finally:
+        c.delete("/overrides")
+
+
 def test_safe_mode_outranks_cooling_override(live):
     rt, c = live
     d = rt.daemon

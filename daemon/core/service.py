@@ -648,18 +648,39 @@ class Daemon:
         reason = d.reason if why is None else f"{why}: {d.reason}"
         if not self._apply_cooling(d.supply_c, d.airflow_m3s, reason):
             return  # logged, with this decision's reason, as a refused write
+        out: dict[str, Any] = {
+            "supply_c": self._supply_c,
+            "airflow_m3s": self._airflow_m3s,
+            "controller": ctl.name,
+        }
+        written_over = self._why_not_proposed(d.supply_c, d.airflow_m3s)
+        if written_over:  # the controller's own proposal, and what outranked it
+            out["proposed"] = {"supply_c": d.supply_c, "airflow_m3s": d.airflow_m3s}
+            reason = f"{reason}; written instead: {written_over}"
         self._record(
             "cooling",
             {"return_c": round(obs.return_c, 3), "max_gpu_c": round(float(obs.gpu_c.max()), 3)},
-            {
-                "supply_c": self._supply_c,
-                "airflow_m3s": self._airflow_m3s,
-                "controller": ctl.name,
-            },
+            out,
             solve_ms=ms,
             feasible=d.feasible,
             reason=reason,
         )
+
+    def _why_not_proposed(self, supply_c: float, airflow_m3s: float) -> str:
+        """Why the setpoints written differ from the controller's (empty when they do not)."""
+        if abs(self._supply_c - supply_c) < 1e-9 and abs(self._airflow_m3s - airflow_m3s) < 1e-9:
+            return ""
+        if self.safe_mode_holds():
+            return "safe mode (coldest supply, most airflow)"
+        causes = [
+            f"operator override {name}"
+            for name, v in (
+                ("supply_c", self.overrides.supply_c),
+                ("airflow_m3s", self.overrides.airflow_m3s),
+            )
+            if v is not None
+        ]
+        return ", ".join(causes) or "clipped to the limits"
 
     def _observe(self, plan_server_on: np.ndarray | None = None):
         from daemon.core.cooling_layer import Observation
