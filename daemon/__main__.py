@@ -1,5 +1,9 @@
 import sys
 
-from daemon.cli import main
+try:
+    from daemon.cli import main
+except KeyboardInterrupt:  # Ctrl-C while the command line loads: no traceback
+    sys.stderr.write("coolserve: interrupted\n")
+    sys.exit(130)
 
 sys.exit(main())

@@ -106,12 +106,12 @@ def _json_default(o: Any) -> Any:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    from daemon.highs_banner import silence_highs_banner
-
-    silence_highs_banner()  # before any command prints (its banner would precede --json)
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        from daemon.highs_banner import silence_highs_banner
+
+        silence_highs_banner()  # before any command prints (its banner would precede --json)
         rc = args.func(args)
     except (ConfigError, CommandError) as e:
         sys.stderr.write(f"coolserve: error: {e}\n")

@@ -19,6 +19,7 @@ import contextlib
 import logging
 import signal
 import sys
+from collections.abc import Callable
 from typing import Any
 
 from daemon.config import load_config
@@ -115,6 +116,46 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) -> dict[str, Any]:
+    # Stop signals are ours from the first moment on the loop: a Ctrl-C while the runtime is
+    # built used to raise KeyboardInterrupt inside uvicorn (a traceback). One that arrives
+    # before the server exists stops it as soon as it does.
+    loop = asyncio.get_running_loop()
+    n_signals = 0
+    server: Any = None
+
+    def on_signal(signum: int) -> None:
+        nonlocal n_signals
+        n_signals += 1
+        name = signal.Signals(signum).name
+        sys.stderr.write(f"coolserve: {name}: stopping, restoring clocks and cooling\n")
+        if server is not None:
+            server.should_exit = True
+            if n_signals > 1:
+                server.force_exit = True
+
+    def adopt(s: Any) -> None:
+        nonlocal server
+        server = s
+
+    for sig in _STOP_SIGNALS:
+        loop.add_signal_handler(sig, on_signal, sig)
+    try:
+        return await _serve_until_stopped(args, comp, policy, sock, lambda: n_signals, adopt)
+    finally:
+        for sig in _STOP_SIGNALS:
+            loop.remove_signal_handler(sig)
+
+
+async def _serve_until_stopped(
+    args: argparse.Namespace,
+    comp: Any,
+    policy: Any,
+    sock: Any,
+    signals: Callable[[], int],
+    on_server: Callable[[Any], None],
+) -> dict[str, Any]:
+    """Build the runtime and serve it until a stop signal (``signals()``: how many so far;
+    ``on_server`` hands the uvicorn server to the signal handler)."""
     import uvicorn
 
     from daemon.api import create_api
@@ -170,25 +211,12 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
         )
     )
     server.capture_signals = contextlib.nullcontext  # type: ignore[method-assign]
-    loop = asyncio.get_running_loop()
-    n_signals = 0
-
-    def on_signal(signum: int) -> None:
-        nonlocal n_signals
-        n_signals += 1
-        name = signal.Signals(signum).name
-        sys.stderr.write(f"coolserve: {name}: stopping, restoring clocks and cooling\n")
+    on_server(server)
+    if signals():  # a stop asked for while the runtime was built: start, then stop at once
         server.should_exit = True
-        if n_signals > 1:
-            server.force_exit = True
-
-    for sig in _STOP_SIGNALS:
-        loop.add_signal_handler(sig, on_signal, sig)
     try:
         await server.serve(sockets=[sock])
     finally:
-        for sig in _STOP_SIGNALS:
-            loop.remove_signal_handler(sig)
         summary = await runtime.stop()  # no-op when the lifespan already stopped it
     if runtime.start_error is not None and not isinstance(
         runtime.start_error, asyncio.CancelledError
