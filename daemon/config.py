@@ -602,7 +602,9 @@ def _env_overrides(environ: Mapping[str, str]) -> dict[str, Any]:
         try:
             node[path[-1]] = yaml.safe_load(raw)
         except yaml.YAMLError as e:
-            raise ConfigError(f"environment variable {key}: cannot parse value {raw!r}: {e}") from e
+            raise ConfigError(
+                f"environment variable {key}: cannot parse value {raw!r}: {_yaml_error(e)}"
+            ) from None
     return tree
 
 
@@ -637,6 +639,35 @@ def config_from_mapping(data: Mapping[str, Any]) -> CoolserveConfig:
         raise ConfigError(format_validation_error(e)) from None
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a key given twice in one mapping (YAML keeps the last silently:
+    a section written twice would lose the first one's settings)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: dict[Any, Any] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None,
+                    None,
+                    f"key {key!r} given twice (first at line {seen[key]})",
+                    key_node.start_mark,
+                )
+            seen[key] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep=deep)
+
+
+def _yaml_error(e: yaml.YAMLError) -> str:
+    """A YAML error on one line: where, and what (PyYAML's own text spans several lines)."""
+    mark = getattr(e, "problem_mark", None)
+    problem = getattr(e, "problem", None) or str(e)
+    context = getattr(e, "context", None)
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    what = f"{problem} ({context})" if context else problem
+    return " ".join(f"{where}{what}".split())
+
+
 def load_config(
     path: str | os.PathLike[str] | None = None, environ: Mapping[str, str] | None = None
 ) -> CoolserveConfig:
@@ -654,9 +685,9 @@ def load_config(
                 f"config file {p}: line {line}: not UTF-8 text (byte 0x{e.object[e.start]:02x})"
             ) from None
         try:
-            loaded = yaml.safe_load(text)
+            loaded = yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader
         except yaml.YAMLError as e:
-            raise ConfigError(f"config file {p} is not valid YAML: {e}") from None
+            raise ConfigError(f"config file {p} is not valid YAML: {_yaml_error(e)}") from None
         if loaded is None:
             loaded = {}
         if not isinstance(loaded, dict):

@@ -188,6 +188,15 @@ def _read_table(path: Path, wanted: Sequence[str]) -> _Table:
         map(str.count, body, itertools.repeat(",", len(body))), dtype=np.int64, count=len(body)
     )
     bad = np.flatnonzero(counts != n_fields - 1)
+    blank = [int(i) for i in bad if not body[i].strip()]
+    if blank:  # whitespace-only lines are blank lines too (checked here: off the fast path)
+        keep_mask = np.ones(len(body), dtype=bool)
+        keep_mask[blank] = False
+        body = [ln for ln, k in zip(body, keep_mask, strict=True) if k]
+        line_no, counts = line_no[keep_mask], counts[keep_mask]
+        if not body:
+            raise TraceError(f"{name}: no data rows after the header")
+        bad = np.flatnonzero(counts != n_fields - 1)
     if bad.size:
         i = int(bad[0])
         raise TraceError(

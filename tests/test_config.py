@@ -138,3 +138,21 @@ def test_a_modbus_unit_must_accept_every_airflow_within_the_limits():
         load_config(None, environ=env)
     env["COOLSERVE__COOLING_UNIT__MIN_FAN_PCT"] = "30"
     assert load_config(None, environ=env).cooling_unit.min_fan_pct == 30
+
+
+def test_yaml_errors_are_one_line_and_a_key_given_twice_is_refused(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("limits:\n  supply_min_c: [1\n")
+    with pytest.raises(ConfigError) as e:
+        load_config(f, environ={})
+    assert "\n" not in str(e.value) and "not valid YAML: line " in str(e.value)
+    with pytest.raises(ConfigError) as e:
+        load_config(None, environ={"COOLSERVE__LIMITS__SUPPLY_MIN_C": "[1"})
+    assert "\n" not in str(e.value) and "cannot parse value '[1'" in str(e.value)
+    f.write_text(
+        "limits:\n  supply_min_c: 18\nmpc:\n  horizon_steps: 3\nlimits:\n  gpu_max_c: 80\n"
+    )
+    with pytest.raises(
+        ConfigError, match=r"line 5, column 1: key 'limits' given twice \(first at line 1\)"
+    ):
+        load_config(f, environ={})

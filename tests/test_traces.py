@@ -284,3 +284,12 @@ def test_csv_mapping_flags_are_refused_with_the_azure_format(
     assert "--time-format apply with --format csv" in capsys.readouterr().err
     args = ["trace", "stats", str(p), "--format", "csv", "--time-format", "seconds", "--json"]
     assert main(args) == 0
+
+
+def test_whitespace_only_lines_are_blank_lines(tmp_path: Path) -> None:
+    p = tmp_path / "ws.csv"
+    p.write_text(HEADER + GOOD_ROWS[0] + "\n   \n" + GOOD_ROWS[1] + "\n\t\n")
+    assert len(read_azure_csv(p)) == 2
+    p.write_text(HEADER + GOOD_ROWS[0] + "\n  \n2023-11-16 18:15:50,1\n")
+    with pytest.raises(TraceError, match="line 4: expected 3 comma-separated fields, got 2"):
+        read_azure_csv(p)

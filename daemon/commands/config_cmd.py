@@ -10,7 +10,11 @@ from daemon.config import load_config
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("config", help="validate and show the effective configuration")
     p.add_argument("action", choices=["check", "show"])
-    p.add_argument("--json", action="store_true", help="print the effective config as JSON")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help='print JSON: the effective config (show), {"ok": true, "config": FILE} (check)',
+    )
     p.set_defaults(func=run)
 
 
@@ -19,7 +23,10 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)
     if args.action == "check":
-        print("config ok")
+        if args.json:
+            print_json({"ok": True, "config": args.config})
+        else:
+            print("config ok")
         return 0
     if args.json:
         print_json(cfg.model_dump(mode="json"))

@@ -104,8 +104,8 @@ def run(args: argparse.Namespace) -> int:
     names = (
         list(ALL_NAMES)
         if args.policies == "all"
-        else [n.strip() for n in args.policies.split(",") if n.strip()]
-    )
+        else list(dict.fromkeys(n.strip() for n in args.policies.split(",") if n.strip()))
+    )  # a name given twice runs once
     bad = [n for n in names if n not in ALL_NAMES]
     if bad or not names:
         raise CommandError(
