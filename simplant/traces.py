@@ -345,13 +345,12 @@ def _check_iso_shape(table: _Table, col: str) -> None:
 def _iso_shape_ok(values: list[str]) -> bool:
     """Fast (vectorised) form of the check: at least a date's 10 characters, and every year in
     range when read at microseconds (which hold any year numpy parses here)."""
-    arr = np.strings.strip(np.array(values))
-    if (np.strings.str_len(arr) < 10).any():
+    if min(map(len, values)) < 10:  # shorter than YYYY-MM-DD: a bare number, at best
         return False
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         try:
-            years = np.array(arr, dtype="datetime64[us]").astype("datetime64[Y]")
+            years = np.array(values, dtype="datetime64[us]").astype("datetime64[Y]")
         except (ValueError, OverflowError):
             return False
     if np.isnat(years).any():
