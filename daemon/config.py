@@ -520,7 +520,7 @@ class CoolserveConfig(_Section):
                     "safe setpoint (most airflow) could never be written"
                 )
             low_pct = 100.0 * lim.airflow_min_m3s / cu.max_airflow_m3s
-            if low_pct < cu.min_fan_pct:
+            if low_pct < cu.min_fan_pct - 1e-9:  # the adapter's own tolerance
                 raise ValueError(
                     f"limits.airflow_min_m3s ({lim.airflow_min_m3s:g}) is {low_pct:.1f} % fan, "
                     f"below cooling_unit.min_fan_pct ({cu.min_fan_pct:g} %)"
@@ -644,14 +644,20 @@ class _UniqueKeyLoader(yaml.SafeLoader):
     a section written twice would lose the first one's settings)."""
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
-        seen: dict[Any, Any] = {}
+        seen: dict[Any, int] = {}
         for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # `<<:` merges, it is no key
+                continue
             key = self.construct_object(key_node, deep=deep)
-            if key in seen:
+            try:
+                first = seen.get(key)
+            except TypeError:  # an unhashable key: the base constructor names it
+                break
+            if first is not None:
                 raise yaml.constructor.ConstructorError(
                     None,
                     None,
-                    f"key {key!r} given twice (first at line {seen[key]})",
+                    f"key {key!r} given twice (first at line {first})",
                     key_node.start_mark,
                 )
             seen[key] = key_node.start_mark.line + 1

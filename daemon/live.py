@@ -373,6 +373,7 @@ class LiveRuntime:
         self.started_wall: float | None = None
         self.stopped = False
         self.start_error: BaseException | None = None
+        self._start_task: asyncio.Task | None = None
         self.stop_summary: dict[str, Any] | None = None
 
     def _default_forecast(self) -> ForecastFn:
@@ -383,7 +384,9 @@ class LiveRuntime:
 
     # --- lifecycle ----------------------------------------------------------------------
     async def start(self) -> None:
-        """Start the daemon, the rack stepper and the proxy; on failure undo and re-raise."""
+        """Start the daemon, the rack stepper and the proxy; on failure undo and re-raise.
+        A stop while this runs cancels it first (nothing starts after the fail-safe)."""
+        self._start_task = asyncio.current_task()
         try:
             await self.daemon.start()
             self._check_pools()
@@ -464,6 +467,11 @@ class LiveRuntime:
             return self.stop_summary or {}
         self.stopped = True
         errors: list[str] = []
+        starting = self._start_task
+        if starting is not None and not starting.done() and starting is not asyncio.current_task():
+            starting.cancel()  # e.g. a second signal while vLLM loads: uvicorn's force exit
+            with contextlib.suppress(asyncio.CancelledError, Exception):  # skips the lifespan's
+                await starting
         if self._proxy_server is not None:
             with contextlib.suppress(Exception):
                 await self._proxy_server.stop(force=True)
@@ -485,8 +493,8 @@ class LiveRuntime:
             self.daemon.fail_safe(f"stop failed: {e}")
         clocks: dict[int, int] = {}
         settle = getattr(self.composition.adapters.gpu, "settle", None)
-        if settle is not None:  # background GPU I/O: the resets applied, the readings fresh
-            settle()
+        if settle is not None and not settle():  # background GPU I/O: resets applied, fresh
+            errors.append("GPUs: clock resets or readings did not finish within 10 s at stop")
         for g in self.composition.adapters.gpu.gpus():
             try:
                 c = int(g.read().graphics_clock_mhz)

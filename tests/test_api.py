@@ -148,6 +148,7 @@ def test_override_values_of_the_wrong_json_type_are_refused(live, body, field):
         '{"supply_c": Infinity}',
         '{"airflow_m3s": -Infinity}',
         '{"supply_c": 1e400}',
+        '{"clock_mhz": ' + "9" * 400 + "}",
     ],
 )
 def test_a_non_finite_override_is_a_422_naming_the_field(live, body):
@@ -156,7 +157,7 @@ def test_a_non_finite_override_is_a_422_naming_the_field(live, body):
     r = c.put("/overrides", content=body, headers={"content-type": "application/json"})
     assert r.status_code == 422
     (e,) = r.json()["detail"]
-    assert e["field"] in ("supply_c", "airflow_m3s") and isinstance(e["value"], str)
+    assert e["field"] in ("supply_c", "airflow_m3s", "clock_mhz") and isinstance(e["value"], str)
 
 
 def test_errors_say_what_is_wrong_with_the_request(live):
@@ -348,6 +349,36 @@ def test_daemon_job_router_admits_onto_the_daemon_pools(live):
     assert rt.daemon.jobs.finished == before + 1
     router.finish("req-1", 0.0, 50, 400, ok=True)  # a second finish is ignored
     assert rt.daemon.jobs.finished == before + 1
+
+
+def test_a_stop_during_start_up_cancels_the_start_first():
+    """uvicorn's forced exit (a second Ctrl-C while vLLM loads) skips the lifespan's cancel;
+    the runtime's stop must not leave start() bringing up pools after the fail-safe."""
+    import asyncio
+
+    cfg = config_from_mapping(CFG)
+    comp = compose(cfg, dry_run=True)
+    rt = LiveRuntime(comp.cfg, policy_by_name("coolserve"), comp, dry_run=True, forecast=_forecast)
+    came_up: list[str] = []
+    real_start = rt.daemon.start
+
+    async def slow_start() -> None:  # pools loading weights
+        await asyncio.sleep(5.0)
+        came_up.append("pools")
+        await real_start()
+
+    rt.daemon.start = slow_start  # type: ignore[method-assign]
+
+    async def main() -> None:
+        task = asyncio.create_task(rt.start())
+        await asyncio.sleep(0.1)
+        await rt.stop()
+        assert task.done()
+        await asyncio.sleep(0.1)
+
+    asyncio.run(main())
+    assert came_up == [] and isinstance(rt.start_error, asyncio.CancelledError)
+    assert rt.stopped and comp.closed
 
 
 def test_stop_restores_clocks_and_cooling():

@@ -156,3 +156,17 @@ def test_yaml_errors_are_one_line_and_a_key_given_twice_is_refused(tmp_path):
         ConfigError, match=r"line 5, column 1: key 'limits' given twice \(first at line 1\)"
     ):
         load_config(f, environ={})
+
+
+def test_yaml_merge_keys_and_unhashable_keys_still_load_or_fail_cleanly(tmp_path):
+    import yaml
+
+    from daemon.config import _UniqueKeyLoader
+
+    text = "base: &b {supply_min_c: 18.0, gpu_max_c: 80}\nlimits:\n  <<: *b\n  gpu_max_c: 81\n"
+    data = yaml.load(text, Loader=_UniqueKeyLoader)  # a merged key may be overridden
+    assert data["limits"] == {"supply_min_c": 18.0, "gpu_max_c": 81}
+    f = tmp_path / "k.yaml"
+    f.write_text("? [1, 2]\n: a\n")
+    with pytest.raises(ConfigError, match="unhashable key"):
+        load_config(f, environ={})

@@ -68,6 +68,15 @@ def test_status_and_log_follow_each_writes_own_result_and_stop_reports_the_last(
         refused = [x for x in d.decisions.tail("cooling") if not x.feasible]
         assert refused and refused[0].output == {"supply_c": 18.0, "airflow_m3s": 2.5}
         assert refused[0].reason.startswith("cooling unit: airflow 2.5 m3/s")
+        # each new decision's refusal is logged once; the unit's retries of it are not
+        n0 = len([x for x in d.decisions.tail("cooling") if not x.feasible])
+        for _ in range(2):
+            d._decide_cooling()
+            time.sleep(1.2)  # two retries at poll_s 0.5
+        assert len([x for x in d.decisions.tail("cooling") if not x.feasible]) == n0 + 2
+        # a heartbeat that goes through leaves the refusal of the setpoints standing
+        d._cooling_write_result(None, None)
+        assert d.status.cooling_unit_error is not None
         unit.refuse = False
         d._apply_cooling(22.0, 2.0, "test")  # accepted: status says so once the unit has it
         _until(lambda: d.status.cooling_unit_error is None)
@@ -79,3 +88,39 @@ def test_status_and_log_follow_each_writes_own_result_and_stop_reports_the_last(
         unit.refuse = True
     # at stop the fail-safe setpoint (most airflow, 3 m3/s) is refused: reported, not "done"
     assert any("(18 C / 3 m3/s) failed" in e for e in rt.stop_summary["errors"])
+
+
+class Watchdogged(Refusing):
+    """A unit with a supervisor watchdog: it needs a heartbeat every 0.05 s."""
+
+    heartbeat_period_s = 0.05
+
+    def __init__(self, inner: CoolingUnit) -> None:
+        super().__init__(inner)
+        self.refuse = False
+        self.beats = 0
+
+    def heartbeat(self) -> None:
+        self.beats += 1
+        self.inner.heartbeat()
+
+
+def test_a_unit_with_a_watchdog_is_heartbeaten_between_cooling_decisions():
+    """cooling_unit.heartbeat_s was documented as the heartbeat period but the daemon only
+    heartbeat at each cooling decision (every 60 s)."""
+    cfg = config_from_mapping({"plant": {"rack": {"n_servers": 2}}})
+    comp = compose(cfg, dry_run=True)
+    unit = Watchdogged(comp.adapters.cooling)
+    comp.adapters.cooling = unit
+    rt = LiveRuntime(
+        comp.cfg,
+        policy_by_name("baseline"),
+        comp,
+        dry_run=True,
+        forecast=lambda now_s, h: (500.0 * h, "test-constant"),
+        stepper_dt_s=0.05,
+    )
+    with TestClient(create_api(rt)):
+        n0 = unit.beats
+        time.sleep(0.6)
+        assert unit.beats - n0 >= 5  # about 12 in 0.6 s; no cooling decision in between

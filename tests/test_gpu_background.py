@@ -217,3 +217,47 @@ def test_settle_applies_the_queued_writes_and_refreshes_the_readings() -> None:
     assert be.settle(5.0)
     assert g.writes == [None] and bg.read().temperature_c == 2.0
     be.close()
+
+
+def test_close_raises_when_the_fail_safe_reset_was_refused() -> None:
+    g = SlowGpu(2)
+    be = BackgroundGpuBackend(Backend([g]))
+    g.refuse = True
+    be.gpus()[0].reset_locked_clocks()  # the fail-safe write at stop, refused by the device
+    with pytest.raises(GpuError, match="^GPU 2: no permission to set clocks$"):
+        be.close()
+
+
+def test_a_stored_failure_is_raised_afresh_each_time() -> None:
+    import traceback
+
+    g = ReadGpu(0)
+    p = ReadingPoller([g], poll_s=60.0, stale_s=120.0)
+    g.fail = GpuPermissionError("GPU 0: reading power: no permission")
+    p.poll_once()
+    depths = []
+    for _ in range(50):
+        try:
+            p.latest(0)
+        except GpuPermissionError as e:
+            depths.append(len(traceback.extract_tb(e.__traceback__)))
+    assert len(set(depths)) == 1  # re-raising one object grew its traceback by a frame a read
+    p.close()
+
+
+def test_a_round_waits_for_the_one_in_progress_and_gives_up_after_its_timeout() -> None:
+    gate = threading.Event()
+
+    class Hanging(ReadGpu):
+        def read(self) -> GpuReading:
+            if self.readers:  # the first (constructor's) round passes, later ones hang
+                gate.wait(10)
+            return super().read()
+
+    g = Hanging(0)
+    p = ReadingPoller([g], poll_s=0.01, stale_s=60.0)
+    time.sleep(0.1)  # the poller's round is now stuck in the driver call
+    assert p.poll_once(timeout_s=0.2) is False
+    gate.set()
+    assert p.poll_once(timeout_s=5.0) is True
+    p.close()

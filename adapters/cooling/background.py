@@ -64,7 +64,7 @@ class BackgroundCoolingUnit(CoolingUnit):
         self._read_at: float = -float("inf")
         self._read_error: str | None = None
         self._write_error: str | None = None
-        self._last_job: tuple[float, float] | None = None  # the newest setpoints attempted
+        self._failed_job: tuple[float, float] | None = None  # what the failed write carried
         self._listener: WriteListener | None = None
         self._closed = False
         self._poll_once()  # the first reading, synchronously (at start-up, before the loop)
@@ -118,10 +118,9 @@ class BackgroundCoolingUnit(CoolingUnit):
             error = str(e)
         with self._cv:
             self._write_error = error
-            if job is not None:
-                self._last_job = job
-                if error is not None and self._pending is None:
-                    self._retry = job  # retried at the next poll (or superseded)
+            self._failed_job = job if error is not None else None
+            if job is not None and error is not None and self._pending is None:
+                self._retry = job  # retried at the next poll (or superseded)
             listener = self._listener
         if listener is not None:
             try:
@@ -143,6 +142,10 @@ class BackgroundCoolingUnit(CoolingUnit):
                 f"{self.poll_s:g} s; the I/O thread is blocked or the unit does not answer)"
             )
         return r
+
+    @property
+    def heartbeat_period_s(self) -> float | None:  # type: ignore[override]
+        return self.inner.heartbeat_period_s
 
     def set_write_listener(self, listener: WriteListener) -> bool:
         with self._cv:
@@ -184,7 +187,7 @@ class BackgroundCoolingUnit(CoolingUnit):
         self._thread.join(self.close_timeout_s)
         with self._cv:
             flushed = not self._thread.is_alive() and self._pending is None
-            err, job = self._write_error, self._last_job
+            err, job = self._write_error, self._failed_job
         self.inner.close()
         if not flushed:
             raise CoolingUnitUnreachable(

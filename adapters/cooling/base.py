@@ -38,6 +38,10 @@ WriteListener = Callable[[tuple[float, float] | None, str | None], None]
 
 
 class CoolingUnit(abc.ABC):
+    # Seconds between heartbeats the unit's supervisor watchdog needs (the daemon then calls
+    # heartbeat() that often, besides each write); None: no watchdog (the simulated unit).
+    heartbeat_period_s: float | None = None
+
     @abc.abstractmethod
     def read(self) -> CoolingReading: ...
 

@@ -109,6 +109,7 @@ class ModbusCoolingUnit(CoolingUnit):
 
     def __init__(self, cfg: CoolingAdapterConfig, client: ModbusTcpClient | None = None) -> None:
         self.cfg = cfg
+        self.heartbeat_period_s = cfg.heartbeat_s  # the BMS-timeout watchdog's feed
         self._where = f"cooling unit {cfg.host}:{cfg.port} (unit id {cfg.unit_id})"
         self._client = client or ModbusTcpClient(
             cfg.host,

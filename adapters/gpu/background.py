@@ -73,13 +73,22 @@ class ClockWriter:
             return self._cond.wait_for(lambda: not self._pending and not self._busy, timeout_s)
 
     def close(self, timeout_s: float = 10.0) -> None:
-        """Apply what is queued, then stop the worker."""
-        if not self.drain(timeout_s):
-            log.error("GPU clock writes still queued after %.0f s at close", timeout_s)
+        """Apply what is queued, then stop the worker. Raises :class:`GpuError` naming every
+        write that was never applied (queued past ``timeout_s``) or failed unreported (the
+        fail-safe resets at stop among them)."""
+        drained = self.drain(timeout_s)
         with self._cond:
             self._stop = True
             self._cond.notify_all()
+            errors = dict(self._errors)
+            self._errors.clear()
+            queued = sorted(self._pending)
         self._thread.join(timeout_s)
+        problems = [str(e) for _, e in sorted(errors.items())]  # each names its GPU
+        if not drained:
+            problems.append(f"writes to GPUs {queued} still queued after {timeout_s:g} s")
+        if problems:
+            raise GpuError("; ".join(problems))
 
     def _run(self) -> None:
         while True:
@@ -130,13 +139,25 @@ class ReadingPoller:
         # gpu index -> (time of the last successful read, reading), and its last failure
         self._latest: dict[int, tuple[float, GpuReading]] = {}
         self._failed: dict[int, GpuError] = {}
+        self._round = threading.Lock()  # one round at a time: a later round never loses
         self._stop = threading.Event()
         self.poll_once()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
-    def poll_once(self) -> None:
-        """Read every GPU once; a failure is kept for that GPU until its next good read."""
+    def poll_once(self, timeout_s: float = -1) -> bool:
+        """Read every GPU once; a failure is kept for that GPU until its next good read.
+        Rounds never overlap: with ``timeout_s`` >= 0, False when the round in progress (a
+        hung driver call) did not end within it, and nothing was read."""
+        if not self._round.acquire(timeout=timeout_s):
+            return False
+        try:
+            self._read_all()
+        finally:
+            self._round.release()
+        return True
+
+    def _read_all(self) -> None:
         for g in self._gpus:
             try:
                 r = g.read()
@@ -161,8 +182,8 @@ class ReadingPoller:
         with self._lock:
             err = self._failed.get(index)
             got = self._latest.get(index)
-        if err is not None:
-            raise err
+        if err is not None:  # a new exception each time (re-raising one grows its traceback)
+            raise type(err)(*err.args)
         if got is None:
             raise GpuError(f"GPU {index}: no reading yet")
         age_s = self._clock() - got[0]
@@ -242,10 +263,11 @@ class BackgroundGpuBackend(GpuBackend):
 
     def settle(self, timeout_s: float = 10.0) -> bool:
         """Apply every queued write, then take a fresh round of readings (so a read after
-        this shows the writes); False when the writes did not finish within ``timeout_s``."""
+        this shows the writes); False when the writes or the round did not finish within
+        ``timeout_s`` each."""
         done = self.writer.drain(timeout_s) if self.writer is not None else True
         if self.poller is not None:
-            self.poller.poll_once()
+            done = self.poller.poll_once(timeout_s) and done
         return done
 
     def close(self) -> None:

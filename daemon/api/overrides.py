@@ -89,17 +89,21 @@ def validate_overrides(daemon: Daemon, values: dict[str, Any]) -> list[OverrideE
         if value is None:
             continue
         r = ranges[name]
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an integer beyond any float: out of range all the same
+            v = math.inf
         if not math.isfinite(v) or not r.lo <= v <= r.hi:
+            shown = value if math.isfinite(v) or not isinstance(value, int) else "(too large)"
             errors.append(
                 OverrideError(
                     name,
-                    value,
+                    shown,
                     r.lo,
                     r.hi,
                     r.unit,
                     r.source,
-                    f"{name} = {value} is outside [{r.lo:g}, {r.hi:g}] {r.unit} ({r.source})",
+                    f"{name} = {shown} is outside [{r.lo:g}, {r.hi:g}] {r.unit} ({r.source})",
                 )
             )
     return errors

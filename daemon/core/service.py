@@ -330,6 +330,8 @@ class Daemon:
         await self._window(initial=True)
         self.status.started = True
         loops = {"cooling": self._cooling_loop, "telemetry": self._telemetry_loop}
+        if self.a.cooling.heartbeat_period_s is not None:  # the unit's watchdog, kept fed
+            loops["cooling_heartbeat"] = self._heartbeat_loop
         if self.policy.sizing == "forecast":
             loops["sizing"] = self._sizing_loop
         if self.policy.tp == "milp":
@@ -561,7 +563,9 @@ class Daemon:
         except CoolingUnitError as e:
             self._cooling_write_failed((supply_c, airflow_m3s), str(e), reason)
             return False
-        if not self._cooling_acks_later:  # written in the call (else: when the unit says so)
+        if self._cooling_acks_later:  # the unit reports when it has written them
+            self._cooling_failed_last = None  # a refusal of these is this decision's, logged
+        else:  # written in the call
             self._cooling_write_ok((supply_c, airflow_m3s))
         return True
 
@@ -583,7 +587,11 @@ class Daemon:
             self._cooling_write_failed(setpoints, error, None)
 
     def _cooling_write_ok(self, setpoints: tuple[float, float] | None) -> None:
-        """The unit accepted ``setpoints`` (None: a heartbeat alone)."""
+        """The unit accepted ``setpoints`` (None: a heartbeat alone, which leaves a refusal of
+        setpoints standing: those are still being retried)."""
+        failed = self._cooling_failed_last
+        if setpoints is None and failed is not None and failed[0] is not None:
+            return
         self._cooling_failed_last = None
         if self.status.cooling_unit_error is not None:
             log.warning("cooling unit answers again")
@@ -609,6 +617,19 @@ class Daemon:
         out = {} if setpoints is None else {"supply_c": setpoints[0], "airflow_m3s": setpoints[1]}
         why = f"cooling unit: {error}" + (f" (decided: {reason})" if reason else "")
         self._record("cooling", {}, out, feasible=False, reason=why)
+
+    async def _heartbeat_loop(self) -> None:
+        """Heartbeat the cooling unit every ``heartbeat_period_s`` (``cooling_unit.heartbeat_s``)
+        between cooling decisions, so its BMS timeout never hands it back to local control
+        while the daemon runs; a failure is reported as a failed write."""
+        period = self.a.cooling.heartbeat_period_s
+        assert period is not None
+        while True:
+            await self.clock.sleep(period)
+            try:
+                self.a.cooling.heartbeat()
+            except CoolingUnitError as e:
+                self._cooling_write_failed(None, str(e), None)
 
     async def _cooling_loop(self) -> None:
         period = self._cooling_ctl.sample_s
@@ -672,13 +693,14 @@ class Daemon:
             return ""
         if self.safe_mode_holds():
             return "safe mode (coldest supply, most airflow)"
+        ov = self.overrides
         causes = [
             f"operator override {name}"
-            for name, v in (
-                ("supply_c", self.overrides.supply_c),
-                ("airflow_m3s", self.overrides.airflow_m3s),
+            for name, v, proposed, written in (
+                ("supply_c", ov.supply_c, supply_c, self._supply_c),
+                ("airflow_m3s", ov.airflow_m3s, airflow_m3s, self._airflow_m3s),
             )
-            if v is not None
+            if v is not None and abs(written - proposed) >= 1e-9
         ]
         return ", ".join(causes) or "clipped to the limits"
 
