@@ -13,8 +13,7 @@ from adapters.cooling.base import CoolingReading, CoolingUnit, CoolingUnitReject
 from daemon.api import create_api
 from daemon.compose import compose
 from daemon.config import config_from_mapping
-from daemon.core.policy import policy_by_name
-from daemon.live import LiveRuntime
+from tests.runtimes import dry_runtime
 
 
 class Refusing(CoolingUnit):
@@ -50,14 +49,7 @@ def test_status_and_log_follow_each_writes_own_result_and_stop_reports_the_last(
     comp = compose(cfg, dry_run=True)
     unit = Refusing(comp.adapters.cooling)
     comp.adapters.cooling = BackgroundCoolingUnit(unit, poll_s=0.5)
-    rt = LiveRuntime(
-        comp.cfg,
-        policy_by_name("baseline"),  # fixed setpoints: only this test writes others
-        comp,
-        dry_run=True,
-        forecast=lambda now_s, h: (500.0 * h, "test-constant"),
-        stepper_dt_s=0.05,
-    )
+    rt = dry_runtime(comp, "baseline", stepper_dt_s=0.05)  # fixed setpoints: only we write others
     with TestClient(create_api(rt)) as c:
         d = rt.daemon
         # the start-up setpoint (baseline: 18 C, the PID's fixed 2.5 m3/s) is refused
@@ -112,14 +104,7 @@ def test_a_unit_with_a_watchdog_is_heartbeaten_between_cooling_decisions():
     comp = compose(cfg, dry_run=True)
     unit = Watchdogged(comp.adapters.cooling)
     comp.adapters.cooling = unit
-    rt = LiveRuntime(
-        comp.cfg,
-        policy_by_name("baseline"),
-        comp,
-        dry_run=True,
-        forecast=lambda now_s, h: (500.0 * h, "test-constant"),
-        stepper_dt_s=0.05,
-    )
+    rt = dry_runtime(comp, "baseline", stepper_dt_s=0.05)
     with TestClient(create_api(rt)):
         n0 = unit.beats
         time.sleep(0.6)

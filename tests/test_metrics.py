@@ -12,9 +12,8 @@ from prometheus_client.parser import text_string_to_metric_families
 from daemon.compose import compose
 from daemon.config import config_from_mapping
 from daemon.core.decision_log import Decision
-from daemon.core.policy import policy_by_name
-from daemon.live import LiveRuntime
 from daemon.metrics import Metrics
+from tests.runtimes import dry_runtime
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE_UNIT = re.compile(
@@ -25,13 +24,7 @@ BASE_UNIT = re.compile(
 @pytest.fixture(scope="module")
 def rt():
     comp = compose(config_from_mapping({"plant": {"rack": {"n_servers": 2}}}), dry_run=True)
-    runtime = LiveRuntime(
-        comp.cfg,
-        policy_by_name("coolserve"),
-        comp,
-        dry_run=True,
-        forecast=lambda now_s, h: (1000.0 * h, "test"),
-    )
+    runtime = dry_runtime(comp, tokens_per_s=1000.0)
     yield runtime
     asyncio.run(comp.aclose())
 
