@@ -39,7 +39,7 @@ from daemon.core.policy import Policy
 from daemon.core.service import Daemon, ForecastFn
 from daemon.job_classes import JobClass, combine_class, generated_class
 from daemon.metrics import Metrics, MetricsDecisionLog
-from daemon.profile import Profile, load_default_profile
+from daemon.profile import Profile, profile_for_config
 
 log = logging.getLogger("coolserve.live")
 
@@ -332,6 +332,8 @@ class LiveRuntime:
         """``confusion``: the dry run's classifier errors (true -> predicted generated-length
         class); default the configured classifier's measured confusion, none for the oracle."""
         self.cfg = composition.cfg
+        # dvfs.profile_path, as simulate reads it (a bad file: ConfigError, before any I/O)
+        self.profile = profile or profile_for_config(self.cfg)
         self.policy = policy
         self.composition = composition
         self.dry_run = dry_run
@@ -340,7 +342,6 @@ class LiveRuntime:
         )
         self.decisions = MetricsDecisionLog(self.metrics, decision_log_path)
         self.history = DemandHistory(step_s=600.0)
-        self.profile = profile or load_default_profile()
         self.daemon = Daemon(
             self.cfg,
             policy,

@@ -343,6 +343,20 @@ def load_profile(path: str | os.PathLike[str]) -> Profile:
         raise ProfileError(f"profile {p}: {e}") from None
 
 
+def profile_for_config(cfg: Any) -> Profile:
+    """The profile ``dvfs.profile_path`` names (None: the shipped one); a file that cannot be
+    read or validated is a :class:`daemon.config.ConfigError` naming the key."""
+    path = cfg.dvfs.profile_path
+    if not path:
+        return load_default_profile()
+    from daemon.config import ConfigError
+
+    try:
+        return load_profile(path)
+    except ProfileError as e:
+        raise ConfigError(f"dvfs.profile_path: {e}") from None
+
+
 def load_default_profile() -> Profile:
     """The shipped V100-SXM2-16GB / Llama-2-7B profile (``daemon/profiles/v100_llama2_7b.json``)."""
     return load_profile(DEFAULT_PROFILE_PATH)

@@ -152,3 +152,30 @@ def test_latency_bounds_admit_low_clocks():
     for tp in p.tps:
         for c in CLASSES:
             assert p.dvfs_table(tp, c).latency_s.max() <= p.latency_bound_s[c]
+
+
+def test_the_live_runtime_reads_the_configured_profile_and_refuses_a_bad_one(tmp_path):
+    """dvfs.profile_path was read by simulate only; coolserve run loaded the shipped one."""
+    import asyncio
+    import json
+
+    from daemon.compose import compose
+    from daemon.config import ConfigError, config_from_mapping
+    from daemon.profile import DEFAULT_PROFILE_PATH, profile_for_config
+    from tests.runtimes import dry_runtime
+
+    data = json.loads(DEFAULT_PROFILE_PATH.read_text())
+    data["name"] = "site-profile"
+    p = tmp_path / "site.json"
+    p.write_text(json.dumps(data))
+    cfg = config_from_mapping(
+        {"plant": {"rack": {"n_servers": 2}}, "dvfs": {"profile_path": str(p)}}
+    )
+    comp = compose(cfg, dry_run=True)
+    try:
+        assert dry_runtime(comp).profile.name == "site-profile"
+    finally:
+        asyncio.run(comp.aclose())
+    bad = config_from_mapping({"dvfs": {"profile_path": str(tmp_path / "missing.json")}})
+    with pytest.raises(ConfigError, match=r"dvfs.profile_path: cannot read profile .*missing.json"):
+        profile_for_config(bad)

@@ -20,7 +20,7 @@ import numpy as np
 
 from daemon.config import CoolserveConfig
 from daemon.core.policy import Policy, policy_by_name
-from daemon.profile import Profile, load_default_profile
+from daemon.profile import Profile, profile_for_config
 from daemon.sim.run import PolicyResult, SimOptions, run_policy
 from simplant.traces import Trace
 
@@ -240,8 +240,5 @@ def summarize(results: list[PolicyResult], n_gpus: int) -> dict[str, Any]:
 
 
 def load_profile_for(cfg: CoolserveConfig) -> Profile:
-    if cfg.dvfs.profile_path:
-        from daemon.profile import load_profile
-
-        return load_profile(cfg.dvfs.profile_path)
-    return load_default_profile()
+    """``dvfs.profile_path``'s profile, or the shipped one (:func:`profile_for_config`)."""
+    return profile_for_config(cfg)
