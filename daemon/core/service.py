@@ -5,7 +5,7 @@
 * TP window every ``tp.window_s`` (5 min): pool mix (MILP), placement plan (``tp_layer.py``),
   executed on idle GPUs (``switch_layer.py``);
 * cooling every ``mpc.sample_s`` (60 s) / ``pid.sample_s`` (30 s): RCU setpoints
-  (``cooling_layer.py``);
+  (``cooling_layer.py``), written and acknowledged through ``cooling_writes.py``;
 * per job (:class:`daemon.core.job_path.JobPath`): pool and clock;
 * telemetry every ``telemetry_s``: GPU temperatures for the DVFS thermal bound, safety checks
   and safe mode (``safety_layer.py``), the queue guard and boost (``queue_layer.py``).
@@ -38,7 +38,6 @@ from adapters.serving.base import PoolSpec, ServingBackend
 from daemon.config import CoolserveConfig
 from daemon.controllers.clock_map import build_clock_map, snap_down_mhz
 from daemon.controllers.clock_precedence import job_clock_mhz
-from daemon.controllers.cooling_precedence import setpoint_to_write
 from daemon.controllers.planning_demand import observed_rate_span_s, planning_demand_tokens
 from daemon.controllers.queue_boost import (
     BoostState,
@@ -48,6 +47,7 @@ from daemon.controllers.queue_boost import (
 from daemon.controllers.queue_guard import GuardState
 from daemon.controllers.scale_in import ScaleInStabiliser
 from daemon.core.clock import Clock
+from daemon.core.cooling_writes import CoolingWrites
 from daemon.core.decision_log import Decision, DecisionLog
 from daemon.core.demand import DemandHistory
 from daemon.core.dvfs_runtime import DvfsRuntime
@@ -121,6 +121,7 @@ class Daemon:
         self.server_wake_s = server_wake_s
         self.overrides = Overrides()
         self.status = DaemonStatus()
+        self.cooling_writes = CoolingWrites(self)  # setpoints written and what the unit took
         self.history = history
         self._recent: deque[tuple[float, float]] = deque()
         self._observed_from_s: float | None = None  # first observed arrival or finish
@@ -198,10 +199,6 @@ class Daemon:
         self._switch_lock = asyncio.Lock()
         self._tasks: list[asyncio.Task] = []
         self._safe_until_s = -math.inf
-        self._supply_c = cfg.limits.supply_min_c  # the setpoints last written (or queued)
-        self._airflow_m3s = cfg.limits.airflow_max_m3s
-        self._cooling_acks_later = False  # the unit reports writes later (set at start)
-        self._cooling_failed_last: tuple[Any, str] | None = None  # last refusal logged
         self._cooling_ctl: Any = None
         self._cooling_last_s: float | None = None  # time of the last cooling decision
         self._last_tp: dict[int, int] = {}
@@ -318,7 +315,7 @@ class Daemon:
         from daemon.core.cooling_layer import make_cooling_controller
 
         self._cooling_ctl = make_cooling_controller(self.cfg, self.policy)
-        self._listen_to_cooling_writes()
+        self.cooling_writes.listen()
         self._apply_cooling(*self._cooling_ctl.initial_setpoint(), reason="start-up")
         if self.policy.sizing == "static" and self.policy.static_servers is not None:
             n = self.policy.static_servers
@@ -331,7 +328,7 @@ class Daemon:
         self.status.started = True
         loops = {"cooling": self._cooling_loop, "telemetry": self._telemetry_loop}
         if self.a.cooling.heartbeat_period_s is not None:  # the unit's watchdog, kept fed
-            loops["cooling_heartbeat"] = self._heartbeat_loop
+            loops["cooling_heartbeat"] = self.cooling_writes.heartbeat_loop
         if self.policy.sizing == "forecast":
             loops["sizing"] = self._sizing_loop
         if self.policy.tp == "milp":
@@ -545,91 +542,11 @@ class Daemon:
 
     # --- cooling (30 s) --------------------------------------------------------------------
     def _apply_cooling(self, supply_c: float, airflow_m3s: float, reason: str) -> bool:
-        """Write the setpoints after the precedence rules; False (logged) when the unit refused
-        them or could not be reached. ``status.supply_c`` / ``airflow_m3s`` show what the unit
-        last accepted: at once for a unit that writes in the call, else when it reports."""
-        supply_c, airflow_m3s = setpoint_to_write(
-            supply_c,
-            airflow_m3s,
-            self.cfg.limits,
-            safe_mode=self.safe_mode_holds(),
-            override_supply_c=self.overrides.supply_c,
-            override_airflow_m3s=self.overrides.airflow_m3s,
-        )
-        self._supply_c, self._airflow_m3s = supply_c, airflow_m3s
-        try:
-            self.a.cooling.write_setpoints(supply_c, airflow_m3s)
-            self.a.cooling.heartbeat()
-        except CoolingUnitError as e:
-            self._cooling_write_failed((supply_c, airflow_m3s), str(e), reason)
-            return False
-        if self._cooling_acks_later:  # the unit reports when it has written them
-            self._cooling_failed_last = None  # a refusal of these is this decision's, logged
-        else:  # written in the call
-            self._cooling_write_ok((supply_c, airflow_m3s))
-        return True
-
-    def _listen_to_cooling_writes(self) -> None:
-        """Have a unit that writes on its own thread report each write's own result here,
-        on the loop (so a refused write is logged against the setpoints refused)."""
-        loop = asyncio.get_running_loop()
-
-        def listener(setpoints: tuple[float, float] | None, error: str | None) -> None:
-            with contextlib.suppress(RuntimeError):  # the loop is closed: close() reports
-                loop.call_soon_threadsafe(self._cooling_write_result, setpoints, error)
-
-        self._cooling_acks_later = self.a.cooling.set_write_listener(listener)
+        """Write the setpoints (:meth:`daemon.core.cooling_writes.CoolingWrites.apply`)."""
+        return self.cooling_writes.apply(supply_c, airflow_m3s, reason)
 
     def _cooling_write_result(self, setpoints: tuple[float, float] | None, error: str | None):
-        if error is None:
-            self._cooling_write_ok(setpoints)
-        else:
-            self._cooling_write_failed(setpoints, error, None)
-
-    def _cooling_write_ok(self, setpoints: tuple[float, float] | None) -> None:
-        """The unit accepted ``setpoints`` (None: a heartbeat alone, which leaves a refusal of
-        setpoints standing: those are still being retried)."""
-        failed = self._cooling_failed_last
-        if setpoints is None and failed is not None and failed[0] is not None:
-            return
-        self._cooling_failed_last = None
-        if self.status.cooling_unit_error is not None:
-            log.warning("cooling unit answers again")
-            self.status.cooling_unit_error = None
-        if setpoints is not None:
-            self.status.supply_c, self.status.airflow_m3s = setpoints
-
-    def _cooling_write_failed(
-        self, setpoints: tuple[float, float] | None, error: str, reason: str | None
-    ) -> None:
-        """The unit did not take ``setpoints``: warn once per outage, log the decision (once
-        per refused setpoints and error, not at every retry)."""
-        if self.status.cooling_unit_error is None:
-            log.warning(
-                "cooling unit: %s; its last setpoints stay in force (a unit with a BMS "
-                "timeout returns to local control after it); retrying",
-                error,
-            )
-        self.status.cooling_unit_error = error
-        if (setpoints, error) == self._cooling_failed_last and reason is None:
-            return
-        self._cooling_failed_last = (setpoints, error)
-        out = {} if setpoints is None else {"supply_c": setpoints[0], "airflow_m3s": setpoints[1]}
-        why = f"cooling unit: {error}" + (f" (decided: {reason})" if reason else "")
-        self._record("cooling", {}, out, feasible=False, reason=why)
-
-    async def _heartbeat_loop(self) -> None:
-        """Heartbeat the cooling unit every ``heartbeat_period_s`` (``cooling_unit.heartbeat_s``)
-        between cooling decisions, so its BMS timeout never hands it back to local control
-        while the daemon runs; a failure is reported as a failed write."""
-        period = self.a.cooling.heartbeat_period_s
-        assert period is not None
-        while True:
-            await self.clock.sleep(period)
-            try:
-                self.a.cooling.heartbeat()
-            except CoolingUnitError as e:
-                self._cooling_write_failed(None, str(e), None)
+        self.cooling_writes.result(setpoints, error)
 
     async def _cooling_loop(self) -> None:
         period = self._cooling_ctl.sample_s
@@ -670,11 +587,11 @@ class Daemon:
         if not self._apply_cooling(d.supply_c, d.airflow_m3s, reason):
             return  # logged, with this decision's reason, as a refused write
         out: dict[str, Any] = {
-            "supply_c": self._supply_c,
-            "airflow_m3s": self._airflow_m3s,
+            "supply_c": self.cooling_writes.supply_c,
+            "airflow_m3s": self.cooling_writes.airflow_m3s,
             "controller": ctl.name,
         }
-        written_over = self._why_not_proposed(d.supply_c, d.airflow_m3s)
+        written_over = self.cooling_writes.why_not_proposed(d.supply_c, d.airflow_m3s)
         if written_over:  # the controller's own proposal, and what outranked it
             out["proposed"] = {"supply_c": d.supply_c, "airflow_m3s": d.airflow_m3s}
             reason = f"{reason}; written instead: {written_over}"
@@ -686,23 +603,6 @@ class Daemon:
             feasible=d.feasible,
             reason=reason,
         )
-
-    def _why_not_proposed(self, supply_c: float, airflow_m3s: float) -> str:
-        """Why the setpoints written differ from the controller's (empty when they do not)."""
-        if abs(self._supply_c - supply_c) < 1e-9 and abs(self._airflow_m3s - airflow_m3s) < 1e-9:
-            return ""
-        if self.safe_mode_holds():
-            return "safe mode (coldest supply, most airflow)"
-        ov = self.overrides
-        causes = [
-            f"operator override {name}"
-            for name, v, proposed, written in (
-                ("supply_c", ov.supply_c, supply_c, self._supply_c),
-                ("airflow_m3s", ov.airflow_m3s, airflow_m3s, self._airflow_m3s),
-            )
-            if v is not None and abs(written - proposed) >= 1e-9
-        ]
-        return ", ".join(causes) or "clipped to the limits"
 
     def _observe(self, plan_server_on: np.ndarray | None = None):
         from daemon.core.cooling_layer import Observation
