@@ -246,7 +246,9 @@ def _sim_gpu_busy(world: SimWorld) -> Callable[[PoolSpec, float], None]:
     return lambda spec, u: world.set_gpu_utilization(spec.gpu_indices, u)
 
 
-def _serving(cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool) -> ServingBackend:
+def _serving(
+    cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool, gpu: GpuBackend | None = None
+) -> ServingBackend:
     name = cfg.serving.backend
     if dry_run:
         if world is None:
@@ -273,7 +275,10 @@ def _serving(cfg: CoolserveConfig, world: SimWorld | None, dry_run: bool) -> Ser
         # coolserve's job priority needs vLLM's priority scheduling (without it vLLM ignores
         # the priority, or refuses it as its API documents); a policy named in extra_args or
         # launch_command is kept
-        return factory.from_config(cfg.serving, scheduling_policy=policy)
+        # real GPUs: a pool's GPU positions are mapped to their NVML indices for vLLM (a
+        # gpu.device_indices subset: position 0 may be device 4)
+        devices = None if gpu is None or cfg.gpu.adapter == "sim" else [g.index for g in gpu.gpus()]
+        return factory.from_config(cfg.serving, scheduling_policy=policy, device_ids=devices)
     except ServingError as e:
         raise StartupError(f"serving.backend {name}", _one_line(e)) from e
 
@@ -321,7 +326,7 @@ def compose(
             opened[-1] = gpu.close
         cooling = _cooling_unit(cfg, world)
         opened.append(cooling.close)
-        serving = _serving(cfg, world, dry_run)
+        serving = _serving(cfg, world, dry_run, gpu)
     except BaseException:
         for close in reversed(opened):
             try:

@@ -296,3 +296,24 @@ def test_nvml_without_permission_fails_at_start(fake_nvml, monkeypatch):
         "gpu.adapter nvml: GpuPermissionError: GPU 0: resetting locked clocks needs root"
     )
     assert fake_nvml.instances[-1].closed
+
+
+def test_vllm_pools_get_the_nvml_indices_of_the_daemons_gpus(fake_nvml, monkeypatch, tmp_path):
+    """A gpu.device_indices subset: the daemon's GPU positions map to NVML devices 8-23."""
+
+    def shifted(cls, cfg) -> FakeNvml:
+        be = cls(16)
+        for g in be._gpus:
+            g.index += 8
+        return be
+
+    monkeypatch.setattr(FakeNvml, "from_config", classmethod(shifted))
+    cfg = _cfg(
+        gpu={"adapter": "nvml", "background_writes": False, "read_poll_s": 0},
+        serving={"backend": "vllm", "log_dir": str(tmp_path)},
+    )
+    comp = compose(cfg)
+    try:
+        assert comp.adapters.serving.device_ids == tuple(range(8, 24))
+    finally:
+        asyncio.run(comp.aclose())

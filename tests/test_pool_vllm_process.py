@@ -67,6 +67,27 @@ def test_command_env_and_placeholders(tmp_path):
         bad.command_for(p)
 
 
+def test_a_device_subset_runs_vllm_on_the_gpus_the_daemon_clocks(tmp_path):
+    """gpu.device_indices [4, 5, 6, 7]: the daemon's GPU positions 0-3 are devices 4-7, and a
+    pool on positions (0, 1) must get CUDA devices 4,5 (it got 0,1: vLLM on idle GPUs while
+    DVFS set the clocks of others)."""
+    be = VllmProcessBackend(
+        model="m",
+        served_model_name="n",
+        launch_command=("serve", "--gpus", "{gpus}"),
+        append_standard_args=False,
+        log_dir=tmp_path,
+        device_ids=(4, 5, 6, 7),
+    )
+    p = _Pool(PoolSpec("p", 2, (0, 1)), 9000, 0, None, tmp_path / "p.log")  # type: ignore[arg-type]
+    env = be.env_for(p)
+    assert env["CUDA_VISIBLE_DEVICES"] == "4,5" and env["CUDA_DEVICE_ORDER"] == "PCI_BUS_ID"
+    assert be.command_for(p) == ["serve", "--gpus", "4,5"]
+    beyond = _Pool(PoolSpec("q", 2, (4, 5)), 9001, 1, None, tmp_path / "q.log")  # type: ignore[arg-type]
+    with pytest.raises(ServingError, match=r"GPUs \[4, 5\] beyond the 4 GPUs"):
+        be.env_for(beyond)
+
+
 async def test_start_serve_kill_restart_and_stop(tmp_path):
     be = backend(tmp_path)
     states: list[tuple[str, str]] = []

@@ -5,8 +5,11 @@ venv's python, ``vllm serve`` or a container command work the same) with, unless
 ``append_standard_args`` is off, ``--model M --served-model-name N --host H --port P
 --tensor-parallel-size TP`` and then ``extra_args``. Arguments and env values may use the
 placeholders ``{pool_id} {tp} {gpus} {port} {host} {model} {served_model_name}`` (for container
-commands). The process gets ``CUDA_VISIBLE_DEVICES`` = its GPU group, its own session (so the
-whole process tree is signalled), and its output appended to ``log_dir/<pool_id>.log``.
+commands). The process gets ``CUDA_VISIBLE_DEVICES`` = its GPU group as device indices
+(``device_ids``: the daemon's GPU positions mapped to NVML indices, so a ``gpu.device_indices``
+subset runs vLLM on the GPUs whose clocks the daemon sets) with ``CUDA_DEVICE_ORDER=PCI_BUS_ID``
+(NVML's order; CUDA's default is fastest first), its own session (so the whole process tree is
+signalled), and its output appended to ``log_dir/<pool_id>.log``.
 
 Supervision: ``/health`` is polled until 200 (READY); while READY it is polled every
 ``health_interval_s``, and ``health_failures`` misses in a row count as a crash. A crashed
@@ -94,9 +97,14 @@ class VllmProcessBackend(ServingBackend):
         max_restarts: int = 5,
         stop_timeout_s: float = 30.0,
         on_state: StateListener | None = None,
+        device_ids: Sequence[int] | None = None,
     ) -> None:
         if not launch_command:
             raise ServingError("serving.launch_command is empty")
+        # A pool's GPUs are positions in the daemon's GPU list; ``device_ids[pos]`` is that
+        # GPU's device index (NVML's, i.e. PCI order) for CUDA_VISIBLE_DEVICES and {gpus}.
+        # None: position = device index (every GPU of the host).
+        self.device_ids = None if device_ids is None else tuple(int(i) for i in device_ids)
         self.model = model
         self.served_model_name = served_model_name
         self.launch_command = tuple(launch_command)
@@ -160,12 +168,24 @@ class VllmProcessBackend(ServingBackend):
         return {
             "pool_id": p.spec.pool_id,
             "tp": str(p.spec.tp),
-            "gpus": ",".join(str(g) for g in p.spec.gpu_indices),
+            "gpus": ",".join(str(i) for i in self.devices_of(p.spec)),
             "port": str(p.port),
             "host": self.host,
             "model": self.model,
             "served_model_name": self.served_model_name,
         }
+
+    def devices_of(self, spec: PoolSpec) -> list[int]:
+        """The device indices of a pool's GPUs (its positions mapped through ``device_ids``)."""
+        if self.device_ids is None:
+            return list(spec.gpu_indices)
+        try:
+            return [self.device_ids[g] for g in spec.gpu_indices]
+        except IndexError:
+            raise ServingError(
+                f"pool {spec.pool_id}: GPUs {list(spec.gpu_indices)} beyond the "
+                f"{len(self.device_ids)} GPUs the daemon controls"
+            ) from None
 
     def command_for(self, p: _Pool) -> list[str]:
         sub = self._subst(p)
@@ -192,6 +212,8 @@ class VllmProcessBackend(ServingBackend):
         sub = self._subst(p)
         env = dict(os.environ)
         if p.spec.gpu_indices:
+            # CUDA numbers GPUs fastest first unless told PCI order, which NVML uses
+            env["CUDA_DEVICE_ORDER"] = "PCI_BUS_ID"
             env["CUDA_VISIBLE_DEVICES"] = sub["gpus"]
         for k, v in {**self.env, **self.env_by_tp.get(p.spec.tp, {})}.items():
             env[k] = str(v).format(**sub)
