@@ -212,7 +212,7 @@ def _cooling_unit(cfg: CoolserveConfig, world: SimWorld | None) -> CoolingUnit:
         )
     unit = factory(cfg.cooling_unit)
     try:
-        unit.read()  # probe: the unit must answer before anything is written to it
+        unit.probe()  # the unit must answer every point it is read and written on, first
     except CoolingUnitUnreachable as e:
         with contextlib.suppress(Exception):
             unit.close()

@@ -519,6 +519,16 @@ class CoolserveConfig(_Section):
                     f"cooling_unit.max_airflow_m3s ({cu.max_airflow_m3s:g}, 100 % fan): the "
                     "safe setpoint (most airflow) could never be written"
                 )
+            sp = cu.supply_setpoint
+            if sp.unit == "C":  # the register's grid: a limit between steps is rounded past
+                for name in ("supply_min_c", "supply_max_c"):
+                    v = getattr(lim, name) * sp.scale
+                    if abs(v - round(v)) > 1e-6:
+                        raise ValueError(
+                            f"limits.{name} ({getattr(lim, name):g} C) is not a step of the "
+                            f"unit's supply setpoint register (scale {sp.scale:g} per C): a "
+                            "setpoint there would be rounded to the next step, past the limit"
+                        )
             low_pct = 100.0 * lim.airflow_min_m3s / cu.max_airflow_m3s
             if low_pct < cu.min_fan_pct - 1e-9:  # the adapter's own tolerance
                 raise ValueError(

@@ -170,3 +170,13 @@ def test_yaml_merge_keys_and_unhashable_keys_still_load_or_fail_cleanly(tmp_path
     f.write_text("? [1, 2]\n: a\n")
     with pytest.raises(ConfigError, match="unhashable key"):
         load_config(f, environ={})
+
+
+def test_supply_limits_must_lie_on_a_modbus_units_setpoint_grid():
+    """26.6 C on a whole-degree register: 27 C would be written (round half to even)."""
+    env = {"COOLSERVE__COOLING_UNIT__ADAPTER": "modbus", "COOLSERVE__LIMITS__SUPPLY_MAX_C": "26.6"}
+    with pytest.raises(ConfigError, match=r"limits.supply_max_c \(26.6 C\) is not a step"):
+        load_config(None, environ=env)
+    env["COOLSERVE__COOLING_UNIT__SUPPLY_SETPOINT__SCALE"] = "10"  # tenths: 266 is a step
+    env["COOLSERVE__COOLING_UNIT__SUPPLY_SETPOINT__REGISTER_NUMBER"] = "40020"
+    assert load_config(None, environ=env).limits.supply_max_c == 26.6

@@ -204,3 +204,19 @@ def test_close_raises_when_the_last_setpoints_were_not_written() -> None:
     with pytest.raises(CoolingUnitError, match=r"last write .*\(18 C / 4 m3/s\) failed: airflow"):
         bg.close()
     assert unit.closed  # the inner unit is closed all the same
+
+
+def test_close_names_both_a_refused_last_write_and_a_failed_restore() -> None:
+    class RestoreFails(RefusingUnit):
+        def close(self) -> None:
+            self.closed = True
+            raise CoolingUnitError("restore failed for 3 point(s)")
+
+    unit = RestoreFails()
+    bg = BackgroundCoolingUnit(unit, poll_s=60.0)
+    _results(bg)
+    bg.write_setpoints(18.0, 4.0)
+    with pytest.raises(CoolingUnitError) as e:
+        bg.close()
+    assert "(18 C / 4 m3/s) failed" in str(e.value) and "restore failed" in str(e.value)
+    assert unit.closed

@@ -358,3 +358,39 @@ def test_background_io_over_a_real_modbus_server(unit: FakeUnit) -> None:
     assert cu.read().supply_setpoint_c == 21.0
     cu.close()
     assert unit.peek(SUPPLY_ADDR) == [24] and unit.peek(FAN_ADDR) == [80]
+
+
+class NoBmsRegister(FakeUnit):
+    """A unit whose map has no BMS-timeout register (ILLEGAL_ADDRESS on it)."""
+
+    async def _action(self, function_code, start_address, address, count, cur, set_values):
+        if address == BMS_ADDR:
+            return ExcCodes.ILLEGAL_ADDRESS
+        return await super()._action(function_code, start_address, address, count, cur, set_values)
+
+
+def test_a_control_register_the_unit_refuses_fails_the_start_not_every_write() -> None:
+    """The start-up probe read only the setpoints and measurements: the daemon started, then
+    every write and heartbeat failed on the BMS-timeout register (audit)."""
+    from daemon.compose import StartupError, _cooling_unit
+    from daemon.config import config_from_mapping
+
+    u = NoBmsRegister({FAN_ADDR: 80, SUPPLY_ADDR: 24})
+    try:
+        cfg = config_from_mapping(
+            {
+                "cooling_unit": {
+                    "adapter": "modbus",
+                    "host": "127.0.0.1",
+                    "port": u.port,
+                    "timeout_s": 0.5,
+                    "retries": 0,
+                    "background_io": False,
+                }
+            }
+        )
+        with pytest.raises(StartupError, match=r"bms_timeout \(holding register 40448\) refused"):
+            _cooling_unit(cfg, None)
+        assert u.writes == []  # nothing was written to it
+    finally:
+        u.stop()

@@ -261,3 +261,20 @@ def test_a_round_waits_for_the_one_in_progress_and_gives_up_after_its_timeout() 
     gate.set()
     assert p.poll_once(timeout_s=5.0) is True
     p.close()
+
+
+def test_close_reports_a_refused_reset_and_a_failed_restore_together() -> None:
+    class RestoreFails(Backend):
+        def close(self) -> None:
+            super().close()
+            raise GpuError("could not restore GPU 2 clocks; reset by hand: nvidia-smi -rgc")
+
+    g = SlowGpu(2)
+    inner = RestoreFails([g])
+    be = BackgroundGpuBackend(inner)
+    g.refuse = True
+    be.gpus()[0].reset_locked_clocks()
+    with pytest.raises(GpuError) as e:
+        be.close()
+    assert "no permission to set clocks" in str(e.value) and "nvidia-smi -rgc" in str(e.value)
+    assert inner.closed_after == [[]]  # the inner backend was closed all the same

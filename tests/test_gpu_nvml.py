@@ -339,3 +339,23 @@ def test_session_restores_a_lock_the_adapter_knew(nv: Any) -> None:
         s.set_locked_clocks_mhz(0, 997, 997)
     nv.nvmlDeviceSetGpuLockedClocks.assert_called_with("h0", 1312, 1312)
     nv.nvmlDeviceResetGpuLockedClocks.assert_not_called()
+
+
+def test_a_memory_clock_the_device_lacks_is_named_with_the_supported_ones(nv: Any) -> None:
+    """NVML only says Not Found (error 6) for gpu.memory_clock_mhz 876 on a V100 (877)."""
+    g = NvmlGpu(0, "h0", memory_clock_mhz=876)
+    with pytest.raises(GpuInvalidArgumentError, match=r"memory_clock_mhz 876 .* supported: 877"):
+        g.supported_graphics_clocks_mhz()
+    nv.nvmlDeviceGetSupportedGraphicsClocks.assert_not_called()
+
+
+def test_error_hints_fit_the_operation(nv: Any) -> None:
+    nv.nvmlDeviceSetPowerManagementLimit.side_effect = err(pynvml.NVML_ERROR_INVALID_ARGUMENT)
+    with pytest.raises(GpuInvalidArgumentError, match="POWER") as e:
+        NvmlGpu(1, "h1").set_power_limit_w(100.0)
+    assert "SUPPORTED_CLOCKS" not in str(e.value)
+    nv.nvmlDeviceGetTotalEnergyConsumption.side_effect = err(pynvml.NVML_ERROR_GPU_IS_LOST)
+    nv.nvmlDeviceGetPowerUsage.side_effect = err(pynvml.NVML_ERROR_NOT_SUPPORTED)
+    with pytest.raises(GpuNotSupportedError) as e:
+        NvmlGpu(1, "h1").read()
+    assert "Volta" not in str(e.value)  # a power reading, not locked clocks

@@ -188,14 +188,22 @@ class BackgroundCoolingUnit(CoolingUnit):
         with self._cv:
             flushed = not self._thread.is_alive() and self._pending is None
             err, job = self._write_error, self._failed_job
-        self.inner.close()
+        problems: list[str] = []
         if not flushed:
-            raise CoolingUnitUnreachable(
+            problems.append(
                 f"cooling unit writes still queued after {self.close_timeout_s:g} s at close"
             )
         if err is not None:
             what = f"{job[0]:g} C / {job[1]:g} m3/s" if job is not None else "the heartbeat"
-            raise CoolingUnitUnreachable(f"last write to the cooling unit ({what}) failed: {err}")
+            problems.append(f"last write to the cooling unit ({what}) failed: {err}")
+        try:
+            self.inner.close()  # restores the saved setpoints
+        except Exception as e:
+            if not problems:
+                raise
+            problems.append(str(e))  # both reported: the failed write and the failed restore
+        if problems:
+            raise CoolingUnitUnreachable("; ".join(problems))
 
     def __getattr__(self, name: str):
         # save()/restore() and other adapter-specific calls go to the inner unit

@@ -45,6 +45,11 @@ class CoolingUnit(abc.ABC):
     @abc.abstractmethod
     def read(self) -> CoolingReading: ...
 
+    def probe(self) -> None:
+        """Prove at start-up that the unit answers everything the daemon will use, without
+        writing (default: one reading)."""
+        self.read()
+
     def set_write_listener(self, listener: WriteListener) -> bool:
         """Ask to be told each write's own result as it completes. Units that write later
         (on a worker thread) call ``listener`` from that thread and return True; their

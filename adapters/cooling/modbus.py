@@ -227,6 +227,15 @@ class ModbusCoolingUnit(CoolingUnit):
     def _controls(self) -> list[tuple[str, Point]]:
         return [(n, p) for n in _CONTROLS if (p := getattr(self.cfg, n)) is not None]
 
+    def probe(self) -> None:
+        """A reading, then every control point read once (the ones save() and the writes use:
+        a unit that refuses the BMS-timeout register fails the start, not every write later);
+        nothing is saved or written."""
+        with self._lock:
+            self.read()
+            for name, point in self._controls():
+                self.read_raw(name, point)
+
     def save(self) -> dict[str, list[int]]:
         """Read and keep the unit's raw value of every control point (only the first call)."""
         with self._lock:

@@ -271,15 +271,24 @@ class BackgroundGpuBackend(GpuBackend):
         return done
 
     def close(self) -> None:
-        try:
-            if self.poller is not None:
-                self.poller.close()
-        finally:
+        """Stop the poller, apply the queued writes, close the inner backend (which restores
+        what it saved); every step runs, and every failure is raised (one error naming all)."""
+        errors: list[Exception] = []
+        for step in (
+            self.poller.close if self.poller is not None else None,
+            self.writer.close if self.writer is not None else None,
+            self.inner.close,
+        ):
+            if step is None:
+                continue
             try:
-                if self.writer is not None:
-                    self.writer.close()
-            finally:
-                self.inner.close()
+                step()
+            except Exception as e:  # keep closing: the restore must run
+                errors.append(e)
+        if len(errors) == 1:
+            raise errors[0]
+        if errors:
+            raise GpuError("; ".join(str(e) for e in errors))
 
     def __getattr__(self, name: str) -> Any:  # optional extras (fast paths) of the inner backend
         return getattr(self.inner, name)

@@ -71,15 +71,27 @@ def map_nvml_error(e: pynvml.NVMLError, gpu_index: int | None, what: str) -> Gpu
             f"{where}: {what} needs root (NVML_ERROR_NO_PERMISSION): run coolserve as root and "
             "enable persistence mode (`sudo nvidia-smi -pm 1`) so locked clocks survive"
         )
+    clocks = "clock" in what
     if code == pynvml.NVML_ERROR_NOT_SUPPORTED:
+        hint = "; locked graphics clocks need a Volta or newer GPU" if clocks else ""
         return GpuNotSupportedError(
-            f"{where}: {what} is not supported by this device (NVML_ERROR_NOT_SUPPORTED); "
-            "locked graphics clocks need a Volta or newer GPU"
+            f"{where}: {what} is not supported by this device (NVML_ERROR_NOT_SUPPORTED){hint}"
         )
     if code == pynvml.NVML_ERROR_INVALID_ARGUMENT:
+        hint = (
+            "see `nvidia-smi -q -d SUPPORTED_CLOCKS` for legal values"
+            if clocks
+            else "see `nvidia-smi -q -d POWER` for the allowed power limits"
+            if "power" in what
+            else "check the value"
+        )
         return GpuInvalidArgumentError(
-            f"{where}: {what} rejected its arguments (NVML_ERROR_INVALID_ARGUMENT); see "
-            "`nvidia-smi -q -d SUPPORTED_CLOCKS` for legal values"
+            f"{where}: {what} rejected its arguments (NVML_ERROR_INVALID_ARGUMENT); {hint}"
+        )
+    if code == pynvml.NVML_ERROR_NOT_FOUND:
+        return GpuInvalidArgumentError(
+            f"{where}: {what}: not found (NVML_ERROR_NOT_FOUND); for clock tables, "
+            "gpu.memory_clock_mhz must be one of `nvidia-smi -q -d SUPPORTED_CLOCKS`"
         )
     if code == pynvml.NVML_ERROR_GPU_IS_LOST:
         return GpuLostError(
@@ -134,6 +146,13 @@ class NvmlGpu(Gpu):
                 raise GpuNotSupportedError(f"GPU {self.index}: NVML lists no memory clocks")
             memory_clock_mhz = mems[0]
         mem = int(memory_clock_mhz)
+        if mem not in self._graphics_by_mem and self._memory_clock_mhz == mem:
+            mems = self.supported_memory_clocks_mhz()
+            if mem not in mems:  # checked once: NVML only says "Not Found"
+                raise GpuInvalidArgumentError(
+                    f"GPU {self.index}: gpu.memory_clock_mhz {mem} is not a memory clock of this "
+                    f"device; supported: {', '.join(map(str, mems))} MHz"
+                )
         if mem not in self._graphics_by_mem:
             gfx = self._call(
                 f"listing graphics clocks at memory {mem} MHz",
