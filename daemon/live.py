@@ -375,6 +375,7 @@ class LiveRuntime:
         self.stopped = False
         self.start_error: BaseException | None = None
         self._start_task: asyncio.Task | None = None
+        self._hurried = False  # a second stop signal: no waiting for requests in flight
         self.stop_summary: dict[str, Any] | None = None
 
     def _default_forecast(self) -> ForecastFn:
@@ -399,6 +400,8 @@ class LiveRuntime:
             self.start_error = e
             await self.stop()
             raise
+        finally:
+            self._start_task = None  # started (or failed): a later stop cancels nothing
         self.started_wall = time.time()
         log.info("coolserve running (policy %s, adapters %s)", self.policy.name, self.names)
 
@@ -446,7 +449,9 @@ class LiveRuntime:
             honor_client_priority=self.cfg.priority.honor_client_priority,
         )
         try:
-            self._proxy_server = await ServerHandle(self._proxy_app, p.host, p.port).start()
+            self._proxy_server = await ServerHandle(
+                self._proxy_app, p.host, p.port, drain_timeout_s=p.drain_timeout_s
+            ).start()
         except OSError as e:
             raise StartupError("proxy", f"cannot listen on {p.host}:{p.port}: {e.strerror}") from e
         self.proxy_url = self._proxy_server.url
@@ -462,6 +467,12 @@ class LiveRuntime:
             ttft_s=rec.ttft_s,
         )
 
+    def hurry(self) -> None:
+        """Stop without waiting for the proxy's requests in flight (a second signal)."""
+        self._hurried = True
+        if self._proxy_server is not None:
+            self._proxy_server.hurry()
+
     async def stop(self) -> dict[str, Any]:
         """Stop everything (idempotent); returns what was restored and what failed."""
         if self.stopped:
@@ -474,8 +485,10 @@ class LiveRuntime:
             with contextlib.suppress(asyncio.CancelledError, Exception):  # skips the lifespan's
                 await starting
         if self._proxy_server is not None:
+            # graceful: no new connections, the requests in flight finish on the pools (which
+            # stay up until below) for up to proxy.drain_timeout_s, or until hurry()
             with contextlib.suppress(Exception):
-                await self._proxy_server.stop(force=True)
+                await self._proxy_server.stop(force=self._hurried)
         if self._proxy_app is not None:
             with contextlib.suppress(Exception):
                 await self._proxy_app.shutdown()

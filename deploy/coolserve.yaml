@@ -126,6 +126,7 @@ proxy:
   max_body_bytes: 4194304
   upstream_timeout_s: 600.0
   retry_after_s: 5          # Retry-After of a 503 when no pool is ready
+  drain_timeout_s: 60.0     # at stop: requests in flight get this long to finish (systemd: 120 s)
 
 # --- forecaster: token demand for sizing and the TP window --------------------------------------
 forecaster:

@@ -208,6 +208,30 @@ def test_a_cooling_decision_under_an_override_logs_the_proposal_and_why(live):
         c.delete("/overrides")
 
 
+def test_a_servers_override_resizes_at_once_and_its_clearing_too(live):
+    """It waited for the next sizing period (30 min), and was ignored before a forecast."""
+    rt, c = live
+    d = rt.daemon
+
+    def last_sizing() -> dict:
+        return c.get("/decisions", params={"layer": "sizing", "n": 1}).json()["decisions"][0]
+
+    before = len(d.decisions.tail("sizing", 10_000))
+    assert c.put("/overrides", json={"servers": 1}).status_code == 200
+    for _ in range(200):
+        if len(d.decisions.tail("sizing", 10_000)) > before:
+            break
+        time.sleep(0.01)
+    rec = last_sizing()
+    assert rec["output"]["n_servers"] == 1 and "operator override: 1 servers" in rec["reason"]
+    assert c.delete("/overrides/servers").status_code == 200
+    for _ in range(200):
+        if "operator override" not in last_sizing()["reason"]:
+            break
+        time.sleep(0.01)
+    assert "operator override" not in last_sizing()["reason"]
+
+
 def test_safe_mode_outranks_cooling_override(live):
     rt, c = live
     d = rt.daemon
@@ -629,3 +653,45 @@ def test_safe_mode_outranks_a_clock_override(live):
         d.status.safe_mode = False
         c.delete("/overrides")
     assert d._decide_clock(8, JobClass.L, 0.0) == d.dvfs.clock_for(8, JobClass.L, 0.0)
+
+
+async def _stream(session, url: str, model: str, max_tokens: int) -> tuple[int, bool]:
+    """(status, whether the stream ended with [DONE] and no error event)."""
+    body = {"model": model, "prompt": "hi", "max_tokens": max_tokens, "stream": True}
+    try:
+        async with session.post(url + "/v1/completions", json=body) as r:
+            text = (await r.read()).decode()
+            return r.status, text.rstrip().endswith("data: [DONE]") and '"error"' not in text
+    except Exception:  # cut at the TCP level
+        return -1, False
+
+
+def test_a_stop_lets_the_requests_in_flight_finish_and_a_hurry_cuts_them():
+    """SIGTERM under load failed every request in flight: the proxy was stopped forced and its
+    upstream session closed under the handlers (audit: 100 of 100 failed)."""
+    import asyncio
+
+    import aiohttp
+
+    async def run(hurry: bool) -> tuple[list, float]:
+        cfg = config_from_mapping({**CFG, "proxy": {"port": _free_port(), "drain_timeout_s": 30}})
+        comp = compose(cfg)
+        rt = LiveRuntime(comp.cfg, policy_by_name("coolserve"), comp, forecast=_forecast)
+        await rt.start()
+        model = cfg.serving.served_model_name
+        async with aiohttp.ClientSession() as s:
+            tasks = [asyncio.create_task(_stream(s, rt.proxy_url, model, 40)) for _ in range(12)]
+            await asyncio.sleep(0.3)  # the streams are under way
+            t0 = time.monotonic()
+            stop = asyncio.create_task(rt.stop())
+            if hurry:
+                await asyncio.sleep(0.05)
+                rt.hurry()
+            results = await asyncio.gather(*tasks)
+            await stop
+            return results, time.monotonic() - t0
+
+    results, _ = asyncio.run(run(hurry=False))
+    assert results == [(200, True)] * 12
+    results, took_s = asyncio.run(run(hurry=True))
+    assert not all(ok for _, ok in results) and took_s < 5.0

@@ -46,3 +46,25 @@ def test_queue_guard_reads_the_rate_over_the_span_observed(tmp_path):
     sizing = list(read_decisions(log, "sizing"))
     assert sizing[0]["output"]["n_servers"] == 1
     assert sizing[1]["t_s"] <= 30.0 and sizing[1]["output"]["n_servers"] >= 8
+
+
+def test_a_servers_override_wins_before_any_forecast_exists():
+    """The no-forecast branch returned every server whatever the operator had set."""
+    import asyncio
+    import math
+
+    from daemon.compose import compose
+    from daemon.config import config_from_mapping
+    from daemon.core.sizing_layer import decide_servers
+    from tests.runtimes import dry_runtime
+
+    comp = compose(config_from_mapping({"plant": {"rack": {"n_servers": 4}}}), dry_run=True)
+    try:
+        d = dry_runtime(comp, tokens_per_s=math.inf).daemon  # forecast: unknown
+        assert decide_servers(d) == 4
+        d.overrides.servers = 2
+        assert decide_servers(d) == 2
+        rec = d.decisions.last("sizing")
+        assert rec.output["n_servers"] == 2 and "operator override: 2 servers" in rec.reason
+    finally:
+        asyncio.run(comp.aclose())

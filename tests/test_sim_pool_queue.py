@@ -203,3 +203,31 @@ async def test_sim_pools_take_the_configured_base_port_and_free_their_slot() -> 
                 await be.start_pool(PoolSpec("d", 2, (4, 5), 0))
     finally:
         await be.close()
+
+
+def test_a_drained_pool_stops_without_leaving_its_lifespan_task_pending(caplog) -> None:
+    """Each stop forced uvicorn out, so the app's lifespan task was left pending: 'Task was
+    destroyed but it is pending!' and a GeneratorExit traceback at every pool stop (audit)."""
+    import gc
+    import logging
+
+    from adapters.serving.base import PoolSpec
+    from adapters.serving.sim_server import SimServerBackend
+
+    async def main() -> None:
+        be = SimServerBackend("m", timing_for=lambda spec: FixedTiming(0.0, 0.001))
+        for i in range(2):
+            st = await be.start_pool(PoolSpec(f"p{i}", 2, (0, 1), 0))
+            await be.wait_ready(f"p{i}", 5.0)
+            async with aiohttp.ClientSession() as s:
+                body = {"model": "m", "prompt": "x", "max_tokens": 3}
+                async with s.post(st.base_url + "/v1/completions", json=body) as r:
+                    assert r.status == 200
+            await be.drain_and_stop(f"p{i}", 2.0)
+            gc.collect()
+
+    with caplog.at_level(logging.ERROR):
+        asyncio.run(main())
+        gc.collect()
+    assert not [r for r in caplog.records if "destroyed but it is pending" in r.getMessage()]
+    assert not [r for r in caplog.records if "lifespan" in r.getMessage()]

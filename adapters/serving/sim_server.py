@@ -572,7 +572,9 @@ class SimServerBackend(ServingBackend):
         task = self._tasks.pop(pool_id)
         if not task.done():
             task.cancel()
-        await self._handles.pop(pool_id).stop(force=True)
+        # drained: a graceful stop (it ends the app's lifespan; a forced one left that task
+        # pending, "Task was destroyed but it is pending!" at every pool stop); else forced
+        await self._handles.pop(pool_id).stop(force=app.counters.running > 0)
         if self.busy_to is not None:
             self.busy_to(self._status[pool_id].spec, 0.0)
         self._set(pool_id, PoolState.STOPPED)

@@ -28,7 +28,8 @@ EFFECT = {
     "supply_c": _COOLING_EFFECT,
     "airflow_m3s": _COOLING_EFFECT,
     "clock_mhz": "jobs admitted from now on (snapped down to a supported clock)",
-    "servers": "next sizing period (sizing.period_s), only when the policy sizes by forecast",
+    "servers": "at once (a sizing decision, then the TP window), only when the policy sizes "
+    "by forecast",
 }
 
 
@@ -115,6 +116,8 @@ def apply_overrides(daemon: Daemon, values: dict[str, Any], reason: str) -> None
     for name, value in values.items():
         setattr(daemon.overrides, name, value)
     after = current(daemon)
+    if after["servers"] != before["servers"]:
+        daemon.resize_now()  # the operator expects the rack to follow now, not in 30 min
     clock = daemon.clock
     try:
         now, wall = clock.now_s(), clock.wall_time()

@@ -122,6 +122,7 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
     loop = asyncio.get_running_loop()
     n_signals = 0
     server: Any = None
+    runtime: Any = None
 
     def on_signal(signum: int) -> None:
         nonlocal n_signals
@@ -130,12 +131,14 @@ async def _serve(args: argparse.Namespace, comp: Any, policy: Any, sock: Any) ->
         sys.stderr.write(f"coolserve: {name}: stopping, restoring clocks and cooling\n")
         if server is not None:
             server.should_exit = True
-            if n_signals > 1:
+            if n_signals > 1:  # also stop waiting for the proxy's requests in flight
                 server.force_exit = True
+                if runtime is not None:
+                    runtime.hurry()
 
-    def adopt(s: Any) -> None:
-        nonlocal server
-        server = s
+    def adopt(s: Any, rt: Any) -> None:
+        nonlocal server, runtime
+        server, runtime = s, rt
 
     for sig in _STOP_SIGNALS:
         loop.add_signal_handler(sig, on_signal, sig)
@@ -152,10 +155,10 @@ async def _serve_until_stopped(
     policy: Any,
     sock: Any,
     signals: Callable[[], int],
-    on_server: Callable[[Any], None],
+    on_server: Callable[[Any, Any], None],
 ) -> dict[str, Any]:
     """Build the runtime and serve it until a stop signal (``signals()``: how many so far;
-    ``on_server`` hands the uvicorn server to the signal handler)."""
+    ``on_server`` hands the uvicorn server and the runtime to the signal handler)."""
     import uvicorn
 
     from daemon.api import create_api
@@ -211,7 +214,7 @@ async def _serve_until_stopped(
         )
     )
     server.capture_signals = contextlib.nullcontext  # type: ignore[method-assign]
-    on_server(server)
+    on_server(server, runtime)
     if signals():  # a stop asked for while the runtime was built: start, then stop at once
         server.should_exit = True
     try:

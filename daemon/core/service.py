@@ -441,12 +441,24 @@ class Daemon:
         period = self.cfg.sizing.period_s
         while True:
             await self.clock.sleep_until((math.floor(self.clock.now_s() / period) + 1) * period)
-            n = self._size()
-            grow = n > sum(self.active_servers)
-            self._set_active_servers(n)
-            if grow:
-                await self.clock.sleep(self.server_wake_s)
-            await self._window()
+            await self._resize()
+
+    async def _resize(self) -> None:
+        """One sizing decision, the servers set, then the TP window for them."""
+        n = self._size()
+        grow = n > sum(self.active_servers)
+        self._set_active_servers(n)
+        if grow:
+            await self.clock.sleep(self.server_wake_s)
+        await self._window()
+
+    def resize_now(self) -> bool:
+        """Re-size at once (an operator changed the servers override), not at the next
+        sizing period; False when the policy does not size by forecast."""
+        if self.policy.sizing != "forecast" or not self.status.started:
+            return False
+        self._spawn("sizing", self._resize)
+        return True
 
     # --- TP window (5 min) -----------------------------------------------------------------
     async def _window_loop(self) -> None:

@@ -4,7 +4,8 @@ Demand is the forecast over the next period, never less than what the last perio
 served (:meth:`Daemon.demand_tokens`), held up for ``sizing.scale_in_stabilization_s`` by the
 scale-in stabiliser; the pure decision is :func:`daemon.controllers.sizing.size_cluster` against
 the TP8 pool capacity (or, without a TP8 profile, the largest whole-server mix of the profiled
-TP degrees). No forecast yet means every server on; an operator override wins within the rack.
+TP degrees). No forecast yet means every server on; an operator override wins within the rack
+(also before a forecast exists), and a change of it re-sizes at once (``Daemon.resize_now``).
 """
 
 from __future__ import annotations
@@ -36,13 +37,17 @@ def decide_servers(d: Daemon, initial: bool = False) -> int:
     tokens, source = d.forecast(now, period)
     d.status.forecast_source = source
     if not math.isfinite(tokens):
+        n, why = d.n_servers, "no forecast yet: all servers on"
+        if d.overrides.servers is not None:  # the operator's number is no guess: it wins
+            n = max(1, min(d.n_servers, d.overrides.servers))
+            why = f"no forecast yet; operator override: {n} servers"
         d._record(
             "sizing",
             {"forecast_tokens": None, "source": source},
-            {"n_servers": d.n_servers},
-            reason="no forecast yet: all servers on",
+            {"n_servers": n, "gpu_budget": n * d.gpus_per_server},
+            reason=why,
         )
-        return d.n_servers
+        return n
     c8 = server_capacity_tokens(d, period)
     own = d.demand_tokens(now, period, tokens)
     planned, held = d.sizing_scale_in.plan(now, own)
@@ -57,9 +62,10 @@ def decide_servers(d: Daemon, initial: bool = False) -> int:
         current_servers=sum(d.active_servers) if not initial else None,
         hysteresis_frac=s.scale_down_hysteresis_frac,
     )
-    n = dec.n_servers
+    n, reason = dec.n_servers, dec.reason + held
     if d.overrides.servers is not None:
         n = max(1, min(d.n_servers, d.overrides.servers))
+        reason = f"operator override: {n} servers (sizing alone: {dec.n_servers}; {reason})"
     d._record(
         "sizing",
         {
@@ -71,6 +77,6 @@ def decide_servers(d: Daemon, initial: bool = False) -> int:
         },
         {"n_servers": n, "gpu_budget": n * d.gpus_per_server},
         solve_ms=(time.perf_counter() - t0) * 1e3,
-        reason=dec.reason + held,
+        reason=reason,
     )
     return n

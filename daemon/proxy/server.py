@@ -42,12 +42,15 @@ def run(app: Any, host: str, port: int, log_level: str = "warning") -> None:
 class ServerHandle:
     """An app served inside the running event loop (tests, the daemon's composition root)."""
 
-    def __init__(self, app: Any, host: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(
+        self, app: Any, host: str = "127.0.0.1", port: int = 0, drain_timeout_s: float = 2.0
+    ) -> None:
+        """``drain_timeout_s``: how long a graceful :meth:`stop` waits for open requests."""
         self.app = app
         self._sock = bind_socket(host, port)
         self.host, self.port = self._sock.getsockname()[:2]
         self.url = f"http://{self.host}:{self.port}"
-        self._server = uvicorn.Server(_config(app, timeout_graceful_shutdown=2))
+        self._server = uvicorn.Server(_config(app, timeout_graceful_shutdown=drain_timeout_s))
         self._server.capture_signals = contextlib.nullcontext  # type: ignore[method-assign]
         self._task: asyncio.Task | None = None
 
@@ -68,12 +71,23 @@ class ServerHandle:
                 self._sock.close()
             return
         self._server.should_exit = True
-        self._server.force_exit = force
+        self._server.force_exit = self._server.force_exit or force
         with contextlib.suppress(asyncio.CancelledError):
             await self._task
         self._task = None
+        if self._server.force_exit:  # uvicorn leaves open requests running: end them now
+            state = self._server.server_state
+            for t in list(state.tasks):
+                t.cancel()
+            for conn in list(state.connections):
+                with contextlib.suppress(Exception):
+                    conn.transport.close()
         with contextlib.suppress(OSError):
             self._sock.close()
+
+    def hurry(self) -> None:
+        """Cut a graceful stop in progress short (open requests are dropped)."""
+        self._server.force_exit = True
 
     async def __aenter__(self) -> ServerHandle:
         return await self.start()
