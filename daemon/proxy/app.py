@@ -62,6 +62,23 @@ _CONNECT_ERRORS = (aiohttp.ClientConnectorError,)
 _DROPPED_ERRORS = (*_CONN_ERRORS, aiohttp.ClientPayloadError)  # a connection that was up broke
 
 
+# A body over proxy.max_body_bytes is read on and thrown away (up to this much more) before the
+# 413 goes out: a client that sends its whole body before reading the answer (aiohttp, chunked
+# curl) otherwise sees the connection reset, or the status without its body.
+_DISCARD_BYTES = 64 * 1024 * 1024
+
+
+async def _discard_body(receive: Callable, last: dict[str, Any] | None, budget: int) -> None:
+    """Receive and drop the rest of a request body (``last``: the message read last, if any),
+    at most ``budget`` bytes; stops at its end or a disconnect."""
+    msg = last
+    while budget > 0 and (msg is None or msg.get("more_body", False)):
+        msg = await receive()
+        if msg["type"] == "http.disconnect":
+            return
+        budget -= len(msg.get("body", b""))
+
+
 class _UpstreamStatus(Exception):
     """An upstream 5xx before the first byte (retried once)."""
 
@@ -263,6 +280,7 @@ class ProxyApp:
                 except ValueError:
                     raise ProxyError(400, "invalid Content-Length", "BadRequestError") from None
                 if declared > limit:
+                    await _discard_body(receive, None, _DISCARD_BYTES)
                     raise too_large(limit)
                 break
         msg = await receive()
@@ -277,6 +295,7 @@ class ProxyApp:
             if msg["type"] == "http.disconnect":
                 raise asyncio.CancelledError
             if size > limit:
+                await _discard_body(receive, msg, _DISCARD_BYTES)
                 raise too_large(limit)
             if not msg.get("more_body", False):
                 return b"".join(parts)
