@@ -217,3 +217,33 @@ def test_sub_step_model_answers_short_horizons(tmp_path: Path) -> None:
         ForecasterConfig(use_default_model=False, step_s=1000.0, substep_model_path=str(path))
     )
     assert bad.substep is None and "must divide" in bad.substep_note
+
+
+@pytest.mark.parametrize("exc", [FloatingPointError, IndexError, MemoryError])
+def test_a_model_that_raises_anything_falls_back_and_says_so(tmp_path: Path, exc) -> None:
+    """Only ValueError/RuntimeError were caught: others escaped into the sizing and TP loops."""
+    cfg = ForecasterConfig(model_path=str(_saved(tmp_path)), lookback_steps=8)
+    fc = Forecaster.from_config(cfg)
+    assert fc.model is not None
+
+    def boom(*a, **k):
+        raise exc("model blew up")
+
+    fc.model.predict_log_ratio = boom  # type: ignore[method-assign]
+    feed(fc, list(1000.0 + 50.0 * np.arange(20)))
+    f = fc.forecast_tokens(1800.0)
+    assert f.source == "ridge" and f"lstm raised {exc.__name__}: model blew up" in f.reason
+    assert np.isfinite(f.total_tokens)
+
+
+@pytest.mark.parametrize(("field", "value"), [("step_s", None), ("features", None)])
+def test_malformed_model_metadata_is_refused_not_a_crash(tmp_path: Path, field, value) -> None:
+    path = _saved(tmp_path)
+    meta_path = path if path.suffix == ".json" else path.with_suffix(".json")
+    meta = json.loads(meta_path.read_text())
+    meta[field] = value
+    meta_path.write_text(json.dumps(meta))
+    fc = Forecaster.from_config(ForecasterConfig(model_path=str(path)))
+    assert fc.model is None and "model refused" in fc.status(0.0)["reason"]
+    with pytest.raises(ModelFileError):
+        Forecaster.from_config(ForecasterConfig(model_path=str(path)), strict=True)

@@ -501,3 +501,28 @@ async def test_disconnect_during_classification_sends_nothing_upstream(stack):
     await asyncio.sleep(0.5)
     assert a.counters.requests_total == 0 and stack.records == []
     assert stack.app.active == 0 and stack.router.in_flight("a") == 0
+
+
+async def test_a_classifier_that_does_not_answer_is_answered_for_by_the_length_rule(stack):
+    """A wedged classifier thread held every request forever (audit: 0 of 3 answered)."""
+    import threading
+
+    gate = threading.Event()
+
+    class Wedged:
+        async def classify(self, req):
+            await asyncio.get_running_loop().run_in_executor(None, gate.wait, 30)
+            raise AssertionError("never answers in time")
+
+    a = await stack.add_pool("a")
+    await stack.start_proxy(classifier=Wedged(), classify_timeout_s=0.2)
+    body = {"model": MODEL, "prompt": "x", "max_tokens": 300}
+    try:
+        results = await asyncio.gather(
+            *(_post(stack.proxy_url + "/v1/completions", body) for _ in range(3))
+        )
+        assert [st for st, _, _ in results] == [200, 200, 200]
+        assert a.counters.requests_total == 3 and stack.app.classify_timeouts == 3
+        assert {r.job_class for r in stack.records} == {JobClass.M}  # max_tokens 300: M
+    finally:
+        gate.set()

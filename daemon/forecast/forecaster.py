@@ -128,7 +128,9 @@ class Forecaster:
         self._ridge_key: tuple[int, int] | None = None
         self._last: tuple[Source, str] | None = None
         self._recent: list[tuple[float, float, float]] = []  # (t_start_s, duration_s, tokens)
-        self._lstm_memo: dict[tuple[int, int, int], list[float] | None] = {}
+        # (roll-out or None, the model's error if it raised) per history and horizon
+        self._lstm_memo: dict[tuple[int, int, int], tuple[list[float] | None, str | None]] = {}
+        self._model_error: str | None = None
         self.substep: Forecaster | None = None  # finer-step model for horizons < step_s
         self.substep_note = "no sub-step model configured"
         # A model with a finer input step reads its window from buckets at that step.
@@ -152,9 +154,17 @@ class Forecaster:
         try:
             if not model_paths(path)[0].exists():
                 raise ModelFileError(f"forecast model {model_paths(path)[0]} not found")
-            model, _ = load_runtime_model(
-                path, cfg.step_s, cfg.lookback_steps, tuple(cfg.features), cfg.input_step_s
-            )
+            try:
+                model, _ = load_runtime_model(
+                    path, cfg.step_s, cfg.lookback_steps, tuple(cfg.features), cfg.input_step_s
+                )
+            except (KeyError, TypeError, ValueError, AttributeError) as e:  # malformed metadata
+                if isinstance(e, ModelFileError):
+                    raise
+                raise ModelFileError(
+                    f"forecast model {model_paths(path)[0]}: malformed metadata "
+                    f"({type(e).__name__}: {e})"
+                ) from e
         except ModelFileError as e:
             if strict:
                 raise
@@ -371,8 +381,9 @@ class Forecaster:
             if key not in memo:
                 if len(memo) > 64:
                     memo.clear()
-                memo[key] = self._lstm_rollout(lk0, lctx, lgen, lgap, n_ahead)
-            out = memo[key]
+                self._model_error = None
+                memo[key] = (self._lstm_rollout(lk0, lctx, lgen, lgap, n_ahead), self._model_error)
+            out, err = memo[key]
             if out is not None:
                 why = f"lstm ({self.model_note}; {l_valid} {unit} of history)"
                 blend = self.model.blend if cfg.ridge_blend else None
@@ -380,7 +391,9 @@ class Forecaster:
                     hist = (lk0, lctx + lgen, lgap) if blend.fine else (k0, ctx + gen, gap)
                     out, why = self._blend(blend, out, why, *hist, n_ahead)
                 return out, "lstm", why
-            reasons.append("lstm output was not finite and non-negative")
+            reasons.append(
+                f"lstm raised {err}" if err else "lstm output was not finite and non-negative"
+            )
         if cfg.fallback == "ridge":
             if n_valid >= cfg.ridge_min_history_steps:
                 out = self._ridge_rollout(k0, ctx + gen, gap, n_ahead)
@@ -422,11 +435,16 @@ class Forecaster:
         if len(gap) < need:
             return lstm, why + f", ridge blend waits for {need} {unit} of history (have {len(gap)})"
         step, sub = (self._in_step_s, self._sub) if blend.fine else (None, 1)
-        r = self._rollout(blend.ridge, k0, total, gap, n_ahead, step, sub)
-        if r is None:
-            return lstm, why + ", ridge blend skipped (ridge output not finite)"
+        try:
+            r = self._rollout(blend.ridge, k0, total, gap, n_ahead, step, sub)
+            if r is None:
+                return lstm, why + ", ridge blend skipped (ridge output not finite)"
+            out = [float(v) for v in blend.combine(lstm, r)]
+        except Exception as e:  # the LSTM's forecast stands
+            return lstm, why + f", ridge blend skipped ({type(e).__name__}: {e})"
+        if not all(math.isfinite(v) and v >= 0 for v in out):
+            return lstm, why + ", ridge blend skipped (blend not finite)"
         kind = "fine seasonal " if blend.fine else "seasonal " if blend.ridge.season_steps else ""
-        out = [float(v) for v in blend.combine(lstm, r)]
         return out, why + f", blended with the model's {kind}ridge AR (weight {blend.weight:g})"
 
     def _partial_rate(self, now: float) -> float | None:
@@ -465,7 +483,9 @@ class Forecaster:
                 each = np.log1p(np.expm1(nxt) / sub)
                 filled = np.vstack([filled, np.repeat(each[None, :], sub, axis=0)])
                 g = np.append(g, np.zeros(sub, dtype=bool))
-        except (ValueError, RuntimeError):
+        except Exception as e:  # any model failure: the next forecaster in the chain answers
+            self._model_error = f"{type(e).__name__}: {e}"
+            log.warning("forecast: the LSTM failed (%s); falling back", self._model_error)
             return None
         if any(v < 0 or not math.isfinite(v) for v in out):
             return None
@@ -491,7 +511,11 @@ class Forecaster:
                 self._ridge_key = key
         except (ValueError, np.linalg.LinAlgError):
             return None
-        return self._rollout(self._ridge, k0, total, gap, n_ahead)
+        try:
+            return self._rollout(self._ridge, k0, total, gap, n_ahead)
+        except Exception as e:  # persistence answers
+            log.warning("forecast: the ridge fallback failed (%s: %s)", type(e).__name__, e)
+            return None
 
     def _rollout(
         self,

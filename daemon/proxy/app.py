@@ -156,12 +156,19 @@ class ProxyApp:
         retry_after_s: int = 5,
         progress_every: int = 16,
         honor_client_priority: bool = True,
+        classify_timeout_s: float = 1.0,
+        expected_gen_tokens: int = 128,
         now_s: Callable[[], float] = time.monotonic,
     ) -> None:
         self.router = router
         self.models = tuple(models)
         self._model_set = frozenset(self.models)
         self.classifier: RequestClassifier = classifier or LengthClassifier()
+        # A classifier that does not answer within classify_timeout_s (a wedged worker thread)
+        # is answered for by the length rule: classification never holds a request up.
+        self.classify_timeout_s = classify_timeout_s
+        self._length_rule = LengthClassifier(expected_gen_tokens=expected_gen_tokens)
+        self.classify_timeouts = 0
         self.recorder = recorder
         self.max_body_bytes = max_body_bytes
         self.upstream_timeout_s = upstream_timeout_s
@@ -319,17 +326,16 @@ class ProxyApp:
         st: _State | None = None
         watcher = asyncio.ensure_future(self._watch(receive, asyncio.current_task(), conn))
         try:
-            pred = await self.classifier.classify(
-                ClassifyRequest(
-                    endpoint,
-                    req.model,
-                    req.prompt_text,
-                    req.prompt_tokens_est,
-                    req.max_tokens,
-                    req.client_id,
-                    req.body,
-                )
+            creq = ClassifyRequest(
+                endpoint,
+                req.model,
+                req.prompt_text,
+                req.prompt_tokens_est,
+                req.max_tokens,
+                req.client_id,
+                req.body,
             )
+            pred = await self._classify(creq)
             job = JobInfo(
                 job_id=f"{self._id_prefix}-{next(self._ids)}",
                 model=req.model,
@@ -608,6 +614,24 @@ class ProxyApp:
                     log.exception("proxy: classifier.observe failed")
         self._record(st, ok)
 
+    async def _classify(self, creq: ClassifyRequest) -> Any:
+        """The classifier's prediction, or the length rule's when it takes longer than
+        ``classify_timeout_s`` (counted in ``classify_timeouts``, logged at the 1st, 10th,
+        100th ... time)."""
+        try:
+            return await asyncio.wait_for(self.classifier.classify(creq), self.classify_timeout_s)
+        except TimeoutError:
+            self.classify_timeouts += 1
+            n = self.classify_timeouts
+            if n & (n - 1) == 0 or n % 1000 == 0:
+                log.warning(
+                    "proxy: the classifier did not answer within %g s (%d times so far); the "
+                    "length rule classifies meanwhile",
+                    self.classify_timeout_s,
+                    n,
+                )
+            return self._length_rule.predict(creq)
+
     def _tokens(self, st: _State) -> tuple[int, int]:
         p = _int(st.usage, "prompt_tokens")
         g = _int(st.usage, "completion_tokens")
@@ -672,7 +696,13 @@ def create_app(
         kwargs.setdefault("max_body_bytes", config.max_body_bytes)
         kwargs.setdefault("upstream_timeout_s", config.upstream_timeout_s)
         kwargs.setdefault("retry_after_s", config.retry_after_s)
-        for name in ("connect_timeout_s", "upstream_keepalive_s", "progress_every"):
+        for name in (
+            "connect_timeout_s",
+            "upstream_keepalive_s",
+            "progress_every",
+            "classify_timeout_s",
+            "expected_gen_tokens",
+        ):
             if hasattr(config, name):
                 kwargs.setdefault(name, getattr(config, name))
         if classifier is None and hasattr(config, "expected_gen_tokens"):
