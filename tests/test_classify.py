@@ -450,3 +450,16 @@ def test_cli_eval_flags_and_bad_model_file(tmp_path, capsys):
         bad.write_bytes(body)
         assert main(["classifier", "eval", "--data", str(data), "--model", str(bad)]) == 2
         assert f"classifier model file {bad}" in capsys.readouterr().err
+
+
+def test_client_history_keeps_a_long_client_id_as_its_digest():
+    from daemon.classify.client_history import ClientHistory
+
+    h = ClientHistory()
+    huge = "u" * 1_000_000  # the OpenAI user field, as large as a request body
+    h.observe(huge, 500)
+    assert h.counts(huge)[2] == 1.0 and len(h) == 1
+    (key,) = h._counts
+    assert key.startswith("sha256:") and len(key) < 80
+    h.observe("alice", 5)
+    assert "alice" in h._counts

@@ -430,8 +430,13 @@ async def test_completed_requests_feed_the_classifier_history(stack):
     st, _, _ = await _post(stack.proxy_url + "/v1/completions", body)
     assert st == 200
     assert spy.requests[0].client_id == "alice" and spy.requests[0].body["max_tokens"] == 7
-    assert spy.observed == [("alice", 7)]
+    # cut at max_tokens: its true length is unknown, so it is not learned (a client that caps
+    # its replies was learned as short, and its long jobs got low clocks)
+    assert spy.observed == []
     assert stack.records[-1].predicted_class == JobClass.L == stack.records[-1].job_class
+    del body["max_tokens"]  # the pool's own end (16 tokens): learned
+    st, _, _ = await _post(stack.proxy_url + "/v1/completions", body)
+    assert st == 200 and spy.observed == [("alice", 16)]
 
 
 async def test_sim_backend_from_config_uses_the_serving_model():

@@ -16,12 +16,23 @@ least recently seen dropped first.
 
 from __future__ import annotations
 
+import hashlib
 import threading
 from collections import OrderedDict
 
 import numpy as np
 
 from daemon.job_classes import DEFAULT_THRESHOLDS, ClassThresholds, generated_class
+
+_MAX_ID_CHARS = 128  # a longer client id is kept as its SHA-256 (memory per client bounded)
+
+
+def _key(client_id: str) -> str:
+    """The history key of a client id: itself, or its digest when it is long (the OpenAI
+    ``user`` field may be megabytes: 10,000 such clients were tens of GB)."""
+    if len(client_id) <= _MAX_ID_CHARS:
+        return client_id
+    return "sha256:" + hashlib.sha256(client_id.encode("utf-8", "surrogatepass")).hexdigest()
 
 
 class ClientHistory:
@@ -46,6 +57,7 @@ class ClientHistory:
     def observe(self, client_id: str, generated_tokens: int) -> None:
         """Record one finished response of ``generated_tokens`` tokens for ``client_id``."""
         k = int(generated_class(int(generated_tokens), self.thresholds))
+        client_id = _key(client_id)
         with self._lock:
             c = self._counts.pop(client_id, None)
             c = np.zeros(3) if c is None else c * self.decay
@@ -55,6 +67,7 @@ class ClientHistory:
                 self._counts.popitem(last=False)
 
     def counts(self, client_id: str) -> np.ndarray:
+        client_id = _key(client_id)
         with self._lock:
             c = self._counts.get(client_id)
             return np.zeros(3) if c is None else c.copy()

@@ -605,7 +605,8 @@ class ProxyApp:
         if st.admitted:
             st.admitted = False
             self.router.finish(st.job.job_id, self._now_s(), prompt, gen, ok)
-        if ok and st.req.client_id is not None and st.usage is not None:
+        cut = st.req.max_tokens is not None and gen >= st.req.max_tokens  # true length unknown
+        if ok and st.req.client_id is not None and st.usage is not None and not cut:
             observe = getattr(self.classifier, "observe", None)
             if observe is not None:
                 try:
