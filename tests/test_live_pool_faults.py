@@ -149,3 +149,28 @@ def test_a_pool_that_fails_to_start_is_stopped_and_the_old_pool_keeps_serving(
     assert start.output == {"started": False, "stopped": True} and "out of memory" in start.reason
     assert abort.output == {"aborted_steps": [f"drain_stop {old_id}"]}
     assert abort.reason == "a pool failed to start: the rest of the plan is not run"
+
+
+def test_a_drain_waits_for_jobs_admitted_but_not_yet_at_the_server() -> None:
+    """The server's own drain sees only the requests that reached it: a job between the
+    proxy's admission and its connection found its pool stopped (the proxy retried it)."""
+    from daemon.job_classes import JobClass
+    from daemon.proxy.router import JobInfo
+
+    async def body(rt: LiveRuntime):
+        d = rt.daemon
+        router = DaemonJobRouter(d)
+        pid = _in_service(rt)[0]
+        job = JobInfo("r1", "m", "completions", False, 10, 5, JobClass.S, (1.0, 0.0, 0.0), 0.0)
+        adm = router.admit(job)
+        if adm.pool_id != pid:  # admit chose another pool: drain that one
+            pid = adm.pool_id
+        drain = asyncio.create_task(d.switcher.drain_stop(pid))
+        await asyncio.sleep(0.3)
+        waited = not drain.done() and pid in {s.spec.pool_id for s in d.a.serving.pools()}
+        router.finish("r1", 0.0, 10, 5, ok=True)
+        await asyncio.wait_for(drain, 5.0)
+        return waited, pid in d.jobs.pools
+
+    waited, still_there = _run(body)
+    assert waited and not still_there

@@ -108,8 +108,11 @@ class PoolSwitcher:
         d = self.d
         self.in_service.discard(pool_id)
         d.jobs.set_draining(pool_id)
+        timeout_s = d.cfg.serving.drain_timeout_s
+        if not d.clock.virtual:  # live: also the jobs admitted but not yet at the server
+            timeout_s = await self._wait_admitted(pool_id, timeout_s)
         try:
-            await d.a.serving.drain_and_stop(pool_id, d.cfg.serving.drain_timeout_s)
+            await d.a.serving.drain_and_stop(pool_id, timeout_s)
         except ServingError as e:
             d._record(
                 "switch", {"pool": pool_id}, {"stopped": False}, feasible=False, reason=str(e)
@@ -119,6 +122,17 @@ class PoolSwitcher:
         d.jobs.remove_pool(pool_id)
         self._lock_clocks(pool.gpu_indices if pool else (), d.min_clock_mhz)
         d._record("switch", {"pool": pool_id}, {"stopped": True})
+
+    async def _wait_admitted(self, pool_id: str, timeout_s: float) -> float:
+        """Wait until no job the daemon admitted to the pool is in flight (a request between
+        the proxy's admission and its connection to the server is invisible to the server's own
+        drain), at most ``timeout_s``; returns the time left for the server's drain."""
+        clock = self.d.clock
+        end = clock.now_s() + timeout_s
+        pool = self.d.jobs.pools.get(pool_id)
+        while pool is not None and pool.in_flight > 0 and clock.now_s() < end:
+            await clock.sleep(0.05)
+        return max(0.0, end - clock.now_s())
 
     def on_pool_state(self, status: PoolStatus) -> None:
         """A pool in service crashed, restarts or recovered (the backend's report): out of
