@@ -163,6 +163,7 @@ def _err(body: bytes) -> dict:
         (b'{"model": "tiny", "prompt": 5}', 400, "BadRequestError"),
         (b'{"model": "tiny", "prompt": "x", "stream": "yes"}', 400, "BadRequestError"),
         (b'{"model": "tiny", "prompt": "x", "max_tokens": -1}', 400, "BadRequestError"),
+        (b'{"model": "tiny", "prompt": "x", "max_tokens": 5.5}', 400, "BadRequestError"),
         (b'{"model": "other", "prompt": "x"}', 404, "NotFoundError"),
         (b"\xff\xfe\x00", 400, "BadRequestError"),
         (b"[" * 100_000, 400, "BadRequestError"),
@@ -531,3 +532,11 @@ async def test_a_classifier_that_does_not_answer_is_answered_for_by_the_length_r
         assert {r.job_class for r in stack.records} == {JobClass.M}  # max_tokens 300: M
     finally:
         gate.set()
+
+
+def test_an_integral_float_max_tokens_is_taken_as_vllm_takes_it():
+    """vLLM's pydantic int field takes 50.0; the proxy answered it with a 400 (audit)."""
+    from daemon.proxy.parse import COMPLETIONS, parse_request
+
+    req = parse_request(b'{"model": "m", "prompt": "x", "max_tokens": 50.0}', COMPLETIONS)
+    assert req.max_tokens == 50 and isinstance(req.max_tokens, int)

@@ -98,6 +98,8 @@ def parse_request(raw: bytes, endpoint: str) -> ParsedRequest:
         raise bad_request("'stream_options' must be an object", param="stream_options")
     wants_usage = bool(opts.get("include_usage")) if opts else False
     key, mt = output_bound_field(body, chat=endpoint == CHAT)
+    if isinstance(mt, float) and mt.is_integer():  # 50.0: vLLM's (pydantic) int field takes it
+        mt = int(mt)
     if mt is not None and (not isinstance(mt, int) or isinstance(mt, bool) or mt < 0):
         raise bad_request(f"'{key}' must be a non-negative integer", param=key)
     if endpoint == CHAT:
