@@ -165,13 +165,14 @@ def _along(args) -> dict:
     """The per-sample steady-state bound along one policy's simulated day."""
     from daemon.classify.confusion import measured_confusion
     from daemon.config import config_from_mapping
-    from daemon.sim.compare import default_workload, load_profile_for, resolve_policies
+    from daemon.profile import profile_for_config
+    from daemon.sim.compare import default_workload, resolve_policies
     from daemon.sim.run import SimOptions, run_policy
     from simplant.thermal import ZonalRack
 
     cfg = config_from_mapping({})
     lim, margin = cfg.limits, cfg.mpc.temp_margin_c
-    profile = load_profile_for(cfg)
+    profile = profile_for_config(cfg)
     work = default_workload(cfg, profile, args.hours, args.seed)
     (policy,) = resolve_policies([args.along], cfg, profile, work.trace)
     seen: list[tuple[np.ndarray, np.ndarray, float]] = []

@@ -51,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from daemon.classify.confusion import measured_confusion
     from daemon.config import load_config
-    from daemon.sim.compare import default_workload, load_profile_for, resolve_policies
+    from daemon.profile import profile_for_config
+    from daemon.sim.compare import default_workload, resolve_policies
     from daemon.sim.run import SimOptions, run_policy
 
     try:
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         pass
 
     cfg = load_config(environ={})
-    profile = load_profile_for(cfg)
+    profile = profile_for_config(cfg)
     t_setup = time.perf_counter()
     work = default_workload(cfg, profile, args.hours, args.seed)
     confusion = measured_confusion(cfg.classifier)

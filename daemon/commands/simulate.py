@@ -50,12 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _check_args(args: argparse.Namespace) -> None:
     """Refuse flag values the run cannot use, naming the flag (before any work)."""
     from daemon.cli import CommandError
-    from simplant.workload import MAX_HOURS
+    from daemon.commands.trace import check_hours_and_seed
 
-    if not 0 < args.hours <= MAX_HOURS:
-        raise CommandError(f"--hours must be > 0 and at most {MAX_HOURS:g}; got {args.hours:g}")
-    if args.seed < 0:
-        raise CommandError(f"--seed must be >= 0; got {args.seed}")
+    check_hours_and_seed(args)
     if args.workers is not None and args.workers < 1:
         raise CommandError(f"--workers must be >= 1; got {args.workers}")
     if args.peak_frac is not None:
@@ -89,10 +86,10 @@ def _report_dir(path: str) -> str:
 def run(args: argparse.Namespace) -> int:
     from daemon.cli import CommandError, print_json
     from daemon.config import load_config
+    from daemon.profile import profile_for_config
     from daemon.sim.compare import (
         Workload,
         default_workload,
-        load_profile_for,
         resolve_policies,
         run_policies,
         summarize,
@@ -100,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     cfg = load_config(args.config)
-    profile = load_profile_for(cfg)
+    profile = profile_for_config(cfg)
     names = (
         list(ALL_NAMES)
         if args.policies == "all"

@@ -68,16 +68,23 @@ def _synth_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start-hour", type=float, default=0.0, help="time of day of the start (h)")
 
 
-def _synth(args: argparse.Namespace) -> Trace:
+def check_hours_and_seed(args: argparse.Namespace) -> None:
+    """``--hours`` in (0, MAX_HOURS] and ``--seed`` >= 0 (a synthetic day's), naming the flag."""
     from daemon.cli import CommandError
     from simplant.workload import MAX_HOURS
 
     if not 0 < args.hours <= MAX_HOURS:
         raise CommandError(f"--hours must be > 0 and at most {MAX_HOURS:g}; got {args.hours:g}")
-    if not 0 < args.peak_tokens_per_s < math.inf:
-        raise CommandError(f"--peak-tokens-per-s must be > 0; got {args.peak_tokens_per_s:g}")
     if args.seed < 0:
         raise CommandError(f"--seed must be >= 0; got {args.seed}")
+
+
+def _synth(args: argparse.Namespace) -> Trace:
+    from daemon.cli import CommandError
+
+    check_hours_and_seed(args)
+    if not 0 < args.peak_tokens_per_s < math.inf:
+        raise CommandError(f"--peak-tokens-per-s must be > 0; got {args.peak_tokens_per_s:g}")
     if not math.isfinite(args.start_hour):
         raise CommandError(f"--start-hour must be finite; got {args.start_hour:g}")
     try:

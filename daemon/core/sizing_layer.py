@@ -29,6 +29,12 @@ def server_capacity_tokens(d: Daemon, period_s: float) -> float:
     return per_s * period_s
 
 
+def _override(d: Daemon) -> int | None:
+    """The operator's servers override, within the rack; None when unset."""
+    o = d.overrides.servers
+    return None if o is None else max(1, min(d.n_servers, o))
+
+
 def decide_servers(d: Daemon, initial: bool = False) -> int:
     """The number of servers to keep on for the next sizing period (a ``sizing`` decision)."""
     now = d.clock.now_s() if d._has_loop() else 0.0
@@ -38,9 +44,8 @@ def decide_servers(d: Daemon, initial: bool = False) -> int:
     d.status.forecast_source = source
     if not math.isfinite(tokens):
         n, why = d.n_servers, "no forecast yet: all servers on"
-        if d.overrides.servers is not None:  # the operator's number is no guess: it wins
-            n = max(1, min(d.n_servers, d.overrides.servers))
-            why = f"no forecast yet; operator override: {n} servers"
+        if (o := _override(d)) is not None:  # the operator's number is no guess: it wins
+            n, why = o, f"no forecast yet; operator override: {o} servers"
         d._record(
             "sizing",
             {"forecast_tokens": None, "source": source},
@@ -63,9 +68,8 @@ def decide_servers(d: Daemon, initial: bool = False) -> int:
         hysteresis_frac=s.scale_down_hysteresis_frac,
     )
     n, reason = dec.n_servers, dec.reason + held
-    if d.overrides.servers is not None:
-        n = max(1, min(d.n_servers, d.overrides.servers))
-        reason = f"operator override: {n} servers (sizing alone: {dec.n_servers}; {reason})"
+    if (o := _override(d)) is not None:
+        n, reason = o, f"operator override: {o} servers (sizing alone: {dec.n_servers}; {reason})"
     d._record(
         "sizing",
         {

@@ -20,7 +20,7 @@ import numpy as np
 
 from daemon.config import CoolserveConfig
 from daemon.core.policy import Policy, policy_by_name
-from daemon.profile import Profile, profile_for_config
+from daemon.profile import Profile
 from daemon.sim.run import PolicyResult, SimOptions, run_policy
 from simplant.traces import Trace
 
@@ -237,8 +237,3 @@ def summarize(results: list[PolicyResult], n_gpus: int) -> dict[str, Any]:
         )
     out["wall_s_by_policy"] = {r.policy: r.wall_s for r in results}
     return out
-
-
-def load_profile_for(cfg: CoolserveConfig) -> Profile:
-    """``dvfs.profile_path``'s profile, or the shipped one (:func:`profile_for_config`)."""
-    return profile_for_config(cfg)
