@@ -324,6 +324,14 @@ class ForecasterConfig(_Section):
     # with the rate observed over the last substep_recent_s (weight 0: uniform split only).
     substep_recent_s: float = Field(600.0, gt=0.0, le=86400.0)
     substep_recent_weight: float = Field(0.75, ge=0.0, le=1.0)
+    # A model forecast more than this factor above or below the last valid step is refused and
+    # the chain answers (ridge fallback, then persistence): windows unlike the training data,
+    # e.g. hours of zeros before traffic resumed. None: no guard (docs/predictors.md).
+    max_step_ratio: float | None = Field(3.0, gt=1.0, le=1e6)
+    # The LSTM (and its blend) is not run on a window holding a valid step more than this
+    # factor below the window's median (an idle period: zero-token steps); persistence answers.
+    # None: no check.
+    max_window_dip: float | None = Field(10.0, gt=1.0, le=1e12)
     # Finer-step model (e.g. 600 s) answering horizons shorter than step_s; its step and
     # lookback come from its file; None: the shipped 10-min model if use_default_model and
     # use_default_substep_model.

@@ -134,6 +134,8 @@ forecaster:
   use_default_model: true
   fallback: ridge           # ridge | persistence
   prior_tokens_per_s: null  # demand assumed before any is observed; null: unknown, all servers on
+  max_window_dip: 10        # the LSTM skips a window with a step 10x below its median (idle)
+  max_step_ratio: 3         # ...and a forecast 3x off the last step; persistence answers
 
 # --- classifier: predicted job class of a request ------------------------------------------------
 classifier:

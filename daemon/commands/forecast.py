@@ -128,6 +128,13 @@ def _settings(args: argparse.Namespace):
     return fc, step_s, features
 
 
+def _scored(fc, series, model, split, inp) -> dict[str, object]:
+    """``evaluate`` under the configured plausibility guard, as the daemon runs the model."""
+    from daemon.forecast.evaluate import evaluate
+
+    return evaluate(series, model, split, inp, fc.max_step_ratio, fc.max_window_dip)
+
+
 def _load(args: argparse.Namespace, step_s: float):
     from daemon.forecast.series import SeriesError, load_series
 
@@ -230,10 +237,9 @@ def _attach_blend(args: argparse.Namespace, model, series, inp, train_end: int) 
 def run_reblend(args: argparse.Namespace) -> int:
     """Refit the blend of ``--model`` on the steps before its ``training.train_end_s``."""
     from daemon.cli import print_json
-    from daemon.forecast.evaluate import evaluate
     from daemon.forecast.model_file import ModelFileError, load_model, save_model
 
-    _, step_s, _ = _settings(args)
+    fc, step_s, _ = _settings(args)
     try:
         model, meta = load_model(args.model, step_s)
     except ModelFileError as e:
@@ -258,7 +264,7 @@ def run_reblend(args: argparse.Namespace) -> int:
     }
     split = _split(args, series)
     held_out = bool(training.get("held_out_test")) and train_end <= split.train_end
-    metrics = evaluate(series, model, split, inp) if held_out else {}
+    metrics = _scored(fc, series, model, split, inp) if held_out else {}
     model.info = training  # save_model writes the model's own training record
     out = save_model(args.model_out or args.model, model, None, metrics)
     result = {
@@ -276,7 +282,7 @@ def run_reblend(args: argparse.Namespace) -> int:
 
 def run_train(args: argparse.Namespace) -> int:
     from daemon.cli import print_json
-    from daemon.forecast.evaluate import evaluate, input_train_end
+    from daemon.forecast.evaluate import input_train_end
     from daemon.forecast.model_file import save_model
     from daemon.forecast.series import aggregate
 
@@ -308,7 +314,7 @@ def run_train(args: argparse.Namespace) -> int:
             )
         },
     }
-    metrics = {} if args.all else evaluate(series, model, split, inp)
+    metrics = {} if args.all else _scored(fc, series, model, split, inp)
     out = save_model(args.model_out, model, training, metrics)
     result = {
         "model": str(out),
@@ -338,7 +344,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 def run_eval(args: argparse.Namespace) -> int:
     from daemon.cli import print_json
-    from daemon.forecast.evaluate import evaluate, input_train_end
+    from daemon.forecast.evaluate import input_train_end
     from daemon.forecast.forecaster import resolve_model_path
     from daemon.forecast.model_file import (
         ModelFileError,
@@ -383,7 +389,10 @@ def run_eval(args: argparse.Namespace) -> int:
     if not fc.ridge_blend:
         model.blend = None  # forecaster.ridge_blend: false — score the LSTM as the daemon runs it
     try:
-        result = {**evaluate(series, model, split, inp), **note}
+        result = {
+            **_scored(fc, series, model, split, inp),
+            **note,
+        }
     except ValueError as e:
         raise CommandError(f"cannot evaluate: {e}") from None
     result["lstm_input_step_s"] = model.hyper.in_step_s

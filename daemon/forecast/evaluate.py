@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from daemon.forecast.baselines import fit_ridge_select, persistence_predict, seasonal_naive_predict
+from daemon.forecast.plausibility import guard_predictions, read_steps, unusual_window
 from daemon.forecast.windows import level_logs
 
 if TYPE_CHECKING:
@@ -122,6 +123,33 @@ def apply_blend(
     return b.combine(lstm, b.ridge_forecast(series, targets, input_series))
 
 
+def unusual_windows(
+    model: TrainedLstm | NumpyLstm,
+    series: TokenSeries,
+    targets: np.ndarray,
+    input_series: TokenSeries | None,
+    max_window_dip: float | None,
+) -> np.ndarray:
+    """Per target: whether the history the model reads for it fails the daemon's window check
+    (:func:`daemon.forecast.plausibility.unusual_window`)."""
+    targets = np.asarray(targets)
+    if max_window_dip is None:
+        return np.zeros(len(targets), bool)
+    src, origins = series, targets
+    if model.hyper.sub_steps > 1 and input_series is not None:
+        src = input_series
+        origins = step_origins(series.t0_s + targets * series.step_s, input_series)
+    n, tot = read_steps(model), src.total_tokens
+    return np.array(
+        [
+            unusual_window(tot[max(0, o - n) : o], src.gap[max(0, o - n) : o], max_window_dip)
+            is not None
+            for o in origins
+        ],
+        bool,
+    )
+
+
 def input_train_end(series: TokenSeries, split: Split, input_series: TokenSeries) -> int:
     """``split.train_end`` expressed in steps of ``input_series`` (same time boundary)."""
     t_end = series.t0_s + split.train_end * series.step_s
@@ -133,10 +161,16 @@ def evaluate(
     model: TrainedLstm | NumpyLstm | None,
     split: Split | None = None,
     input_series: TokenSeries | None = None,
+    max_step_ratio: float | None = None,
+    max_window_dip: float | None = None,
 ) -> dict[str, object]:
     """Metrics of every forecaster on the test tail, as one JSON-ready dict.
 
     ``input_series``: the data at the LSTM's input step when it is finer than the step.
+    ``max_step_ratio``, ``max_window_dip``: the daemon's plausibility guard (the
+    ``forecaster`` keys) on the scored forecast ``lstm``: a forecast further off the last valid
+    step, or made from a window with a deeper dip, is scored as persistence (the daemon's chain
+    answers there, its ridge skipped) and counted in ``lstm_guarded_steps``.
     """
     split = split or chronological_split(len(series))
     te = split.test
@@ -144,6 +178,7 @@ def evaluate(
     mask = ~series.gap[te]
     preds, info = baseline_predictions(series, split, te)
     out: dict[str, object] = {}
+    n_guarded = 0
     if model is not None:
         alone = lstm_predictions(model, series, te, input_series, blend=False)
         b = model.blend
@@ -152,6 +187,10 @@ def evaluate(
         else:  # the blend, and each part alone for transparency
             r = b.ridge_forecast(series, te, input_series)
             lstm = {"lstm": b.combine(alone, r), "lstm_alone": alone, "blend_ridge": r}
+        refused = unusual_windows(model, series, te, input_series, max_window_dip)
+        lstm["lstm"], n_guarded = guard_predictions(
+            lstm["lstm"], preds["persistence"], max_step_ratio, refused
+        )
         preds = {**lstm, **preds}
     for name, p in preds.items():
         m = mask & (te >= info["season_steps"]) if name == "seasonal_naive" else mask
@@ -168,6 +207,9 @@ def evaluate(
             "n_gap_steps": int(series.gap.sum()),
             "test_start_s": float(series.t0_s + split.train_end * series.step_s),
             "ridge_selected": info["ridge"],
+            "lstm_guarded_steps": n_guarded,
+            "max_step_ratio": max_step_ratio,
+            "max_window_dip": max_window_dip,
             "lstm_ridge_blend_weight": (
                 model.blend.weight if model is not None and model.blend is not None else 0.0
             ),

@@ -53,6 +53,7 @@ from daemon.forecast.model_file import (
     model_paths,
     read_metadata,
 )
+from daemon.forecast.plausibility import implausible, read_steps, unusual_window
 from daemon.forecast.series import DAY_S, interpolate_gaps
 from daemon.forecast.windows import raw_windows
 
@@ -367,12 +368,16 @@ class Forecaster:
         else:
             lk0, lctx, lgen, lgap = k0, ctx, gen, gap
         l_valid = int((~lgap).sum())
+        last = float((ctx + gen)[~gap][-1]) if n_valid else None  # tokens of the last valid step
+        doubt: str | None = None  # why the LSTM's window or forecast was refused
         l_need = cfg.lstm_min_history_steps * self._sub
         unit = "steps" if self._sub == 1 else f"{self._in_step_s:g} s input steps"
         if self.model is None:
             reasons.append(f"lstm unavailable ({self.model_note})")
         elif l_valid < l_need:
             reasons.append(f"lstm needs {l_need} complete {unit} of history, have {l_valid}")
+        elif (doubt := self._unusual_window(lctx + lgen, lgap)) is not None:
+            reasons.append(doubt)
         else:
             # complete steps only change once a step: memoise the rollout (the daemon asks for
             # several horizons per step; an LSTM call costs tens of ms on a busy CPU)
@@ -390,22 +395,28 @@ class Forecaster:
                 if blend is not None:  # a fine ridge reads the LSTM's input steps
                     hist = (lk0, lctx + lgen, lgap) if blend.fine else (k0, ctx + gen, gap)
                     out, why = self._blend(blend, out, why, *hist, n_ahead)
-                return out, "lstm", why
-            reasons.append(
-                f"lstm raised {err}" if err else "lstm output was not finite and non-negative"
-            )
+                doubt = self._implausible("lstm", out, last)
+                if doubt is None:
+                    return out, "lstm", why
+                reasons.append(doubt)
+            else:
+                reasons.append(
+                    f"lstm raised {err}" if err else "lstm output was not finite and non-negative"
+                )
         if cfg.fallback == "ridge":
-            if n_valid >= cfg.ridge_min_history_steps:
+            if doubt is not None:  # the ridge would be fitted on the same unusual history
+                reasons.append("ridge skipped (same history)")
+            elif n_valid >= cfg.ridge_min_history_steps:
                 out = self._ridge_rollout(k0, ctx + gen, gap, n_ahead)
-                if out is not None:
+                doubt = None if out is None else self._implausible("ridge", out, last)
+                if out is not None and doubt is None:
                     return out, "ridge", "; ".join([*reasons, f"ridge on {n_valid} steps"])
-                reasons.append("ridge fit failed or was not finite")
+                reasons.append(doubt or "ridge fit failed or was not finite")
             else:
                 reasons.append(
                     f"ridge needs {cfg.ridge_min_history_steps} complete steps, have {n_valid}"
                 )
-        if n_valid:
-            last = float((ctx + gen)[~gap][-1])
+        if last is not None:
             return [last] * n_ahead, "persistence", "; ".join([*reasons, "persistence"])
         partial = self._partial_rate(now)
         if partial is not None:
@@ -446,6 +457,31 @@ class Forecaster:
             return lstm, why + ", ridge blend skipped (blend not finite)"
         kind = "fine seasonal " if blend.fine else "seasonal " if blend.ridge.season_steps else ""
         return out, why + f", blended with the model's {kind}ridge AR (weight {blend.weight:g})"
+
+    def _unusual_window(self, total: np.ndarray, gap: np.ndarray) -> str | None:
+        """Why the model must not read the history it would read (its window, and the
+        blend's if longer), or None. ``total`` and ``gap`` are at the model's input step."""
+        k = self.cfg.max_window_dip
+        assert self.model is not None
+        n = read_steps(self.model, self.cfg.ridge_blend)
+        dip = unusual_window(total[-n:], gap[-n:], k)
+        if dip is None:
+            return None
+        how = "a step of 0 tokens" if math.isinf(dip) else f"a step {dip:.3g}x below its median"
+        return (
+            f"lstm not run: its window holds {how} (forecaster.max_window_dip {k:g}; "
+            "an idle period is unlike the training data)"
+        )
+
+    def _implausible(self, name: str, out: list[float], last: float | None) -> str | None:
+        """Why ``name``'s next-step forecast is refused next to the last valid step, or None."""
+        k = self.cfg.max_step_ratio
+        if last is None or not out or not implausible(out[0], last, k):
+            return None
+        return (
+            f"{name} forecast {out[0]:.4g} tokens is more than {k:g}x off the last step's "
+            f"{last:.4g} (forecaster.max_step_ratio; a window unlike the training data)"
+        )
 
     def _partial_rate(self, now: float) -> float | None:
         b = self._buckets.get(math.floor(now / self.cfg.step_s - 1e-9))
