@@ -24,7 +24,8 @@ class HistoryForecaster:
         self.reason = ""
 
     def _feed(self, now_s: float) -> None:
-        t, c, g = self.history.complete_steps(now_s)
+        since = self._fed_until_s if self._fed_until_s > -float("inf") else None
+        t, c, g = self.history.complete_steps(now_s, since)
         step = self.history.step_s
         for ti, ci, gi in zip(t, c, g, strict=True):
             if ti >= self._fed_until_s:
