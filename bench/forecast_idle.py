@@ -11,6 +11,11 @@ unguarded (both None) runs score the same windows. Last line of stdout with ``--
 JSON object, keys ``idle_<h>h`` each ``{"guarded": {"mape_pct", "nrmse_pct"},
 "unguarded": {...}, "guarded_5min": {...}, "unguarded_5min": {...}, "refused_pct",
 "n_windows"}``.
+
+Also (``--troughs``): racks whose nightly trough lies far below the day, on synthetic days (log
+sinusoid with the given peak-to-trough factor, 15 % log-normal noise, seed 0; two days of
+warm-up, three scored at every 30-min boundary): keys ``trough_<f>x`` with ``guarded``,
+``unguarded``, ``persistence`` ({"mape_pct", "nrmse_pct"}) and ``refused_pct``.
 """
 
 from __future__ import annotations
@@ -81,23 +86,62 @@ def run(idle_hours: list[float], model_name: str) -> dict[str, object]:
     return out
 
 
+def troughs(factors: list[float]) -> dict[str, object]:
+    """Guarded vs unguarded 30-min forecasts on synthetic diurnal days of deepening troughs."""
+    out: dict[str, object] = {}
+    rng = np.random.default_rng(0)
+    n = 5 * DAY
+    k = np.arange(n)
+    for f in factors:
+        amp = np.log(f) / 2
+        level = 1e8 * np.exp(amp * np.sin(2 * np.pi * k / DAY) + 0.15 * rng.standard_normal(n))
+        row: dict[str, object] = {}
+        off = ForecasterConfig(max_step_ratio=None, max_window_dip=None)
+        for name, cfg in (("guarded", ForecasterConfig()), ("unguarded", off)):
+            fc = Forecaster.from_config(cfg)
+            p, y, q, src = [], [], [], []
+            for i in range(n - 3):
+                if i >= 2 * DAY and i % 3 == 0:
+                    fcast = fc.forecast_tokens(1800.0, i * STEP_S)
+                    p.append(fcast.total_tokens), src.append(fcast.source)
+                    y.append(level[i : i + 3].sum()), q.append(level[i - 3 : i].sum())
+                fc.observe(i * STEP_S, 0.8 * level[i], 0.2 * level[i], STEP_S)
+            mask = np.ones(len(y), bool)
+            row[name] = score(np.array(y), np.array(p), mask)
+            if name == "guarded":
+                row["persistence"] = score(np.array(y), np.array(q), mask)
+                row["refused_pct"] = 100.0 * float(np.mean([x != "lstm" for x in src]))
+        out[f"trough_{f:g}x"] = row
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--idle-h", type=float, nargs="+", default=[0.0, 2.0, 4.0, 8.0])
+    ap.add_argument("--troughs", type=float, nargs="*", default=[4.0, 10.0, 20.0, 100.0])
     ap.add_argument("--model-name", default="m-small")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     if any(not 0 <= h <= 24 for h in args.idle_h):
         ap.error("--idle-h: each value must be within 0-24 hours")
+    if any(not 1 <= f <= 1e6 for f in args.troughs):
+        ap.error("--troughs: each factor must be within 1-1e6")
     if not CSV.exists():
         print(json.dumps({"skipped": f"{CSV} not found"}))
         return 0
     t0 = time.monotonic()
-    out = run(args.idle_h, args.model_name)
+    out = {**run(args.idle_h, args.model_name), **troughs(args.troughs)}
     out["wall_s"] = time.monotonic() - t0
     if not args.json:
         for k, v in out.items():
-            if isinstance(v, dict):
+            if isinstance(v, dict) and k.startswith("trough_"):
+                g, u, q = v["guarded"], v["unguarded"], v["persistence"]
+                print(
+                    f"{k}: 30 min MAPE guarded {g['mape_pct']:.2f}, unguarded "
+                    f"{u['mape_pct']:.2f}, persistence {q['mape_pct']:.2f} %; "
+                    f"refused {v['refused_pct']:.1f} %"
+                )
+            elif isinstance(v, dict):
                 g, u = v["guarded"], v["unguarded"]
                 print(
                     f"{k}: 30 min guarded {g['mape_pct']:.2f} / {g['nrmse_pct']:.2f}, unguarded "
