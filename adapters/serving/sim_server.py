@@ -214,6 +214,14 @@ class SimPoolApp:
                     "(start the server with --scheduling-policy priority)",
                     param="priority",
                 )
+        if req.sequences > 1:  # vLLM generates them all; this model times one sequence
+            raise bad_request(
+                "the simulated pool generates one sequence per request: n must be 1 and "
+                "'prompt' a single prompt",
+                param="n",
+            )
+        if req.max_tokens == 0:  # as vLLM answers
+            raise bad_request("max_tokens must be at least 1, got 0.", param="max_tokens")
         self.counters.last_priority = prio
         fault = self._faults.popleft() if self._faults else None
         if fault == "status_500":

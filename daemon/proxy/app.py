@@ -522,7 +522,8 @@ class ProxyApp:
 
     async def _stream(self, st: _State, resp: aiohttp.ClientResponse, send: Callable) -> None:
         tail = b""
-        every = self.progress_every
+        seqs = st.req.sequences  # n > 1 or a batch of prompts: one event per sequence per token
+        every = self.progress_every * seqs
         next_progress = every
         job_id = st.job.job_id
         readany = resp.content.readany
@@ -556,7 +557,7 @@ class ProxyApp:
                 if data:
                     await send({"type": "http.response.body", "body": data, "more_body": True})
                 if st.events >= next_progress:
-                    self.router.progress(job_id, st.events)
+                    self.router.progress(job_id, st.events // seqs)
                     next_progress = st.events + every
         except (aiohttp.ClientError, TimeoutError, OSError) as e:
             if not st.started:
@@ -605,12 +606,13 @@ class ProxyApp:
         if st.admitted:
             st.admitted = False
             self.router.finish(st.job.job_id, self._now_s(), prompt, gen, ok)
-        cut = st.req.max_tokens is not None and gen >= st.req.max_tokens  # true length unknown
+        per_seq = gen // st.req.sequences  # the class is of one sequence's length
+        cut = st.req.max_tokens is not None and per_seq >= st.req.max_tokens  # length unknown
         if ok and st.req.client_id is not None and st.usage is not None and not cut:
             observe = getattr(self.classifier, "observe", None)
             if observe is not None:
                 try:
-                    observe(st.req.client_id, gen)
+                    observe(st.req.client_id, per_seq)
                 except Exception:
                     log.exception("proxy: classifier.observe failed")
         self._record(st, ok)
@@ -648,8 +650,9 @@ class ProxyApp:
         prompt, gen = self._tokens(st)
         now = self._now_s()
         jc = st.adm.job_class if st.adm else None
-        if jc is not None:  # the class at the end: grown by what the job generated
-            jc = max(jc, combine_class(st.job.prompt_tokens, generated_class(gen)))
+        if jc is not None:  # the class at the end: grown by what one sequence generated
+            per_seq = gen // st.req.sequences
+            jc = max(jc, combine_class(st.job.prompt_tokens, generated_class(per_seq)))
         rec = RequestRecord(
             job_id=st.job.job_id,
             endpoint=st.req.endpoint,

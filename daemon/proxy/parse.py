@@ -31,6 +31,7 @@ class ParsedRequest:
     prompt_text: str  # for the classifier (joined message contents for chat)
     prompt_tokens_est: int
     client_id: str | None  # the OpenAI ``user`` field, if any
+    sequences: int = 1  # output sequences generated together: n (choices) x prompts in a batch
 
 
 def _text_of_content(content: Any) -> str:
@@ -107,6 +108,10 @@ def parse_request(raw: bytes, endpoint: str) -> ParsedRequest:
     else:
         text, ntok = _prompt(body)
     user = body.get("user")
+    n = body.get("n")
+    choices = n if isinstance(n, int) and not isinstance(n, bool) and n >= 1 else 1
+    p = body.get("prompt") if endpoint == COMPLETIONS else None
+    prompts = len(p) if isinstance(p, list) and p and not isinstance(p[0], int) else 1
     return ParsedRequest(
         endpoint=endpoint,
         body=body,
@@ -118,6 +123,7 @@ def parse_request(raw: bytes, endpoint: str) -> ParsedRequest:
         prompt_text=text,
         prompt_tokens_est=ntok,
         client_id=user if isinstance(user, str) else None,
+        sequences=choices * prompts,
     )
 
 
