@@ -9,6 +9,7 @@ underscores separate nesting levels; the value is parsed as a YAML scalar), e.g.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -534,15 +535,10 @@ class CoolserveConfig(_Section):
                     "safe setpoint (most airflow) could never be written"
                 )
             sp = cu.supply_setpoint
-            if sp.unit == "C":  # the register's grid: a limit between steps is rounded past
-                for name in ("supply_min_c", "supply_max_c"):
-                    v = getattr(lim, name) * sp.scale
-                    if abs(v - round(v)) > 1e-6:
-                        raise ValueError(
-                            f"limits.{name} ({getattr(lim, name):g} C) is not a step of the "
-                            f"unit's supply setpoint register (scale {sp.scale:g} per C): a "
-                            "setpoint there would be rounded to the next step, past the limit"
-                        )
+            for name in ("supply_min_c", "supply_max_c"):  # a limit off the register's grid
+                why = _off_grid(getattr(lim, name), sp.unit, sp.scale)  # is rounded past
+                if why:
+                    raise ValueError(f"limits.{name} {why}")
             low_pct = 100.0 * lim.airflow_min_m3s / cu.max_airflow_m3s
             if low_pct < cu.min_fan_pct - 1e-9:  # the adapter's own tolerance
                 raise ValueError(
@@ -553,6 +549,24 @@ class CoolserveConfig(_Section):
         if problems:
             raise ValueError("; ".join(problems))
         return self
+
+
+def _off_grid(limit_c: float, unit: str, scale: float) -> str | None:
+    """Why a supply limit (deg C) is not a step of a setpoint register in ``unit`` (C or F)
+    with ``scale`` raw counts per unit, or None (also for other units)."""
+    if unit not in ("C", "F"):
+        return None
+    to_raw = (lambda c: c * scale) if unit == "C" else (lambda c: (c * 9 / 5 + 32) * scale)
+    from_raw = (lambda r: r / scale) if unit == "C" else (lambda r: (r / scale - 32) * 5 / 9)
+    raw = to_raw(limit_c)
+    if abs(raw - round(raw)) <= 1e-6:
+        return None
+    steps = " and ".join(f"{from_raw(r):.4g} C" for r in (math.floor(raw), math.ceil(raw)))
+    return (
+        f"({limit_c:g} C) is not a step of the unit's supply setpoint register (scale "
+        f"{scale:g} per {unit}): a setpoint there would be rounded to the next step, past the "
+        f"limit; the steps around it are {steps}"
+    )
 
 
 def _plant_problems(plant: PlantParams, limits: LimitsConfig, tp_modes: list[int]) -> list[str]:

@@ -180,3 +180,19 @@ def test_supply_limits_must_lie_on_a_modbus_units_setpoint_grid():
     env["COOLSERVE__COOLING_UNIT__SUPPLY_SETPOINT__SCALE"] = "10"  # tenths: 266 is a step
     env["COOLSERVE__COOLING_UNIT__SUPPLY_SETPOINT__REGISTER_NUMBER"] = "40020"
     assert load_config(None, environ=env).limits.supply_max_c == 26.6
+
+
+def test_supply_limits_on_a_fahrenheit_register_are_checked_on_its_grid():
+    """27 C is 80.6 F: a whole-degree F register would get 81 F = 27.2 C, past the limit."""
+    env = {
+        "COOLSERVE__COOLING_UNIT__ADAPTER": "modbus",
+        "COOLSERVE__COOLING_UNIT__SUPPLY_SETPOINT__REGISTER_NUMBER": "40020",
+        "COOLSERVE__COOLING_UNIT__SUPPLY_SETPOINT__UNIT": "F",
+        "COOLSERVE__LIMITS__SUPPLY_MIN_C": "20",  # 68 F: a step
+        "COOLSERVE__LIMITS__SUPPLY_MAX_C": "27",
+    }
+    with pytest.raises(ConfigError, match=r"supply_max_c \(27 C\).*per F\).*26.67 C and 27.22 C"):
+        load_config(None, environ=env)
+    env["COOLSERVE__LIMITS__SUPPLY_MAX_C"] = str((80 - 32) * 5 / 9)  # 80 F exactly
+    ok = load_config(None, environ=env)
+    assert ok.limits.supply_max_c == pytest.approx(26.6667, abs=1e-3)
