@@ -281,6 +281,9 @@ class ProxyConfig(_Section):
     exclude_for_s: float = Field(5.0, ge=0.0, le=3600.0)
     # Length fallback classifier: assumed output of a request without max_tokens.
     expected_gen_tokens: int = Field(128, ge=1, le=1_000_000)
+    # Prompt tokens estimated per image part of a chat message (the text is estimated at 4
+    # characters per token); 576: LLaVA-1.5's 24 x 24 patches. Set it to the served model's.
+    image_tokens_est: int = Field(576, ge=0, le=1_000_000)
     # A classifier that has not answered a request within this long (a wedged model thread)
     # is answered for by the length rule, so classification never holds a request up.
     classify_timeout_s: float = Field(1.0, gt=0.0, le=60.0)

@@ -101,3 +101,18 @@ async def test_the_sim_pool_refuses_what_it_cannot_time(stack):  # noqa: F811
     assert st == 400 and b"one sequence per request" in raw
     st, _, raw = await _post(url, {"model": MODEL, "prompt": "x", "max_tokens": 0})
     assert st == 400 and b"max_tokens must be at least 1" in raw
+
+
+def test_image_parts_count_toward_the_prompt_estimate() -> None:
+    msg = {
+        "role": "user",
+        "content": [
+            {"type": "text", "text": "x" * 40},
+            {"type": "image_url", "image_url": {"url": "data:image/png;base64,AAAA"}},
+            {"type": "image_url", "image_url": {"url": "https://example.com/a.png"}},
+        ],
+    }
+    raw = json.dumps({"model": "m", "messages": [msg]}).encode()
+    req = parse_request(raw, CHAT)
+    assert req.prompt_tokens_est == 10 + 4 + 2 * 576 and req.prompt_text == "x" * 40
+    assert parse_request(raw, CHAT, image_tokens=0).prompt_tokens_est == 14

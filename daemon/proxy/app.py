@@ -39,7 +39,14 @@ from daemon.proxy.errors import (
     too_large,
     unavailable,
 )
-from daemon.proxy.parse import CHAT, COMPLETIONS, ParsedRequest, parse_request, upstream_body
+from daemon.proxy.parse import (
+    CHAT,
+    COMPLETIONS,
+    IMAGE_TOKENS_EST,
+    ParsedRequest,
+    parse_request,
+    upstream_body,
+)
 from daemon.proxy.records import Recorder, RequestRecord
 from daemon.proxy.router import Admission, JobInfo, JobRouter, NoPoolAvailable, retry_job
 
@@ -158,6 +165,7 @@ class ProxyApp:
         honor_client_priority: bool = True,
         classify_timeout_s: float = 1.0,
         expected_gen_tokens: int = 128,
+        image_tokens_est: int = IMAGE_TOKENS_EST,
         now_s: Callable[[], float] = time.monotonic,
     ) -> None:
         self.router = router
@@ -176,6 +184,7 @@ class ProxyApp:
         self.upstream_keepalive_s = upstream_keepalive_s
         self.retry_after_s = retry_after_s
         self.progress_every = max(1, progress_every)
+        self.image_tokens_est = image_tokens_est
         self.honor_client_priority = honor_client_priority
         self._now_s = now_s
         self._session: aiohttp.ClientSession | None = None
@@ -319,7 +328,7 @@ class ProxyApp:
             raw = await self._read_body(scope, receive)
         except asyncio.CancelledError:
             return  # client went away while sending its body
-        req = parse_request(raw, endpoint)
+        req = parse_request(raw, endpoint, self.image_tokens_est)
         if req.model not in self._model_set:
             raise not_found(f"The model `{req.model}` does not exist.", param="model")
         conn = _Conn()
@@ -706,6 +715,7 @@ def create_app(
             "progress_every",
             "classify_timeout_s",
             "expected_gen_tokens",
+            "image_tokens_est",
         ):
             if hasattr(config, name):
                 kwargs.setdefault(name, getattr(config, name))

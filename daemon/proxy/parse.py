@@ -17,6 +17,10 @@ from daemon.proxy.errors import bad_request
 COMPLETIONS = "completions"
 CHAT = "chat"
 CHARS_PER_TOKEN = 4.0  # prompt-token estimate for text before a tokenizer sees it
+# Prompt tokens of one image part (``image_url`` / ``input_image``) before the model's own
+# processor sees it: LLaVA-1.5's 24 x 24 patches (``proxy.image_tokens_est``).
+IMAGE_TOKENS_EST = 576
+_IMAGE_PARTS = frozenset({"image_url", "input_image", "image"})
 
 
 @dataclass(slots=True)
@@ -34,16 +38,20 @@ class ParsedRequest:
     sequences: int = 1  # output sequences generated together: n (choices) x prompts in a batch
 
 
-def _text_of_content(content: Any) -> str:
+def _content(content: Any) -> tuple[str, int]:
+    """(text, image parts) of a message's content: a string or a list of parts."""
     if isinstance(content, str):
-        return content
+        return content, 0
     if isinstance(content, list):
-        parts = []
+        parts, images = [], 0
         for p in content:
-            if isinstance(p, dict) and isinstance(p.get("text"), str):
-                parts.append(p["text"])
-        return "\n".join(parts)
-    return ""
+            if isinstance(p, dict):
+                if isinstance(p.get("text"), str):
+                    parts.append(p["text"])
+                elif p.get("type") in _IMAGE_PARTS:
+                    images += 1
+        return "\n".join(parts), images
+    return "", 0
 
 
 def _prompt(body: dict[str, Any]) -> tuple[str, int]:
@@ -63,23 +71,28 @@ def _prompt(body: dict[str, Any]) -> tuple[str, int]:
     )
 
 
-def _messages(body: dict[str, Any]) -> tuple[str, int]:
+def _messages(body: dict[str, Any], image_tokens: int) -> tuple[str, int]:
     msgs = body.get("messages")
     if not isinstance(msgs, list) or not msgs:
         raise bad_request("'messages' must be a non-empty list", param="messages")
-    texts = []
+    texts, images = [], 0
     for i, m in enumerate(msgs):
         if not isinstance(m, dict) or not isinstance(m.get("role"), str):
             raise bad_request(
                 f"messages[{i}] must be an object with a string 'role'", param="messages"
             )
-        texts.append(_text_of_content(m.get("content")))
+        text, n = _content(m.get("content"))
+        texts.append(text)
+        images += n
     text = "\n".join(texts)
-    return text, max(1, round(len(text) / CHARS_PER_TOKEN) + 4 * len(msgs))
+    est = round(len(text) / CHARS_PER_TOKEN) + 4 * len(msgs) + images * image_tokens
+    return text, max(1, est)
 
 
-def parse_request(raw: bytes, endpoint: str) -> ParsedRequest:
-    """Decode and check a request body; raises ``ProxyError`` (400) with a clear message."""
+def parse_request(raw: bytes, endpoint: str, image_tokens: int = IMAGE_TOKENS_EST) -> ParsedRequest:
+    """Decode and check a request body; raises ``ProxyError`` (400) with a clear message.
+
+    ``image_tokens``: prompt tokens estimated per image part of a chat message."""
     try:
         body = json.loads(raw)
     except (ValueError, RecursionError):
@@ -104,7 +117,7 @@ def parse_request(raw: bytes, endpoint: str) -> ParsedRequest:
     if mt is not None and (not isinstance(mt, int) or isinstance(mt, bool) or mt < 0):
         raise bad_request(f"'{key}' must be a non-negative integer", param=key)
     if endpoint == CHAT:
-        text, ntok = _messages(body)
+        text, ntok = _messages(body, image_tokens)
     else:
         text, ntok = _prompt(body)
     user = body.get("user")
