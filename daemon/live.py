@@ -457,15 +457,7 @@ class LiveRuntime:
         self.proxy_url = self._proxy_server.url
 
     def _record_request(self, rec: Any) -> None:
-        jc = rec.job_class.name if rec.job_class is not None else None
-        self.metrics.observe_request(
-            jc,
-            rec.pool_id,
-            rec.e2e_s,
-            ok=rec.ok,
-            prompt_tokens=rec.prompt_tokens,
-            ttft_s=rec.ttft_s,
-        )
+        self.metrics.observe_record(rec)
 
     def hurry(self) -> None:
         """Stop without waiting for the proxy's requests in flight (a second signal)."""

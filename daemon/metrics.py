@@ -18,6 +18,7 @@ Two kinds of series (``docs/operations.md`` lists every one with its DCGM equiva
 from __future__ import annotations
 
 import logging
+import math
 import os
 from collections.abc import Iterator
 from typing import TYPE_CHECKING
@@ -37,6 +38,7 @@ from daemon.core.decision_log import Decision, DecisionLog
 
 if TYPE_CHECKING:
     from daemon.core.service import Daemon
+    from daemon.proxy.records import RequestRecord
 
 log = logging.getLogger("coolserve.metrics")
 
@@ -44,6 +46,8 @@ CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 PREFIX = "coolserve_"
 DECISION_BUCKETS_S = (1e-4, 5e-4, 1e-3, 5e-3, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0, 10.0, 60.0)
 LATENCY_BUCKETS_S = (0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 40.0, 80.0, 160.0, 320.0)
+# time to first token resolves tens of ms (vLLM's own TTFT buckets start at 1 ms)
+TTFT_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 40.0, 80.0)
 
 
 class Metrics:
@@ -63,7 +67,15 @@ class Metrics:
         )
         self.request_failures = Counter(
             "coolserve_request_failures",
-            "Requests that did not complete (error, disconnect, no pool)",
+            "Requests that did not complete (error, disconnect, no pool); not the ones a pool "
+            "refused as invalid (coolserve_request_rejected_total)",
+            ["pool"],
+            registry=r,
+        )
+        self.request_rejected = Counter(
+            "coolserve_request_rejected",
+            "Requests a pool refused as the client's error (HTTP 4xx passed back, e.g. a prompt "
+            "past the context length)",
             ["pool"],
             registry=r,
         )
@@ -76,10 +88,10 @@ class Metrics:
         )
         self.request_ttft = Histogram(
             "coolserve_request_ttft_seconds",
-            "Time to first token (arrival to the answer's first byte) by job class; proxied "
-            "requests only",
+            "Time to first token (arrival to the first streamed event) by job class; streamed "
+            "proxied requests only",
             ["class"],
-            buckets=LATENCY_BUCKETS_S,
+            buckets=TTFT_BUCKETS_S,
             registry=r,
         )
         self.prompt_threshold_tokens = prompt_threshold_tokens
@@ -117,10 +129,13 @@ class Metrics:
         ok: bool = True,
         prompt_tokens: int | None = None,
         ttft_s: float | None = None,
+        client_error: bool = False,
     ) -> None:
+        """One finished request. ``ttft_s`` only for a streamed one (a whole response's first
+        byte is its last); ``client_error``: a failure the pool answered with a 4xx."""
         pool = pool or "none"
         if not ok:
-            self.request_failures.labels(pool).inc()
+            (self.request_rejected if client_error else self.request_failures).labels(pool).inc()
             return
         cls = job_class or "unknown"
         self.requests.labels(cls, pool).inc()
@@ -131,6 +146,18 @@ class Metrics:
             if prompt_tokens is not None:
                 lane = prompt_lane(prompt_tokens, self.prompt_threshold_tokens)
                 self.request_latency_by_prompt.labels(lane).observe(max(0.0, latency_s))
+
+    def observe_record(self, rec: RequestRecord) -> None:
+        """One request the proxy finished (its recorder callback)."""
+        self.observe_request(
+            rec.job_class.name if rec.job_class is not None else None,
+            rec.pool_id,
+            rec.e2e_s,
+            ok=rec.ok,
+            prompt_tokens=rec.prompt_tokens,
+            ttft_s=rec.ttft_s if rec.stream else None,  # a whole response: its first byte is last
+            client_error=400 <= rec.status < 500 and rec.status not in (408, 429),
+        )
 
     def observe_decision(self, d: Decision) -> None:
         if d.solve_ms is not None:
@@ -217,7 +244,8 @@ class DaemonCollector(Collector):
             clock.add_metric(lbl, r.graphics_clock_mhz * 1e6)
             util.add_metric(lbl, r.utilization_frac)
             throttled.add_metric(lbl, 1.0 if r.throttled else 0.0)
-            energy.add_metric(lbl, r.energy_j)
+            if math.isfinite(r.energy_j):  # a GPU without an energy counter has no series
+                energy.add_metric(lbl, r.energy_j)
         yield from (power, temp, clock, util, throttled, energy)
 
     def _cooling(self) -> Iterator[Metric]:

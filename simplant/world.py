@@ -98,6 +98,7 @@ class SimWorld:
         # last-step observables
         self.gpu_power_w = np.zeros(n_gpus)
         self.slot_util = np.zeros(max_pools)
+        self.gpu_util = np.zeros(n_gpus)  # per GPU: its pool's busy fraction or the external one
         self.running = 0
         self.waiting = 0
         self.slot_running = np.zeros(max_pools, dtype=np.int64)
@@ -157,6 +158,7 @@ class SimWorld:
         self.slot_util = util
         g_util = np.where(self.gpu_slot >= 0, util[np.maximum(self.gpu_slot, 0)], 0.0)
         g_util = np.maximum(g_util, self.external_util)
+        self.gpu_util = g_util
         p = gpu_power_w(self.gpu_clock_mhz, g_util, self.params.gpu_power)  # clamped there
         on_gpu = np.repeat(self.server_on, self.gpus_per_server)
         p = np.where(on_gpu, p, 0.0)

@@ -204,3 +204,84 @@ def test_dashboard_sums_survive_a_cooling_unit_without_a_power_point():
             e = t["expr"]
             if "coolserve_cooling_power_watts" in e and re.search(r"\)\s*[+\-*/]|[+\-*/]\s*\(", e):
                 assert "or vector(0)" in e, (p.get("title"), e)
+
+
+def _record(**kw):
+    from daemon.job_classes import JobClass
+    from daemon.proxy.records import RequestRecord
+
+    base = dict(
+        job_id="j", endpoint="completions", model="m", stream=True, status=200, ok=True,
+        job_class=JobClass.S, predicted_class=JobClass.S, pool_id="p", prompt_tokens=10,
+        generated_tokens=5, usage_reported=True, ttft_s=0.02, e2e_s=3.0, arrival_s=0.0,
+        retried=False, clock_mhz=None,
+    )  # fmt: skip
+    return RequestRecord(**{**base, **kw})
+
+
+def test_ttft_is_of_streamed_requests_and_pool_4xx_is_rejected_not_failed():
+    m = Metrics()
+    m.observe_record(_record())
+    m.observe_record(_record(stream=False, ttft_s=3.0))  # a whole response: no TTFT
+    m.observe_record(_record(ok=False, status=400, ttft_s=None))  # the client's error
+    m.observe_record(_record(ok=False, status=429, ttft_s=None))  # the pool's
+    m.observe_record(_record(ok=False, status=502, ttft_s=None))
+    s = _samples(m)
+    assert _value(s, "coolserve_request_ttft_seconds_count", **{"class": "S"}) == 1
+    assert _value(s, "coolserve_request_ttft_seconds_bucket", **{"class": "S", "le": "0.025"}) == 1
+    assert _value(s, "coolserve_request_latency_seconds_count", **{"class": "S"}) == 2
+    assert _value(s, "coolserve_request_rejected_total", pool="p") == 1
+    assert _value(s, "coolserve_request_failures_total", pool="p") == 2
+
+
+def test_a_gpu_without_an_energy_counter_has_no_energy_series(rt, monkeypatch):
+    import dataclasses
+    import math
+
+    g0 = rt.daemon.a.gpu.gpus()[0]
+    real = type(g0).read
+    monkeypatch.setattr(
+        type(g0),
+        "read",
+        lambda self: (
+            dataclasses.replace(real(self), energy_j=math.nan) if self.index == 0 else real(self)
+        ),
+    )
+    s = _samples(rt.metrics)
+    gpus = {x.labels["gpu"] for x in s["coolserve_gpu_energy_joules_total"]}
+    assert "0" not in gpus and "1" in gpus
+    assert all(math.isfinite(x.value) for x in s["coolserve_gpu_energy_joules_total"])
+
+
+def test_alert_rules_read_only_exposed_series(rt):
+    import yaml
+
+    rules = yaml.safe_load((ROOT / "deploy" / "prometheus" / "coolserve-rules.yml").read_text())
+    rt.metrics.observe_request("S", "p", 1.0)
+    exposed: set[str] = set()
+    for fam in text_string_to_metric_families(rt.metrics.render().decode()):
+        suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_count", "_sum")}
+        exposed |= {fam.name + s for s in suffixes.get(fam.type, ("",))}
+    exposed.add("coolserve_request_failures_total")  # present once a request failed
+    alerts = [r for g in rules["groups"] for r in g["rules"]]
+    assert {"CoolserveDown", "CoolserveSafeMode", "CoolserveCoolingUnitWriteFailing"} <= {
+        a["alert"] for a in alerts
+    }
+    for a in alerts:
+        used = set(re.findall(r"\bcoolserve_[a-z_]+", a["expr"]))
+        assert used <= exposed, (a["alert"], sorted(used - exposed))
+        assert a["labels"]["severity"] in ("critical", "warning") and a["annotations"]["summary"]
+
+
+def test_sim_gpu_utilization_reads_what_its_power_is_modelled_on():
+    """HTTP sim pools report busy time outside the bank; the reading showed 0 (audit)."""
+    from adapters.gpu.sim import SimGpuBackend
+    from daemon.compose import build_world
+
+    world = build_world(config_from_mapping({"plant": {"rack": {"n_servers": 1}}}))
+    gpus = SimGpuBackend(world).gpus()
+    world.set_gpu_utilization((0, 1), 1.0)
+    world.step(1.0)
+    assert gpus[0].read().utilization_frac == 1.0 == gpus[1].read().utilization_frac
+    assert gpus[2].read().utilization_frac == 0.0
+    assert gpus[0].read().power_w > gpus[2].read().power_w

@@ -276,7 +276,7 @@ class NvmlGpu(Gpu):
         except pynvml.NVMLError as e:
             if getattr(e, "value", None) != pynvml.NVML_ERROR_NOT_SUPPORTED:
                 raise map_nvml_error(e, self.index, "reading the energy counter") from e
-            energy_j = math.nan  # pre-Volta: no counter; integrate power_w instead
+            energy_j = math.nan  # pre-Volta: no counter (no energy series is exported for it)
         reasons = self.clock_event_reasons()
         return GpuReading(
             index=self.index,

@@ -55,9 +55,7 @@ class SimGpu(Gpu):
             power_w=float(w.gpu_power_w[self.index]),
             temperature_c=float(w.gpu_temps_c()[self.index]),
             graphics_clock_mhz=int(w.gpu_clock_mhz[self.index]),
-            utilization_frac=float(
-                w.slot_util[w.gpu_slot[self.index]] if w.gpu_slot[self.index] >= 0 else 0.0
-            ),
+            utilization_frac=float(w.gpu_util[self.index]),  # what its power is modelled on
             energy_j=float(w.gpu_energy_j[self.index]),
             throttled=False,
         )
