@@ -177,6 +177,9 @@ class SizingConfig(_Section):
     queue_guard_waiting_per_pool: float = Field(8.0, gt=0.0, le=10_000.0)
     # ... and plans for (1 + this) x the demand until the next window.
     queue_guard_boost_frac: float = Field(0.5, ge=0.0, le=10.0)
+    # A queue over this many times the guard's limit that would not clear within a window at the
+    # rate it shrank since the last re-plan re-plans again with more servers (escalation).
+    queue_guard_escalate_factor: float = Field(4.0, ge=1.0, le=1000.0)
     # Scale down only if the forecast still fits with this extra fraction (0 disables).
     scale_down_hysteresis_frac: float = Field(0.05, ge=0.0, le=1.0)
     # Size for the highest demand planned over this many seconds (the periodic decision and

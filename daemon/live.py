@@ -406,7 +406,8 @@ class LiveRuntime:
         log.info("coolserve running (policy %s, adapters %s)", self.policy.name, self.names)
 
     def _check_pools(self) -> None:
-        """No pool ready after start-up (every start failed): a clear start-up error."""
+        """No pool ready after start-up (every start failed, or none was planned): a clear
+        start-up error."""
         if self.daemon.jobs.pools and any(p.ready for p in self.daemon.jobs.pools.values()):
             return
         failed = [
@@ -419,7 +420,15 @@ class LiveRuntime:
             if s.state is PoolState.FAILED
         ]
         if not failed and not states:
-            return  # nothing failed (none planned, or still starting): not a start-up fault
+            # none planned: the first window kept an empty mix (e.g. limits that leave no pool
+            # within the thermal constraint); a daemon answering every request 503 is no start
+            windows = self.decisions.tail("tp_window", 1)
+            why = windows[-1].reason if windows else "no TP window ran"
+            raise StartupError(
+                "tp",
+                f"no serving pool was planned at start-up ({why}); check the limits "
+                f"(limits.gpu_max_c {self.cfg.limits.gpu_max_c:g} C) and tp.modes",
+            )
         why = failed[-1].splitlines()[0] if failed else "; ".join(states)
         raise StartupError(
             f"serving.backend {self.composition.names['serving']}",

@@ -174,3 +174,56 @@ def test_a_drain_waits_for_jobs_admitted_but_not_yet_at_the_server() -> None:
 
     waited, still_there = _run(body)
     assert waited and not still_there
+
+
+def test_a_pool_that_does_not_drain_serves_on_and_nothing_starts_on_its_gpus(monkeypatch) -> None:
+    """The dry run's backend raises when jobs remain after the drain timeout: the pool was left
+    draining (out of dispatch, its GPUs held) and the next start on those GPUs failed."""
+
+    async def body(rt: LiveRuntime):
+        d = rt.daemon
+        serving = d.a.serving
+        old_id = _in_service(rt)[0]
+        old = d.jobs.pools[old_id]
+        old_spec = PoolSpec(old_id, old.tp, old.gpu_indices, old.gpu_indices[0] // 8)
+        new_spec = PoolSpec("tp8-new", 8, old.gpu_indices, old_spec.server)
+
+        async def timed_out(pool_id: str, timeout_s: float):
+            raise ServingError(f"pool {pool_id} still has 943 jobs after {timeout_s:.0f} s drain")
+
+        monkeypatch.setattr(serving, "drain_and_stop", timed_out)
+        plan = SwitchPlan(
+            steps=[PlanStep("drain_stop", old_spec), PlanStep("start", new_spec)],
+            keep=[],
+            final_pools=[new_spec],
+        )
+        await d._execute(plan, initial=False)
+        return old_id, _in_service(rt), set(d.jobs.pools), d.decisions.tail("switch", 2)
+
+    old_id, in_service, job_pools, recs = _run(body)
+    assert old_id in in_service and "tp8-new" not in job_pools  # back in dispatch, no start
+    drain, abort = recs
+    assert drain.output == {"stopped": False, "back_in_dispatch": True}
+    assert abort.output == {"aborted_steps": ["start tp8-new"]}
+    assert abort.reason == "a pool did not drain: it serves on, the rest of the plan is not run"
+
+
+def test_a_start_up_that_plans_no_pool_is_a_start_up_error() -> None:
+    """Limits that leave no pool within the thermal constraint: the daemon ran with no pool,
+    /healthz 200 and every request 503 (audit)."""
+    import pytest
+
+    from daemon.compose import StartupError
+
+    cfg = {**CFG, "limits": {"gpu_max_c": 30.0, "gpu_hard_max_c": 30.0}}
+
+    async def main():
+        comp = compose(config_from_mapping(cfg))
+        rt = LiveRuntime(
+            comp.cfg, policy_by_name("coolserve"), comp, forecast=_forecast, run_proxy=False
+        )
+        with pytest.raises(StartupError, match="no serving pool was planned at start-up"):
+            await rt.start()
+        return rt.stopped
+
+    assert asyncio.run(main())

@@ -155,3 +155,47 @@ def test_guard_without_pools_keeps_its_state():
     s = GuardState(ticks_over=1, boost_until_s=50.0)
     d = _tick(s, 100.0, 0.0, n_pools=0)
     assert d.state == s and not d.fired
+
+
+def _fire_every_10_s(state, waiting_at, t0, t1):
+    """Ticks every 5 s from ``t0`` to ``t1`` with ``waiting_at(t)`` jobs; the decisions."""
+    out = []
+    t = t0
+    while t <= t1:
+        d = _tick(state, waiting_at(t), t)
+        state = d.state
+        out.append((t, d))
+        t += 5.0
+    return out
+
+
+def test_a_severe_queue_that_outlasts_its_re_plan_re_plans_and_escalates():
+    """Before, the firings kept the boost open and the queue was never re-planned again (a
+    single server saturated by short prompts: p99 937 s, bench/stress_workloads.py)."""
+    ticks = _fire_every_10_s(GuardState(), lambda t: 3000.0, 0.0, 700.0)  # 4 pools x 8 x 4 < 3000
+    replans = [(t, d.escalate) for t, d in ticks if d.replan]
+    assert replans == [(5.0, False), (305.0, True), (605.0, True)]
+
+
+def test_a_queue_that_clears_in_time_or_a_mild_one_is_not_escalated():
+    # shrinking by 10 jobs/s from 3000 (200 left 300 s after the re-plan, over 4 x 32 still):
+    # at the rate it shrank it clears within another 300 s, so no escalation
+    shrinking = _fire_every_10_s(GuardState(), lambda t: max(200.0, 3000.0 - 10.0 * t), 0.0, 600.0)
+    assert [t for t, d in shrinking if d.replan] == [5.0]
+    mild = _fire_every_10_s(GuardState(), lambda t: 100.0, 0.0, 700.0)  # over 32, under 4 x 32
+    assert [t for t, d in mild if d.replan] == [5.0]
+
+
+def test_an_escalating_re_plan_adds_servers_beyond_sizing():
+    g = _Guarded(sized=3)
+    g.n_servers = 10
+    g.active_servers = [i < 4 for i in range(10)]
+    g._target_servers = list(g.active_servers)
+    g.overrides = type("O", (), {"servers": None})()
+    g.gpus_per_server = 8
+    g._guard = GuardState(
+        ticks_over=1, boost_until_s=400.0, replanned_s=0.0, replanned_waiting=400.0
+    )
+
+    asyncio.run(run_queue_guard(g, 300.0))  # 400 waiting > 4 x 32: severe, no shorter
+    assert g.calls == [("servers", 6), ("spawn", "_wake_then_window")]  # 4 + ceil(4 x 0.5)

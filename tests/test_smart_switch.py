@@ -215,3 +215,18 @@ def test_scale_out_keeps_every_running_pool(sc):
     if any(s * GPS + o not in busy for s in active for o in range(0, GPS, 2)):
         plan = plan_switch(on_active, {**counts, 2: counts.get(2, 0) + 1}, active, GPS)
         assert [s.kind for s in plan.steps] == ["start"] and len(plan.keep) == len(on_active)
+
+
+def test_stops_serving_flags_a_plan_that_drains_every_pool_before_a_start():
+    from daemon.controllers.smart_switch import stops_serving
+
+    one_tp8 = [("a", 8, range(8))]
+    plan = plan_switch(one_tp8, {2: 1, 4: 1}, [0], 8)  # needs the TP8's GPUs: drain first
+    assert plan.steps[0].kind == "drain_stop" and stops_serving(plan, one_tp8)
+    two = [("a", 8, range(8)), ("b", 8, range(8, 16))]
+    plan2 = plan_switch(two, {8: 1, 2: 1, 4: 1}, [0, 1], 8)  # the other server's pool serves
+    assert plan2.steps and not stops_serving(plan2, two)
+    idle = [("a", 4, range(4))]
+    plan3 = plan_switch(idle, {4: 1, 2: 2}, [0], 8)  # starts on idle GPUs
+    assert plan3.steps and not stops_serving(plan3, idle)
+    assert not stops_serving(plan_switch([], {8: 1}, [0], 8), [])  # nothing serves yet

@@ -3,9 +3,13 @@
 Sizing and the TP window plan for a forecast; when the pools hold more than
 ``waiting_per_pool`` waiting jobs each on ``ticks`` telemetry ticks in a row (default two, 10 s),
 the forecast was too low. The guard then fires: the layers plan for ``(1 + boost_frac) x`` the
-demand for ``hold_s`` (the TP window, 300 s), and the first firing of such a period re-plans at
-once (sizing, then the TP window) instead of waiting for the next window. It does not fire
-while a pool switch runs (the switch itself changes the capacity being measured).
+demand for ``hold_s`` (the TP window, 300 s), and a firing re-plans at once (sizing, then the TP
+window) instead of waiting for the next window when it is the first of a boost period. A severe
+queue (over ``escalate_factor`` x the limit) that ``hold_s`` after the last re-plan would not
+clear within another ``hold_s`` at the rate it shrank since re-plans again and *escalates*
+(sizing then adds servers beyond its own answer): that re-plan did not add enough. Before, a
+queue that kept the guard firing kept the boost period open and was never re-planned again.
+It does not fire while a pool switch runs (the switch itself changes the capacity measured).
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ class GuardState:
 
     ticks_over: int = 0
     boost_until_s: float = -math.inf
+    replanned_s: float = -math.inf  # the last firing that re-planned
+    replanned_waiting: float = 0.0  # jobs waiting then
 
     def boosted(self, now_s: float) -> bool:
         """True while a firing's demand boost holds."""
@@ -31,7 +37,8 @@ class GuardDecision:
     state: GuardState
     limit: float  # waiting jobs the pools may hold in all
     fired: bool  # the guard fires now: boost demand until ``state.boost_until_s``
-    replan: bool  # the first firing of a boost period: re-plan at once
+    replan: bool  # re-plan at once: the first firing of a boost period, or hold_s after the last
+    escalate: bool = False  # a re-plan while the queue outlasted the previous one
 
 
 def decide_queue_guard(
@@ -44,6 +51,7 @@ def decide_queue_guard(
     hold_s: float,
     switching: bool,
     ticks: int = 2,
+    escalate_factor: float = 4.0,
 ) -> GuardDecision:
     """One telemetry tick of the guard: ``waiting`` jobs in ``n_pools`` ready pools at
     ``now_s``; ``switching`` while a pool switch runs. No pools: nothing to measure."""
@@ -52,6 +60,18 @@ def decide_queue_guard(
         return GuardDecision(state, limit, False, False)
     over = state.ticks_over + 1 if waiting > limit else 0
     if over < ticks or switching:
-        return GuardDecision(GuardState(over, state.boost_until_s), limit, False, False)
+        kept = GuardState(over, state.boost_until_s, state.replanned_s, state.replanned_waiting)
+        return GuardDecision(kept, limit, False, False)
     first = not state.boosted(now_s)
-    return GuardDecision(GuardState(0, now_s + hold_s), limit, True, first)
+    # hold_s after the last re-plan, a queue that would not clear within another hold_s at the
+    # rate it shrank since: that re-plan did not add enough
+    elapsed = now_s - state.replanned_s
+    drained = state.replanned_waiting - waiting
+    severe = waiting > escalate_factor * limit
+    stuck = severe and elapsed >= hold_s and drained * hold_s < waiting * elapsed
+    replan = first or stuck
+    if replan:
+        new = GuardState(0, now_s + hold_s, now_s, waiting)
+    else:
+        new = GuardState(0, now_s + hold_s, state.replanned_s, state.replanned_waiting)
+    return GuardDecision(new, limit, True, replan, escalate=stuck and not first)

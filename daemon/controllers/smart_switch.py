@@ -246,3 +246,22 @@ def plan_switch(
         reason=reason,
         unplaced=unplaced,
     )
+
+
+def stops_serving(plan: SwitchPlan, current: Sequence[PoolLike]) -> bool:
+    """True when running ``plan`` (as the executor does: consecutive steps of one kind
+    together) would drain every pool of ``current`` before a start that follows: the rack
+    serves nothing until that new pool is up. Staged starts need idle GPUs or other pools."""
+    serving = {p.pool_id if isinstance(p, PoolSpec) else str(p[0]) for p in current}
+    if not serving:
+        return False  # nothing serves yet: starting is all there is
+    steps = plan.steps
+    for i, step in enumerate(steps):
+        if step.kind == "start":
+            serving.add(step.pool.pool_id)
+            continue
+        serving.discard(step.pool.pool_id)
+        group_ends = i + 1 == len(steps) or steps[i + 1].kind != "drain_stop"
+        if group_ends and not serving and any(s.kind == "start" for s in steps[i + 1 :]):
+            return True
+    return False

@@ -11,7 +11,9 @@ Each change is a ``queue_boost`` decision.
 Guard (forecast sizing or MILP TP policies): jobs waiting beyond
 ``sizing.queue_guard_waiting_per_pool`` per pool re-plan at once with boosted demand
 (:func:`daemon.controllers.queue_guard.decide_queue_guard`); each firing is a ``queue_guard``
-decision.
+decision. A queue that outlasts a re-plan by ``tp.window_s`` escalates: the next re-plan keeps
+at least ``(1 + sizing.queue_guard_boost_frac) x`` the servers on (one more at least), since
+sizing's own answer, from tokens, did not add the capacity the queue shows is missing.
 """
 
 from __future__ import annotations
@@ -97,6 +99,7 @@ async def run_queue_guard(d: Daemon, now: float) -> None:
         waiting_per_pool=d.cfg.sizing.queue_guard_waiting_per_pool,
         hold_s=d.cfg.tp.window_s,
         switching=d._switch_lock.locked(),
+        escalate_factor=d.cfg.sizing.queue_guard_escalate_factor,
     )
     d._guard = g.state
     if not g.fired:
@@ -104,13 +107,31 @@ async def run_queue_guard(d: Daemon, now: float) -> None:
     d._record(
         "queue_guard",
         {"waiting": waiting, "limit": g.limit, "pools": n_pools},
-        {"boost_frac": d.pressure_boost_frac, "until_s": g.state.boost_until_s},
-        reason="jobs queueing beyond the guard: re-planning with boosted demand",
+        {
+            "boost_frac": d.pressure_boost_frac,
+            "until_s": g.state.boost_until_s,
+            "replan": g.replan,
+            "escalate": g.escalate,
+        },
+        reason="the queue outlasted the last re-plan: re-planning with more servers"
+        if g.escalate
+        else "jobs queueing beyond the guard: re-planning with boosted demand",
     )
     if not g.replan:
         return
     if d.policy.sizing == "forecast":
         n = d._size()
+        if g.escalate and d.overrides.servers is None:
+            on = sum(d.active_servers)
+            more = min(d.n_servers, on + max(1, math.ceil(on * d.pressure_boost_frac)))
+            if more > n:
+                d._record(
+                    "sizing",
+                    {"sized_servers": n, "servers_on": on, "waiting": waiting},
+                    {"n_servers": more, "gpu_budget": more * d.gpus_per_server},
+                    reason="queue guard escalation: the queue outlasted the last re-plan",
+                )
+                n = more
         if n > sum(d._target_servers):
             # raise the target even when those servers are still on (being released): the
             # window that follows plans for the target, and would otherwise stop their pools

@@ -37,7 +37,8 @@ class PoolSwitcher:
 
     async def execute(self, plan: SwitchPlan) -> None:
         """Groups of consecutive same-kind steps run concurrently; a failed start ends the plan
-        (no drain of capacity whose successor is not up; the next window plans again)."""
+        (no drain of capacity whose successor is not up; the next window plans again), and so
+        does a pool that did not drain (nothing is started on the GPUs it still holds)."""
         groups: list[list] = []
         for step in plan.steps:
             if groups and groups[-1][0].kind == step.kind:
@@ -46,22 +47,25 @@ class PoolSwitcher:
                 groups.append([step])
         for i, group in enumerate(groups):
             if group[0].kind != "start":
-                await asyncio.gather(*(self.drain_stop(s.pool.pool_id) for s in group))
+                done = await asyncio.gather(*(self.drain_stop(s.pool.pool_id) for s in group))
+                why = "a pool did not drain: it serves on, the rest of the plan is not run"
+                key = "not_stopped"
+            else:
+                done = await asyncio.gather(*(self.start_pool(s.pool) for s in group))
+                why = "a pool failed to start: the rest of the plan is not run"
+                key = "failed"
+            if all(done) or i + 1 == len(groups):
                 continue
-            started = await asyncio.gather(*(self.start_pool(s.pool) for s in group))
-            if all(started) or i + 1 == len(groups):
-                continue
-            failed = [s.pool.pool_id for s, ok in zip(group, started, strict=True) if not ok]
             self.d._record(
                 "switch",
-                {"failed": failed},
+                {key: [s.pool.pool_id for s, ok in zip(group, done, strict=True) if not ok]},
                 {
                     "aborted_steps": [
                         f"{s.kind} {s.pool.pool_id}" for g in groups[i + 1 :] for s in g
                     ]
                 },
                 feasible=False,
-                reason="a pool failed to start: the rest of the plan is not run",
+                reason=why,
             )
             return
 
@@ -103,8 +107,11 @@ class PoolSwitcher:
         )
         return True
 
-    async def drain_stop(self, pool_id: str) -> None:
-        """Out of dispatch at once; stopped once its requests are done (or the drain timeout)."""
+    async def drain_stop(self, pool_id: str) -> bool:
+        """Out of dispatch at once; stopped once its requests are done (or the drain timeout).
+        False when the backend could not stop it: a pool it still runs (a drain that timed out
+        with jobs left) goes back into dispatch, its GPUs its own, so nothing is started on
+        them and its capacity serves again."""
         d = self.d
         self.in_service.discard(pool_id)
         d.jobs.set_draining(pool_id)
@@ -114,14 +121,26 @@ class PoolSwitcher:
         try:
             await d.a.serving.drain_and_stop(pool_id, timeout_s)
         except ServingError as e:
-            d._record(
-                "switch", {"pool": pool_id}, {"stopped": False}, feasible=False, reason=str(e)
+            running = any(
+                st.spec.pool_id == pool_id and st.state in (PoolState.DRAINING, PoolState.READY)
+                for st in d.a.serving.pools()
             )
-            return
+            if running and pool_id in d.jobs.pools:
+                d.jobs.set_ready(pool_id, d.clock.now_s())
+                self.in_service.add(pool_id)
+            d._record(
+                "switch",
+                {"pool": pool_id},
+                {"stopped": False, "back_in_dispatch": running},
+                feasible=False,
+                reason=str(e),
+            )
+            return False
         pool = d.jobs.pools.get(pool_id)
         d.jobs.remove_pool(pool_id)
         self._lock_clocks(pool.gpu_indices if pool else (), d.min_clock_mhz)
         d._record("switch", {"pool": pool_id}, {"stopped": True})
+        return True
 
     async def _wait_admitted(self, pool_id: str, timeout_s: float) -> float:
         """Wait until no job the daemon admitted to the pool is in flight (a request between

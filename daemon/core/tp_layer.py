@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from adapters.serving.base import PoolSpec
-from daemon.controllers.smart_switch import plan_switch
+from daemon.controllers.smart_switch import plan_switch, stops_serving
 from daemon.controllers.tp_select import decide_tp_window_from_config, modes_from_profile
 from daemon.controllers.tp_thermal import clocked_gpu_power, thermal_modes
 from simplant.gpu_power import gpu_power_w
@@ -116,7 +116,14 @@ def decide_window(
         feasible = False
         info["reason"] = f"{info['reason']}; placement: {plan.reason}"
     changed = bool(plan.steps)
-    out["steps"] = len(plan.steps)
+    if changed and not initial and stops_serving(plan, current):
+        changed = False  # never leave the rack without a serving pool for a TP change
+        info["reason"] = (
+            f"{info['reason']}; switch not taken: it would drain every serving pool before its "
+            "successor is up (no idle GPUs to start it on)"
+        )
+        out["not_taken"] = "stops_serving"
+    out["steps"] = len(plan.steps) if changed else 0
     return (plan if changed else None), {
         "inputs": inputs,
         "output": out,
