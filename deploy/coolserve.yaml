@@ -110,7 +110,7 @@ serving:
   backend: vllm             # vllm | sim (simulated HTTP pools, no GPU)
   model: meta-llama/Llama-2-7b-hf
   served_model_name: llama-2-7b
-  launch_command: [python, -m, vllm.entrypoints.openai.api_server]
+  launch_command: [python, -m, vllm.entrypoints.openai.api_server]  # python: the daemon's own
   extra_args: [--dtype, float16]
   base_port: 8100           # pool i listens on base_port + i (localhost)
   health_timeout_s: 300.0   # weights loading; a pool not ready by then is a failed start

@@ -501,6 +501,20 @@ def test_live_proxy_routes_through_the_daemon(tmp_path):
         text = c.get("/metrics").text
         assert f'coolserve_requests_total{{class="S",pool="{pool["pool_id"]}"}} 1.0' in text
         assert 'coolserve_request_latency_seconds_count{class="S"} 1.0' in text
+        # a whole response has no TTFT of its own (its first byte is its last); a stream has
+        assert 'coolserve_request_ttft_seconds_count{class="S"}' not in text
+        r = httpx.post(
+            rt.proxy_url + "/v1/chat/completions",
+            json={
+                "model": cfg.serving.served_model_name,
+                "messages": [{"role": "user", "content": "hello"}],
+                "max_tokens": 4,
+                "stream": True,
+            },
+            timeout=30,
+        )
+        assert r.status_code == 200, r.text
+        text = c.get("/metrics").text
         assert 'coolserve_request_ttft_seconds_count{class="S"} 1.0' in text
     assert rt.stop_summary["errors"] == []
 
@@ -666,7 +680,7 @@ async def _stream(session, url: str, model: str, max_tokens: int) -> tuple[int, 
         return -1, False
 
 
-def test_a_stop_lets_the_requests_in_flight_finish_and_a_hurry_cuts_them():
+def test_a_stop_lets_the_requests_in_flight_finish_and_a_hurry_cuts_them(caplog, capfd):
     """SIGTERM under load failed every request in flight: the proxy was stopped forced and its
     upstream session closed under the handlers (audit: 100 of 100 failed)."""
     import asyncio
@@ -695,3 +709,6 @@ def test_a_stop_lets_the_requests_in_flight_finish_and_a_hurry_cuts_them():
     assert results == [(200, True)] * 12
     results, took_s = asyncio.run(run(hurry=True))
     assert not all(ok for _, ok in results) and took_s < 5.0
+    # the cut is what was asked for: no "Exception in ASGI application" traceback (audit)
+    logged = [r.getMessage() for r in caplog.records] + [capfd.readouterr().err]
+    assert not [m for m in logged if "Exception in ASGI application" in m]

@@ -266,3 +266,31 @@ def test_dry_run_sends_coolserves_priorities_to_the_pools(monkeypatch):
     arrival, ctx = (np.concatenate(x) for x in zip(*when, strict=True))
     assert np.array_equal(got, ctx + np.rint(1000.0 * arrival))
     assert arrival.max() > 0.2 * 3600  # jobs of the whole quarter hour, aged by their arrival
+
+
+def test_vllm_command_adds_no_policy_for_fcfs_or_a_custom_wrapper(tmp_path):
+    """The flag was added under fcfs too and to a wrapper run without the standard args, which
+    then failed on an option it did not know (audit)."""
+    import sys
+
+    p = _Pool(PoolSpec("p1", 2, (0, 1)), 9003, 3, None, tmp_path / "p1.log")  # type: ignore[arg-type]
+    fcfs = VllmProcessBackend(
+        model="m", served_model_name="m", log_dir=tmp_path, scheduling_policy="fcfs"
+    )
+    assert "--scheduling-policy" not in fcfs.command_for(p)
+    wrapper = VllmProcessBackend(
+        model="m",
+        served_model_name="m",
+        log_dir=tmp_path,
+        launch_command=("/opt/serve.sh",),
+        append_standard_args=False,
+        scheduling_policy="priority",
+    )
+    assert wrapper.command_for(p) == ["/opt/serve.sh"]
+    # a bare ``python`` is the daemon's interpreter: a systemd unit has no venv on its PATH
+    default = VllmProcessBackend(model="m", served_model_name="m", log_dir=tmp_path)
+    assert default.command_for(p)[:3] == [
+        sys.executable,
+        "-m",
+        "vllm.entrypoints.openai.api_server",
+    ]

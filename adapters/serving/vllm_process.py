@@ -1,9 +1,12 @@
 """Pools of real vLLM OpenAI servers, one process per pool, supervised.
 
 Each pool runs ``launch_command`` (default ``python -m vllm.entrypoints.openai.api_server``; a
-venv's python, ``vllm serve`` or a container command work the same) with, unless
-``append_standard_args`` is off, ``--model M --served-model-name N --host H --port P
---tensor-parallel-size TP`` and then ``extra_args``. Arguments and env values may use the
+bare ``python`` first is the daemon's own interpreter, so a service started without the venv on
+its PATH finds the vLLM installed beside coolserve; a venv's python, ``vllm serve`` or a
+container command work the same) with, unless ``append_standard_args`` is off, ``--model M
+--served-model-name N --host H --port P --tensor-parallel-size TP`` (and ``--scheduling-policy
+priority`` when the daemon's job priority is on and the command names no policy) and then
+``extra_args``. Arguments and env values may use the
 placeholders ``{pool_id} {tp} {gpus} {port} {host} {model} {served_model_name}`` (for container
 commands). The process gets ``CUDA_VISIBLE_DEVICES`` = its GPU group as device indices
 (``device_ids``: the daemon's GPU positions mapped to NVML indices, so a ``gpu.device_indices``
@@ -26,6 +29,7 @@ import asyncio
 import contextlib
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -107,7 +111,10 @@ class VllmProcessBackend(ServingBackend):
         self.device_ids = None if device_ids is None else tuple(int(i) for i in device_ids)
         self.model = model
         self.served_model_name = served_model_name
-        self.launch_command = tuple(launch_command)
+        cmd = tuple(launch_command)
+        if cmd[0] == "python":  # the daemon's interpreter, not whatever PATH finds (or none)
+            cmd = (sys.executable, *cmd[1:])
+        self.launch_command = cmd
         self.extra_args = tuple(extra_args)
         self.env = dict(env or {})
         self.env_by_tp = {int(k): dict(v) for k, v in (env_by_tp or {}).items()}
@@ -200,10 +207,15 @@ class VllmProcessBackend(ServingBackend):
                     "--tensor-parallel-size", str(p.spec.tp),
                 ]  # fmt: skip
             cmd += [a.format(**sub) for a in self.extra_args]
-            if self.scheduling_policy is not None and not any(
-                a == "--scheduling-policy" or a.startswith("--scheduling-policy=") for a in cmd
+            policy = self.scheduling_policy
+            if (
+                self.append_standard_args  # a custom wrapper gets only what it is given
+                and policy not in (None, "fcfs")  # vLLM's default
+                and not any(
+                    a == "--scheduling-policy" or a.startswith("--scheduling-policy=") for a in cmd
+                )
             ):
-                cmd += ["--scheduling-policy", self.scheduling_policy]
+                cmd += ["--scheduling-policy", policy]
         except (KeyError, IndexError, ValueError) as e:
             raise ServingError(f"bad placeholder in serving.launch_command/extra_args: {e}") from e
         return cmd

@@ -191,6 +191,7 @@ class ProxyApp:
         self._ids = itertools.count(1)
         self._id_prefix = f"cs-{os.getpid():x}-{int(time.time()) & 0xFFFFFF:x}"
         self.active = 0  # requests being handled
+        self.cut_requests = False  # set by a forced stop before it cancels the open requests
         self._models_body = json.dumps(
             {
                 "object": "list",
@@ -275,6 +276,10 @@ class ProxyApp:
                 raise not_found(f"no route {path}")
         except ProxyError as e:
             await _send_simple(send, e.status, e.body(), [_JSON, *e.headers])
+        except asyncio.CancelledError:
+            if not self.cut_requests:
+                raise
+            # a forced stop (a second signal) cut it, as asked: no traceback from the server
         except Exception:  # never let a request crash the server; answer 500 if still possible
             log.exception("proxy: unhandled error on %s %s", method, path)
             with contextlib.suppress(Exception):

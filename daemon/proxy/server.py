@@ -76,6 +76,8 @@ class ServerHandle:
             await self._task
         self._task = None
         if self._server.force_exit:  # uvicorn leaves open requests running: end them now
+            if hasattr(self.app, "cut_requests"):
+                self.app.cut_requests = True  # a cut asked for, not an error of the app
             state = self._server.server_state
             for t in list(state.tasks):
                 t.cancel()
