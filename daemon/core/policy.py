@@ -6,8 +6,11 @@ the same daemon either way. See docs/evaluation.md for what each named policy do
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from typing import Literal
+
+from daemon.config import ConfigError
 
 SizingMode = Literal["forecast", "all", "static"]
 TpMode = Literal["milp", "static"]
@@ -24,7 +27,9 @@ class Policy:
     cooling: CoolingMode = "mpc"
     # static forms
     static_servers: int | None = None  # sizing == "static": servers kept on
-    static_pools_per_server: dict[int, int] = field(default_factory=lambda: {8: 1})
+    # tp == "static": pools per server; None = the whole server at the largest TP degree the
+    # config allows (:func:`whole_server_mix`), {8: 1} on the default 8-GPU rack
+    static_pools_per_server: dict[int, int] | None = None
     static_counts: dict[int, int] | None = None  # whole-rack pool counts (overrides per-server)
     fixed_clock_mhz: int | None = None  # dvfs == "fixed": None = device default clock
     static_supply_c: float | None = None  # cooling == "static"
@@ -54,6 +59,51 @@ NAMED: dict[str, Policy] = {
 }
 # best-static is derived offline from the workload's peak (daemon/sim/best_static.py).
 ALL_NAMES: tuple[str, ...] = (*NAMED, "best-static")
+
+
+def whole_server_mix(
+    modes: Sequence[int], profiled: Sequence[int], gpus_per_server: int
+) -> dict[int, int]:
+    """Pools per server of a static TP mix: the whole server (``gpus_per_server`` GPUs) at the
+    largest TP degree that ``tp.modes`` allows, the profile has and that divides the server.
+
+    ``{8: 1}`` on the default rack; ``{2: 4}`` with ``tp.modes: [2]``. A :class:`ConfigError`
+    naming ``tp.modes`` when no degree qualifies (no static mix could serve anything).
+    """
+    fit = [m for m in modes if m in profiled and m > 0 and gpus_per_server % m == 0]
+    if not fit:
+        has = ", ".join(map(str, profiled))
+        raise ConfigError(
+            f"tp.modes {list(modes)}: no TP degree the profile has ({has}) divides "
+            f"plant.rack.gpus_per_server ({gpus_per_server}): no static pool mix"
+        )
+    m = max(fit)
+    return {m: gpus_per_server // m}
+
+
+def with_static_mix(
+    policy: Policy, modes: Sequence[int], profiled: Sequence[int], gpus_per_server: int
+) -> Policy:
+    """``policy`` with its per-server static pool mix resolved for this rack (a static-TP
+    policy without one gets :func:`whole_server_mix`); other policies unchanged.
+
+    A given mix must use degrees ``tp.modes`` allows and fit a server, else a ConfigError (it
+    would have been filtered to fewer pools, or none, silently).
+    """
+    if policy.tp != "static":
+        return policy
+    mix = policy.static_pools_per_server
+    if mix is None:
+        return policy.with_(
+            static_pools_per_server=whole_server_mix(modes, profiled, gpus_per_server)
+        )
+    bad = [m for m, k in mix.items() if k and m not in modes]
+    if bad or sum(m * k for m, k in mix.items()) > gpus_per_server:
+        raise ConfigError(
+            f"policy {policy.name}: static pool mix {mix} does not fit tp.modes {list(modes)} "
+            f"on plant.rack.gpus_per_server {gpus_per_server}"
+        )
+    return policy
 
 
 def policy_by_name(name: str) -> Policy:

@@ -52,7 +52,7 @@ from daemon.core.decision_log import Decision, DecisionLog
 from daemon.core.demand import DemandHistory
 from daemon.core.dvfs_runtime import DvfsRuntime
 from daemon.core.job_path import JobPath, PoolEntry
-from daemon.core.policy import Policy
+from daemon.core.policy import Policy, with_static_mix
 from daemon.core.power_ahead import power_ahead_w
 from daemon.core.switch_layer import PoolSwitcher
 from daemon.profile import Profile
@@ -111,7 +111,10 @@ class Daemon:
         history: DemandHistory | None = None,
     ) -> None:
         self.cfg = cfg
-        self.policy = policy
+        # a static-TP policy's per-server mix for this rack (ConfigError when none fits)
+        self.policy = with_static_mix(
+            policy, cfg.tp.modes, profile.tps, cfg.plant.rack.gpus_per_server
+        )
         self.a = adapters
         self.profile = profile
         self.forecast = forecast

@@ -20,6 +20,7 @@ from adapters.serving.base import PoolSpec
 from daemon.controllers.smart_switch import plan_switch, stops_serving
 from daemon.controllers.tp_select import decide_tp_window_from_config, modes_from_profile
 from daemon.controllers.tp_thermal import clocked_gpu_power, thermal_modes
+from daemon.core.policy import whole_server_mix
 from simplant.gpu_power import gpu_power_w
 from simplant.thermal import ZonalRack
 
@@ -59,9 +60,13 @@ def _thermal_modes(d: Daemon, servers: list[int]):
 
 
 def static_counts(d: Daemon, servers: list[int]) -> dict[int, int]:
+    """Pool counts per TP degree of a static-TP policy on ``servers``: its whole-rack counts,
+    else its per-server mix (resolved for the rack, :func:`whole_server_mix`) on each server."""
     if d.policy.static_counts is not None:
         return {m: d.policy.static_counts.get(m, 0) for m in d.cfg.tp.modes}
     per = d.policy.static_pools_per_server
+    if per is None:
+        per = whole_server_mix(d.cfg.tp.modes, d.profile.tps, d.gpus_per_server)
     return {m: per.get(m, 0) * len(servers) for m in d.cfg.tp.modes}
 
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from daemon.config import CoolserveConfig
-from daemon.core.policy import Policy, policy_by_name
+from daemon.core.policy import Policy, policy_by_name, with_static_mix
 from daemon.profile import Profile
 from daemon.sim.run import PolicyResult, SimOptions, run_policy
 from simplant.traces import Trace
@@ -62,6 +62,8 @@ def default_workload(
 def resolve_policies(
     names: Sequence[str], cfg: CoolserveConfig, profile: Profile, trace: Trace
 ) -> list[Policy]:
+    """The named policies, best-static derived from ``trace``, each static pool mix resolved
+    for the rack (:func:`daemon.core.policy.with_static_mix`; a ConfigError when none fits)."""
     out = []
     for n in names:
         if n == "best-static":
@@ -70,7 +72,8 @@ def resolve_policies(
             out.append(derive_best_static(cfg, profile, trace))
         else:
             out.append(policy_by_name(n))
-    return out
+    r = cfg.plant.rack
+    return [with_static_mix(p, cfg.tp.modes, profile.tps, r.gpus_per_server) for p in out]
 
 
 def _worker(args: tuple) -> PolicyResult:
