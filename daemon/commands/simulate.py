@@ -38,8 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--peak-frac",
         type=float,
         default=None,
-        help="synthetic day: peak demand as a share of the rack's TP8 capacity (default 0.6; "
-        "not with --trace)",
+        help="synthetic day: peak demand as a share of the rack's capacity (servers x a server's "
+        "TP8 pools, else its best whole-server mix of tp.modes; default 0.6; not with --trace)",
     )
     p.add_argument("--workers", type=int, default=None, help="parallel processes (default: cores)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")

@@ -10,9 +10,10 @@ spare, so a forecast hovering at a boundary does not flap servers on and off eve
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from daemon.config import SizingConfig
+from daemon.config import ConfigError, SizingConfig
 
 # Forecasts within this relative distance above a multiple of C_8 do not round up a server.
 _CEIL_TOL_FRAC = 1e-9
@@ -30,6 +31,28 @@ class SizingDecision:
 def c8_tokens_per_period(tp8_capacity_tokens_per_s: float, period_s: float = 1800.0) -> float:
     """C_8^(30): tokens one TP8 server processes over a sizing period at its profiled capacity."""
     return tp8_capacity_tokens_per_s * period_s
+
+
+def server_capacity_tokens_per_s(
+    capacity_by_tp: Mapping[int, float], modes: Sequence[int], gpus_per_server: int
+) -> float:
+    """Tokens/s one server serves at the profiled pool capacities (``capacity_by_tp``: TP
+    degree -> tokens/s): its TP8 pools when ``tp.modes`` allows TP8 and it divides the server,
+    else the best whole-server mix of one allowed, profiled degree dividing the server.
+
+    16,241 tokens/s on the default rack (one TP8 pool per 8-GPU server); 8,105.9 on a 4-GPU
+    server (one TP4 pool; TP8 does not fit it). A ConfigError naming ``tp.modes`` when no
+    degree qualifies.
+    """
+    fit = [m for m in modes if m in capacity_by_tp and m > 0 and gpus_per_server % m == 0]
+    if not fit:
+        raise ConfigError(
+            f"tp.modes {list(modes)}: no profiled TP degree divides plant.rack.gpus_per_server "
+            f"({gpus_per_server}): no server capacity to size by"
+        )
+    if 8 in fit:
+        return capacity_by_tp[8] * (gpus_per_server // 8)
+    return max(capacity_by_tp[m] * (gpus_per_server // m) for m in fit)
 
 
 def _ceil(x: float) -> int:

@@ -3,9 +3,10 @@
 Demand is the forecast over the next period, never less than what the last period actually
 served (:meth:`Daemon.demand_tokens`), held up for ``sizing.scale_in_stabilization_s`` by the
 scale-in stabiliser; the pure decision is :func:`daemon.controllers.sizing.size_cluster` against
-the TP8 pool capacity (or, without a TP8 profile, the largest whole-server mix of the profiled
-TP degrees). No forecast yet means every server on; an operator override wins within the rack
-(also before a forecast exists), and a change of it re-sizes at once (``Daemon.resize_now``).
+the TP8 pool capacity (or, where ``tp.modes`` or the server's GPU count rule TP8 out, the largest
+whole-server mix of the allowed, profiled TP degrees). No forecast yet means every server on; an
+operator override wins within the rack (also before a forecast exists), and a change of it
+re-sizes at once (``Daemon.resize_now``).
 """
 
 from __future__ import annotations
@@ -14,19 +15,25 @@ import math
 import time
 from typing import TYPE_CHECKING
 
-from daemon.controllers.sizing import size_cluster
+from daemon.controllers.sizing import server_capacity_tokens_per_s, size_cluster
 
 if TYPE_CHECKING:
+    from daemon.config import CoolserveConfig
     from daemon.core.service import Daemon
+    from daemon.profile import Profile
 
 
 def server_capacity_tokens(d: Daemon, period_s: float) -> float:
-    """Tokens one server serves in ``period_s``: its TP8 pool, else its best whole-server mix."""
-    prof = d.profile
-    if 8 in prof.tps:
-        return prof.pool(8).capacity_tokens_per_s * period_s
-    per_s = max(prof.pool(m).capacity_tokens_per_s * (d.gpus_per_server // m) for m in prof.tps)
-    return per_s * period_s
+    """Tokens one server serves in ``period_s`` (s): its TP8 pools, else its best whole-server
+    mix of the allowed degrees (:func:`server_capacity_tokens_per_s`)."""
+    return rack_server_capacity_tokens_per_s(d.cfg, d.profile) * period_s
+
+
+def rack_server_capacity_tokens_per_s(cfg: CoolserveConfig, profile: Profile) -> float:
+    """Tokens/s one server of ``cfg``'s rack serves at ``profile``'s pool capacities, for the
+    degrees ``cfg.tp.modes`` allows (also the synthetic day's scale, daemon/sim/compare.py)."""
+    caps = {m: profile.pool(m).capacity_tokens_per_s for m in profile.tps}
+    return server_capacity_tokens_per_s(caps, cfg.tp.modes, cfg.plant.rack.gpus_per_server)
 
 
 def _override(d: Daemon) -> int | None:

@@ -37,14 +37,17 @@ class Workload:
 def default_workload(
     cfg: CoolserveConfig, profile: Profile, hours: float, seed: int, peak_frac: float = 0.6
 ) -> Workload:
-    """The built-in synthetic day: peak 30-min demand at ``peak_frac`` of the rack's TP8 capacity.
+    """The built-in synthetic day: peak 30-min demand at ``peak_frac`` of the rack's capacity
+    (tokens/s): servers x one server's capacity as the sizing layer counts it (its TP8 pools,
+    else its best whole-server mix of the allowed degrees), so it scales with the rack.
 
     The forecaster is warmed with the previous (synthetic, other seed) day, as a daemon that has
     been running would be.
     """
+    from daemon.core.sizing_layer import rack_server_capacity_tokens_per_s
     from simplant.workload import synthetic_day
 
-    cap = cfg.plant.rack.n_servers * profile.pool(8).capacity_tokens_per_s
+    cap = cfg.plant.rack.n_servers * rack_server_capacity_tokens_per_s(cfg, profile)
     peak = peak_frac * cap
     # The two days are independent (own seeds) and numpy releases the GIL in their bulk work:
     # two threads build them in ~0.7 s less, with identical arrays.
