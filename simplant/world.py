@@ -44,13 +44,24 @@ class WorldSample:
 
 @dataclass
 class Violations:
+    """Thermal-limit violations counted per sample: by kind, and samples with any kind."""
+
     gpu: int = 0
     cold: int = 0
     return_: int = 0
+    samples: int = 0  # samples with at least one kind (<= the number of samples)
 
     @property
     def total(self) -> int:
+        """Sum over kinds (a sample with two kinds counts twice); see ``samples``."""
         return self.gpu + self.cold + self.return_
+
+    def count(self, gpu: bool, cold: bool, return_: bool) -> None:
+        """Count one sample's violations (each flag: that limit exceeded in the sample)."""
+        self.gpu += gpu
+        self.cold += cold
+        self.return_ += return_
+        self.samples += gpu or cold or return_
 
 
 class SimWorld:
@@ -205,12 +216,9 @@ class SimWorld:
         mean_t = float(temps.mean()) if temps.size else float("nan")
         max_t = float(temps.max()) if temps.size else float("nan")
         max_cold = float(cold_on.max()) if cold_on.size else float(np.max(z.cold_c))
-        if temps.size and max_t > lg:
-            self.violations.gpu += 1
-        if max_cold > lc:
-            self.violations.cold += 1
-        if float(z.return_c) > lr:
-            self.violations.return_ += 1
+        self.violations.count(
+            bool(temps.size and max_t > lg), bool(max_cold > lc), float(z.return_c) > lr
+        )
         if temps.size:
             self._temp_sum += mean_t
             self._temp_n += 1

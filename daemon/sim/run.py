@@ -353,7 +353,7 @@ async def _run(
         "latency_mean_s": float(lat_done.mean()) if lat_done.size else float("nan"),
         **_latency_by_prompt(latency, done, ctx_all, cfg.lanes.prompt_threshold_tokens),
         "slo_attainment": float(within.sum() / n) if n else 1.0,
-        "thermal_violations": world.violations.total,
+        "thermal_violations": world.violations.samples,  # samples with any kind
         "thermal_violations_by_kind": {
             "gpu": world.violations.gpu,
             "cold": world.violations.cold,
