@@ -193,3 +193,41 @@ def test_latency_by_prompt_splits_at_the_lane_threshold() -> None:
     assert 19.0 < m["latency_p99_long_prompt_s"] <= 20.0
     empty = _latency_by_prompt(lat[:3], done[:3], ctx[:3], 1024)
     assert np.isnan(empty["latency_p50_long_prompt_s"]) and empty["long_prompt_share"] == 0.0
+
+
+def test_one_lane_reason_names_the_cause() -> None:
+    """Before, every unsplit lane read 'fewer than two ready pools', also with 10 ready pools
+    and a measured long-prompt share of 0 or 1."""
+    jp = _path(n=10)
+    jp.record_job(50, 20, 0.0)  # short prompts only: long share 0
+    assert jp.set_lane_share(jp.measured_long_share()) is None
+    why = jp.one_lane_reason()
+    assert why == (
+        "long-prompt share of the work 0 (no prompt >= 1024 tokens): one lane over the 10 ready "
+        "pools"
+    )
+    jp.set_lane_share(1.0)
+    assert "share of the work 1 (every prompt >= 1024 tokens)" in jp.one_lane_reason()
+    assert _path(n=1).one_lane_reason() == "1 ready pool, fewer than two: one lane"
+
+
+def test_daemon_logs_why_a_short_prompt_trace_has_one_lane(tmp_path) -> None:
+    from daemon.config import config_from_mapping
+    from daemon.core.decision_log import read_decisions
+    from daemon.profile import load_default_profile
+    from daemon.sim.run import SimOptions, run_policy
+    from simplant.traces import Trace
+
+    n = 4000
+    arrival = np.linspace(0.0, 1200.0, n)
+    tr = Trace(arrival, np.full(n, 120), np.full(n, 40), source="short prompts")
+    log = tmp_path / "lanes.jsonl"
+    cfg, prof = config_from_mapping({}), load_default_profile()
+    run_policy(cfg, COOLSERVE, tr, SimOptions(seed=0, decision_log_path=str(log)), prof)
+    recs = [r for r in read_decisions(log, "lanes") if r["inputs"]["measured_long_share"] == 0]
+    # the first window after the start: all 10 pools ready, no long prompt measured (later
+    # windows scale in to one pool, which is then the reason given)
+    assert recs[0]["reason"] == (
+        "long-prompt share of the work 0 (no prompt >= 1024 tokens): one lane over the 10 ready "
+        "pools"
+    )

@@ -61,6 +61,21 @@ def split_lanes(capacities: Mapping[str, float], long_work_share: float) -> Lane
     return LaneSplit(long_ids, short_ids, share)
 
 
+def one_lane_reason(
+    capacities: Mapping[str, float], long_work_share: float, threshold_tokens: int
+) -> str:
+    """Why :func:`split_lanes` gives no split for these inputs (its ``capacities``, tokens/s,
+    and ``long_work_share``, 0..1): fewer than two pools, or a share of 0 or 1."""
+    n = sum(1 for c in capacities.values() if c > 0)
+    if n < 2:
+        return f"{n} ready pool{'' if n == 1 else 's'}, fewer than two: one lane"
+    which = "no" if long_work_share <= 0.0 else "every"
+    return (
+        f"long-prompt share of the work {long_work_share:g} ({which} prompt >= "
+        f"{threshold_tokens} tokens): one lane over the {n} ready pools"
+    )
+
+
 def prompt_lane(prompt_tokens: float, threshold_tokens: int) -> str:
     """The lane of a request with ``prompt_tokens`` prompt tokens."""
     return LONG if prompt_tokens >= threshold_tokens else SHORT

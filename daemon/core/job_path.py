@@ -19,6 +19,7 @@ from daemon.controllers.prompt_lanes import (
     SHORT,
     LaneSplit,
     job_work,
+    one_lane_reason,
     prompt_lane,
     split_lanes,
 )
@@ -202,6 +203,11 @@ class JobPath:
             else:
                 d.set_capacities(lc)
             self._lane_index[lane] = np.array([self.pools[i].index for i in d.pools], np.int32)
+
+    def one_lane_reason(self) -> str:
+        """Why the routable pools form one lane now (:func:`one_lane_reason`)."""
+        caps = {i: self.pools[i].capacity_tokens_per_s for i in self._order}
+        return one_lane_reason(caps, self.lane_long_share, self.lane_threshold_tokens or 0)
 
     def set_lane_share(self, long_work_share: float) -> LaneSplit | None:
         """Re-split the pools for the long lane's share of the work (0..1); returns the split."""

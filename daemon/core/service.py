@@ -548,7 +548,7 @@ class Daemon:
                 "short_pools": list(split.short_pools) if split else [],
                 "long_capacity_share": split.long_capacity_share if split else None,
             },
-            reason="" if split else "fewer than two ready pools: one lane",
+            reason="" if split else jp.one_lane_reason(),
         )
 
     async def _execute(self, plan, initial: bool) -> None:
