@@ -79,6 +79,23 @@ def test_simulate_json_carries_every_key_the_contract_names(report_dir: Path):
     assert summary["wall_s"] > 0
 
 
+def test_report_wall_time_is_the_time_to_the_report_and_says_so():
+    """Before: 'Wall time: 0.48 s' in the HTML beside wall_s 2.18 s in the JSON, unlabelled."""
+    from daemon.sim.report import _wall_time
+
+    text = _wall_time({"wall_s_simulation": 0.48, "wall_s": 2.18})
+    assert "0.48 s" in text and "wall_s_simulation" in text and "2.18" not in text
+
+
+@pytest.mark.slow
+def test_report_wall_time_matches_the_json(report_dir: Path):
+    summary = json.loads((report_dir / "stdout-summary.json").read_text())
+    html = (report_dir / "report.html").read_text()
+    sim = summary["wall_s_simulation"]
+    assert 0 < sim <= summary["wall_s"]
+    assert f"Wall time to this report: {sim:.4g} s" in html
+
+
 @pytest.mark.slow
 def test_report_files_and_content(report_dir: Path):
     html = (report_dir / "report.html").read_text()

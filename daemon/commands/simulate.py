@@ -150,7 +150,9 @@ def run(args: argparse.Namespace) -> int:
     summary = summarize(results, r.n_servers * r.gpus_per_server)
     summary["workload"] = {"source": work.description, "requests": len(work.trace)}
     summary["policy_definitions"] = {p.name: _describe(p) for p in policies}
-    summary["wall_s"] = time.perf_counter() - t0  # simulation time; rewritten after the report
+    # seconds from the command's start to the report (config, workload, policies); the HTML
+    # report shows this one, and wall_s below adds the writing of the report
+    summary["wall_s_simulation"] = time.perf_counter() - t0
     if args.report:
         from daemon.sim.report import write_report
 

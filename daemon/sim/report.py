@@ -189,6 +189,16 @@ def write_csv(path: str, results: Sequence[PolicyResult]) -> None:
                 w.writerow([r.policy, *[getattr(s, k) for k in keys], *s.exhaust_c])
 
 
+def _wall_time(summary: dict[str, Any]) -> str:
+    """The report's wall-time sentence: seconds until the report was written (the JSON's
+    ``wall_s_simulation``; its ``wall_s`` also counts writing this report)."""
+    sim = _fmt(summary.get("wall_s_simulation", 0.0))
+    return (
+        f"Wall time to this report: {sim} s (JSON <code>wall_s_simulation</code>; "
+        "<code>wall_s</code> adds writing the report)."
+    )
+
+
 def write_report(
     out_dir: str,
     cfg: CoolserveConfig,
@@ -278,8 +288,7 @@ def write_report(
         "<h1>coolserve dry run</h1>",
         f"<p>Workload: {html.escape(str(summary.get('workload', {})))}. Rack: "
         f"{cfg.plant.rack.n_servers} servers × {cfg.plant.rack.gpus_per_server} GPUs. "
-        f"Profile: {html.escape(profile.name)}. Wall time: {_fmt(summary.get('wall_s', 0.0))} s."
-        "</p>",
+        f"Profile: {html.escape(profile.name)}. {_wall_time(summary)}</p>",
         "<h2>Table VI — comparison</h2>",
         t6,
         "<h3>Savings vs baseline</h3>",
