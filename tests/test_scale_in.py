@@ -24,6 +24,23 @@ def test_ignores_non_finite_and_future_entries():
     assert stabilized_demand(recent, 600.0, 10.0, 900.0) == 10.0
 
 
+def test_an_unknown_demand_is_remembered_as_the_capacity_planned_for_it():
+    """A cold start plans everything while the forecast is unknown; the first forecast then
+    cut 10 TP8 pools to 6 GPUs in one window (Azure code trace: p99 41.8 s against 6.6 s)."""
+    from daemon.controllers.scale_in import ScaleInStabiliser
+
+    s = ScaleInStabiliser(1800.0)
+    planned, _ = s.plan(0.0, math.nan, unknown_tokens=1000.0)
+    assert math.isnan(planned)
+    assert s.plan(300.0, 100.0)[0] == 1000.0  # held at what the cold start planned for
+    assert s.plan(1801.0, 100.0)[0] == 100.0  # until the stabilisation period has passed
+    bare = ScaleInStabiliser(1800.0)
+    bare.plan(0.0, math.nan)  # no capacity given: nothing remembered, as before
+    assert bare.plan(300.0, 100.0)[0] == 100.0
+    off = ScaleInStabiliser(0.0)
+    assert off.plan(300.0, 100.0, unknown_tokens=1000.0)[0] == 100.0
+
+
 def test_remember_drops_old_entries():
     q: deque = deque()
     for t in (0.0, 300.0, 600.0, 900.0, 1200.0):

@@ -62,10 +62,18 @@ class ScaleInStabiliser:
     def enabled(self) -> bool:
         return self.stabilization_s > 0
 
-    def plan(self, now_s: float, demand_tokens: float) -> tuple[float, str]:
+    def plan(
+        self, now_s: float, demand_tokens: float, unknown_tokens: float | None = None
+    ) -> tuple[float, str]:
         """(tokens to plan for, a reason suffix for the decision log: empty unless the plan is
-        held above ``demand_tokens``). A non-finite demand passes through, not remembered."""
-        if not self.enabled or not math.isfinite(demand_tokens):
+        held above ``demand_tokens``). A non-finite demand (no forecast yet: the layer plans
+        for everything) passes through; it is remembered as ``unknown_tokens``, the capacity
+        planned for then, so the first forecasts do not scale in at once after a cold start."""
+        if not self.enabled:
+            return demand_tokens, ""
+        if not math.isfinite(demand_tokens):
+            if unknown_tokens is not None and math.isfinite(unknown_tokens):
+                remember_demand(self._recent, now_s, unknown_tokens, self.stabilization_s)
             return demand_tokens, ""
         s = self.stabilization_s
         planned = stabilized_demand(self._recent, now_s, demand_tokens, s)

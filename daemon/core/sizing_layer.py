@@ -53,6 +53,9 @@ def decide_servers(d: Daemon, initial: bool = False) -> int:
         n, why = d.n_servers, "no forecast yet: all servers on"
         if (o := _override(d)) is not None:  # the operator's number is no guess: it wins
             n, why = o, f"no forecast yet; operator override: {o} servers"
+        # remembered as the capacity of those servers: the first forecasts scale in only after
+        # sizing.scale_in_stabilization_s, as after any higher demand
+        d.sizing_scale_in.plan(now, tokens, unknown_tokens=n * server_capacity_tokens(d, period))
         d._record(
             "sizing",
             {"forecast_tokens": None, "source": source},

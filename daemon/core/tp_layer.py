@@ -21,6 +21,7 @@ from daemon.controllers.smart_switch import plan_switch, stops_serving
 from daemon.controllers.tp_select import decide_tp_window_from_config, modes_from_profile
 from daemon.controllers.tp_thermal import clocked_gpu_power, thermal_modes
 from daemon.core.policy import whole_server_mix
+from daemon.core.sizing_layer import rack_server_capacity_tokens_per_s
 from simplant.gpu_power import gpu_power_w
 from simplant.thermal import ZonalRack
 
@@ -86,7 +87,8 @@ def decide_window(
         demand = d.demand_tokens(now_s, window, tokens)
         if d.tp_scale_in.enabled and math.isfinite(demand):
             inputs["window_tokens"] = demand
-        demand, held = d.tp_scale_in.plan(now_s, demand)
+        full = len(servers) * rack_server_capacity_tokens_per_s(d.cfg, d.profile) * window
+        demand, held = d.tp_scale_in.plan(now_s, demand, unknown_tokens=full)
         inputs.update(forecast_tokens=tokens, planned_tokens=demand, source=source)
         modes = _thermal_modes(d, servers)
         inputs["u_max"] = {m.tp: round(m.u_max, 4) for m in modes}
