@@ -345,16 +345,25 @@ def load_profile(path: str | os.PathLike[str]) -> Profile:
 
 def profile_for_config(cfg: Any) -> Profile:
     """The profile ``dvfs.profile_path`` names (None: the shipped one); a file that cannot be
-    read or validated is a :class:`daemon.config.ConfigError` naming the key."""
-    path = cfg.dvfs.profile_path
-    if not path:
-        return load_default_profile()
+    read or validated, or that lacks a degree of ``tp.modes``, is a
+    :class:`daemon.config.ConfigError` naming the key."""
     from daemon.config import ConfigError
 
-    try:
-        return load_profile(path)
-    except ProfileError as e:
-        raise ConfigError(f"dvfs.profile_path: {e}") from None
+    path = cfg.dvfs.profile_path
+    if not path:
+        prof = load_default_profile()
+    else:
+        try:
+            prof = load_profile(path)
+        except ProfileError as e:
+            raise ConfigError(f"dvfs.profile_path: {e}") from None
+    missing = sorted(set(cfg.tp.modes) - set(prof.tps))
+    if missing:  # every layer reads a degree's capacity and power from the profile
+        raise ConfigError(
+            f"tp.modes {list(cfg.tp.modes)}: the profile ({path or 'shipped'}) has no pool for "
+            f"TP {', '.join(map(str, missing))}; its degrees: {sorted(prof.tps)}"
+        )
+    return prof
 
 
 def load_default_profile() -> Profile:

@@ -179,3 +179,25 @@ def test_the_live_runtime_reads_the_configured_profile_and_refuses_a_bad_one(tmp
     bad = config_from_mapping({"dvfs": {"profile_path": str(tmp_path / "missing.json")}})
     with pytest.raises(ConfigError, match=r"dvfs.profile_path: cannot read profile .*missing.json"):
         profile_for_config(bad)
+
+
+def test_a_tp_mode_the_profile_lacks_is_refused_naming_tp_modes(tmp_path):
+    """tp.modes [1, 2] passed validation and crashed the MILP policies with a KeyError."""
+    import subprocess
+    import sys
+
+    from daemon.config import ConfigError, config_from_mapping
+    from daemon.profile import profile_for_config
+
+    with pytest.raises(ConfigError, match=r"tp.modes \[1, 2\]: the profile .* no pool for TP 1"):
+        profile_for_config(config_from_mapping({"tp": {"modes": [1, 2]}}))
+    assert profile_for_config(config_from_mapping({"tp": {"modes": [2, 4]}})).tps
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("tp:\n  modes: [1, 2]\n")
+    p = subprocess.run(
+        [sys.executable, "-m", "daemon", "--config", str(cfg), "config", "check"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert p.returncode == 2 and "no pool for TP 1" in p.stderr and "Traceback" not in p.stderr

@@ -23,6 +23,9 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)
     if args.action == "check":
+        from daemon.profile import profile_for_config
+
+        profile_for_config(cfg)  # the profile it names, and its degrees against tp.modes
         if args.json:
             print_json({"ok": True, "config": args.config})
         else:
