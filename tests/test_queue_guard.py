@@ -27,6 +27,7 @@ class _Guarded:
         self._switch_lock = asyncio.Lock()
         self._sized = sized
         self.calls: list[tuple] = []
+        self.jobs = type("J", (), {"finished": 0})()
 
     async def _pool_waiting(self):
         return 400.0, 4
@@ -199,3 +200,38 @@ def test_an_escalating_re_plan_adds_servers_beyond_sizing():
 
     asyncio.run(run_queue_guard(g, 300.0))  # 400 waiting > 4 x 32: severe, no shorter
     assert g.calls == [("servers", 6), ("spawn", "_wake_then_window")]  # 4 + ceil(4 x 0.5)
+
+
+def test_an_escalation_sizes_for_the_capacity_the_queue_shows_is_missing():
+    """Arrivals and the queue over what completed since the last re-plan: 1 job/s served and
+    arriving, 400 waiting to clear within 300 s -> (1 + 400/300) / 1 = 2.33 x the 4 servers on."""
+    d = _tick(
+        GuardState(1, 400.0, replanned_s=0.0, replanned_waiting=400.0, replanned_finished=100),
+        400.0,
+        300.0,
+    )
+    assert d.escalate and d.capacity_factor is None  # the default finished=0: none measured
+    d = decide_queue_guard(
+        GuardState(1, 400.0, replanned_s=0.0, replanned_waiting=400.0, replanned_finished=100),
+        400.0,
+        4,
+        300.0,
+        waiting_per_pool=8.0,
+        hold_s=300.0,
+        switching=False,
+        finished=400,
+    )
+    assert d.escalate and abs(d.capacity_factor - (1.0 + 400.0 / 300.0)) < 1e-9
+    assert d.state.replanned_finished == 400
+
+    g = _Guarded(sized=3)
+    g.active_servers = [i < 4 for i in range(10)]
+    g._target_servers = list(g.active_servers)
+    g.overrides = type("O", (), {"servers": None})()
+    g.gpus_per_server = 8
+    g.jobs.finished = 400
+    g._guard = GuardState(
+        1, 400.0, replanned_s=0.0, replanned_waiting=400.0, replanned_finished=100
+    )
+    asyncio.run(run_queue_guard(g, 300.0))
+    assert g.calls == [("servers", 10), ("spawn", "_wake_then_window")]  # ceil(4 x 2.33) = 10

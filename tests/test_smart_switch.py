@@ -230,3 +230,21 @@ def test_stops_serving_flags_a_plan_that_drains_every_pool_before_a_start():
     plan3 = plan_switch(idle, {4: 1, 2: 2}, [0], 8)  # starts on idle GPUs
     assert plan3.steps and not stops_serving(plan3, idle)
     assert not stops_serving(plan_switch([], {8: 1}, [0], 8), [])  # nothing serves yet
+
+
+def test_without_drains_of_keeps_a_pinned_pool_and_what_needs_its_gpus():
+    from daemon.controllers.smart_switch import without_drains_of
+
+    cur = [("q", 2, (0, 1)), ("r", 4, (4, 5, 6, 7)), ("b", 8, range(8, 16))]
+    plan = plan_switch(cur, {8: 2}, [0, 1], 8)  # TP2 + TP4 on server 0 -> a TP8 there
+    kinds = [(s.kind, s.pool.pool_id) for s in plan.steps]
+    assert ("drain_stop", "q") in kinds and ("drain_stop", "r") in kinds
+    kept = without_drains_of(plan, {"r"})  # r holds a long queue
+    assert not kept.starts and not kept.stops  # the TP8 needs r's GPUs; q only made room for it
+    assert {p.pool_id for p in kept.final_pools} == {"q", "r", "b"}
+    # sizing releases server 1: its TP8 "b" drains at the end; pinned, it stays, q and r too
+    plan2 = plan_switch(cur, {2: 1, 4: 1}, [0], 8)
+    assert [p.pool_id for p in plan2.stops] == ["b"]
+    kept2 = without_drains_of(plan2, {"b"})
+    assert not kept2.steps and {p.pool_id for p in kept2.final_pools} == {"q", "r", "b"}
+    assert without_drains_of(plan, set()) is plan

@@ -52,3 +52,35 @@ def test_a_daemons_cache_goes_with_it() -> None:
     del d
     gc.collect()  # the cache holds its daemons weakly: the entry is gone, nothing leaks
     assert not any(getattr(k, "marker", None) is marker for k in list(tp_layer._cache.keys()))
+
+
+def test_the_window_keeps_a_pool_with_a_long_queue_instead_of_draining_it(monkeypatch) -> None:
+    """A TP2 pool with 13,708 jobs queued was drained for 600 s at every window after an idle
+    stretch (bench/stress_workloads.py idle); over tp.drain_max_waiting it is kept."""
+    import asyncio
+
+    from adapters.serving.base import PoolSpec
+    from daemon.compose import compose
+    from daemon.config import config_from_mapping
+    from daemon.controllers.smart_switch import PlanStep, SwitchPlan
+    from tests.runtimes import dry_runtime
+
+    comp = compose(config_from_mapping({"plant": {"rack": {"n_servers": 1}}}), dry_run=True)
+    d = dry_runtime(comp).daemon
+    q = PoolSpec("q", 2, (0, 1), 0)
+    new = PoolSpec("n", 8, tuple(range(8)), 0)
+    other = PoolSpec("o", 4, (4, 5, 6, 7), 0)
+    staged = SwitchPlan(
+        [PlanStep("drain_stop", q), PlanStep("drain_stop", other), PlanStep("start", new)],
+        [],
+        [new],
+    )
+    monkeypatch.setattr(tp_layer, "plan_switch", lambda **kw: staged)
+    d.waiting_by_pool = {"q": 13708.0}
+    plan, info = tp_layer.decide_window(d, 0.0, [0], [q, other], initial=False)
+    assert plan is None and info["output"]["kept_queued"] == ["q"]  # nothing else can move
+    assert "kept q (over 64 jobs waiting" in info["reason"]
+    d.waiting_by_pool = {"q": 10.0}
+    plan, info = tp_layer.decide_window(d, 0.0, [0], [q, other], initial=False)
+    assert "kept_queued" not in info["output"]
+    asyncio.run(comp.aclose())

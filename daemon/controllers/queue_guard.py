@@ -15,7 +15,7 @@ It does not fire while a pool switch runs (the switch itself changes the capacit
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -26,6 +26,7 @@ class GuardState:
     boost_until_s: float = -math.inf
     replanned_s: float = -math.inf  # the last firing that re-planned
     replanned_waiting: float = 0.0  # jobs waiting then
+    replanned_finished: int = 0  # jobs finished by then (the daemon's running count)
 
     def boosted(self, now_s: float) -> bool:
         """True while a firing's demand boost holds."""
@@ -39,6 +40,9 @@ class GuardDecision:
     fired: bool  # the guard fires now: boost demand until ``state.boost_until_s``
     replan: bool  # re-plan at once: the first firing of a boost period, or hold_s after the last
     escalate: bool = False  # a re-plan while the queue outlasted the previous one
+    # when escalating: the capacity needed over the capacity serving since the last re-plan,
+    # (arrivals + the queue cleared within hold_s) / completions; None when none completed
+    capacity_factor: float | None = None
 
 
 def decide_queue_guard(
@@ -52,16 +56,18 @@ def decide_queue_guard(
     switching: bool,
     ticks: int = 2,
     escalate_factor: float = 4.0,
+    finished: int = 0,
 ) -> GuardDecision:
     """One telemetry tick of the guard: ``waiting`` jobs in ``n_pools`` ready pools at
-    ``now_s``; ``switching`` while a pool switch runs. No pools: nothing to measure."""
+    ``now_s``; ``switching`` while a pool switch runs; ``finished``: jobs finished so far (a
+    running count; it measures the capacity serving when the guard escalates). No pools:
+    nothing to measure."""
     limit = waiting_per_pool * n_pools
     if n_pools <= 0:
         return GuardDecision(state, limit, False, False)
     over = state.ticks_over + 1 if waiting > limit else 0
     if over < ticks or switching:
-        kept = GuardState(over, state.boost_until_s, state.replanned_s, state.replanned_waiting)
-        return GuardDecision(kept, limit, False, False)
+        return GuardDecision(replace(state, ticks_over=over), limit, False, False)
     first = not state.boosted(now_s)
     # hold_s after the last re-plan, a queue that would not clear within another hold_s at the
     # rate it shrank since: that re-plan did not add enough
@@ -70,8 +76,15 @@ def decide_queue_guard(
     severe = waiting > escalate_factor * limit
     stuck = severe and elapsed >= hold_s and drained * hold_s < waiting * elapsed
     replan = first or stuck
-    if replan:
-        new = GuardState(0, now_s + hold_s, now_s, waiting)
-    else:
-        new = GuardState(0, now_s + hold_s, state.replanned_s, state.replanned_waiting)
-    return GuardDecision(new, limit, True, replan, escalate=stuck and not first)
+    if not replan:
+        new = replace(state, ticks_over=0, boost_until_s=now_s + hold_s)
+        return GuardDecision(new, limit, True, False)
+    new = GuardState(0, now_s + hold_s, now_s, waiting, finished)
+    escalate = stuck and not first
+    factor = None
+    completed = finished - state.replanned_finished
+    if escalate and completed > 0 and elapsed > 0:
+        served_per_s = completed / elapsed
+        arriving_per_s = served_per_s + (waiting - state.replanned_waiting) / elapsed
+        factor = (max(arriving_per_s, 0.0) + waiting / hold_s) / served_per_s
+    return GuardDecision(new, limit, True, True, escalate=escalate, capacity_factor=factor)

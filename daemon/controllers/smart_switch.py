@@ -265,3 +265,33 @@ def stops_serving(plan: SwitchPlan, current: Sequence[PoolLike]) -> bool:
         if group_ends and not serving and any(s.kind == "start" for s in steps[i + 1 :]):
             return True
     return False
+
+
+def without_drains_of(plan: SwitchPlan, pinned: set[str]) -> SwitchPlan:
+    """``plan`` without draining the ``pinned`` pools: their drain steps, the starts that need
+    their GPUs, and the drains that only made room for those starts are dropped; the rest is
+    kept in order (pools elsewhere still move)."""
+    drains = [s.pool for s in plan.steps if s.kind == "drain_stop"]
+    if not any(p.pool_id in pinned for p in drains):
+        return plan
+    held = {g for p in drains if p.pool_id in pinned for g in p.gpu_indices}
+    dropped = [s.pool for s in plan.steps if s.kind == "start" and held & set(s.pool.gpu_indices)]
+    room = {g for p in dropped for g in p.gpu_indices}  # GPUs the dropped starts needed
+    stay = [p for p in drains if p.pool_id in pinned or room & set(p.gpu_indices)]
+    stay_ids = {p.pool_id for p in stay}
+    drop_ids = {p.pool_id for p in dropped}
+    steps = [
+        s
+        for s in plan.steps
+        if s.pool.pool_id not in (stay_ids if s.kind == "drain_stop" else drop_ids)
+    ]
+    final = [p for p in plan.final_pools if p.pool_id not in drop_ids] + stay
+    keep = plan.keep + stay
+    return SwitchPlan(
+        steps,
+        sorted(keep, key=lambda p: p.gpu_indices[0]),
+        sorted(final, key=lambda p: p.gpu_indices[0]),
+        plan.feasible,
+        plan.reason,
+        dict(plan.unplaced),
+    )

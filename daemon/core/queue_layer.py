@@ -11,9 +11,11 @@ Each change is a ``queue_boost`` decision.
 Guard (forecast sizing or MILP TP policies): jobs waiting beyond
 ``sizing.queue_guard_waiting_per_pool`` per pool re-plan at once with boosted demand
 (:func:`daemon.controllers.queue_guard.decide_queue_guard`); each firing is a ``queue_guard``
-decision. A queue that outlasts a re-plan by ``tp.window_s`` escalates: the next re-plan keeps
-at least ``(1 + sizing.queue_guard_boost_frac) x`` the servers on (one more at least), since
-sizing's own answer, from tokens, did not add the capacity the queue shows is missing.
+decision. A severe queue that outlasts a re-plan by ``tp.window_s`` escalates: the next re-plan
+keeps the servers on times the capacity the queue shows is missing (arrivals plus the queue
+cleared within a window, over the completions since the last re-plan), at least
+``(1 + sizing.queue_guard_boost_frac) x`` and one more; sizing's own answer, from tokens, did
+not add it.
 """
 
 from __future__ import annotations
@@ -74,11 +76,15 @@ async def pool_waiting(d: Daemon) -> tuple[float, int]:
     pool whose stats cannot be read counts as a pool with none waiting."""
     pools = [p for p in d.jobs.pools.values() if p.ready and not p.draining]
     waiting = 0.0
+    by_pool: dict[str, float] = {}
     for p in pools:
         try:
-            waiting += (await d.a.serving.scrape(p.pool_id)).waiting
+            w = (await d.a.serving.scrape(p.pool_id)).waiting
         except ServingError:
             continue
+        by_pool[p.pool_id] = w
+        waiting += w
+    d.waiting_by_pool = by_pool  # the TP window keeps pools with long queues (tp_layer)
     return waiting, len(pools)
 
 
@@ -100,6 +106,7 @@ async def run_queue_guard(d: Daemon, now: float) -> None:
         hold_s=d.cfg.tp.window_s,
         switching=d._switch_lock.locked(),
         escalate_factor=d.cfg.sizing.queue_guard_escalate_factor,
+        finished=d.jobs.finished,
     )
     d._guard = g.state
     if not g.fired:
@@ -123,11 +130,18 @@ async def run_queue_guard(d: Daemon, now: float) -> None:
         n = d._size()
         if g.escalate and d.overrides.servers is None:
             on = sum(d.active_servers)
-            more = min(d.n_servers, on + max(1, math.ceil(on * d.pressure_boost_frac)))
+            # the capacity the queue shows is missing, at least (1 + boost) x, one more at least
+            factor = max(1.0 + d.pressure_boost_frac, g.capacity_factor or 0.0)
+            more = min(d.n_servers, max(on + 1, math.ceil(on * factor)))
             if more > n:
                 d._record(
                     "sizing",
-                    {"sized_servers": n, "servers_on": on, "waiting": waiting},
+                    {
+                        "sized_servers": n,
+                        "servers_on": on,
+                        "waiting": waiting,
+                        "capacity_factor": g.capacity_factor,
+                    },
                     {"n_servers": more, "gpu_budget": more * d.gpus_per_server},
                     reason="queue guard escalation: the queue outlasted the last re-plan",
                 )

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from adapters.serving.base import PoolSpec
-from daemon.controllers.smart_switch import plan_switch, stops_serving
+from daemon.controllers.smart_switch import plan_switch, stops_serving, without_drains_of
 from daemon.controllers.tp_select import decide_tp_window_from_config, modes_from_profile
 from daemon.controllers.tp_thermal import clocked_gpu_power, thermal_modes
 from daemon.core.policy import whole_server_mix
@@ -122,6 +122,20 @@ def decide_window(
     if not plan.feasible:
         feasible = False
         info["reason"] = f"{info['reason']}; placement: {plan.reason}"
+    limit = d.cfg.tp.drain_max_waiting
+    waiting = d.waiting_by_pool
+    pinned = {
+        s.pool.pool_id
+        for s in plan.steps
+        if s.kind == "drain_stop" and limit is not None and waiting.get(s.pool.pool_id, 0) > limit
+    }
+    if pinned and not initial:
+        plan = without_drains_of(plan, pinned)
+        info["reason"] = (
+            f"{info['reason']}; kept {', '.join(sorted(pinned))} (over {limit:g} jobs waiting: "
+            "its drain would not finish; it moves once its queue is short)"
+        )
+        out["kept_queued"] = sorted(pinned)
     changed = bool(plan.steps)
     if changed and not initial and stops_serving(plan, current):
         changed = False  # never leave the rack without a serving pool for a TP change
