@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
         ("simulate_speed.py", ["--hours", "inf"], "--hours must be a finite number > 0"),
         ("forecast_idle.py", ["--idle-h", "30"], "--idle-h: each value must be within 0-24"),
         ("forecast_idle.py", ["--troughs", "0.5"], "--troughs: each factor must be within"),
+        ("stress_workloads.py", ["--scenarios", "nope"], "--scenarios: unknown nope; choose"),
     ],
 )
 def test_bad_sizes_are_argparse_errors(script: str, args: list[str], message: str) -> None:
