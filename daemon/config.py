@@ -122,10 +122,6 @@ class TpConfig(_Section):
     # A window plans for the highest demand planned over this many seconds, so pools are
     # stopped only after demand stayed lower that long (0: plan each window for its own demand).
     scale_in_stabilization_s: float = Field(1800.0, ge=0.0, le=86400.0)
-    # A switch does not drain a pool holding more waiting jobs than this (its drain would hold
-    # the switch for serving.drain_timeout_s, and a vLLM pool is stopped then with its queue);
-    # it moves once its queue is short. None: drain whatever the queue.
-    drain_max_waiting: float | None = Field(64.0, ge=0.0, le=1e9)
 
     @model_validator(mode="after")
     def _distinct_modes(self) -> TpConfig:

@@ -54,9 +54,11 @@ def test_a_daemons_cache_goes_with_it() -> None:
     assert not any(getattr(k, "marker", None) is marker for k in list(tp_layer._cache.keys()))
 
 
-def test_the_window_keeps_a_pool_with_a_long_queue_instead_of_draining_it(monkeypatch) -> None:
-    """A TP2 pool with 13,708 jobs queued was drained for 600 s at every window after an idle
-    stretch (bench/stress_workloads.py idle); over tp.drain_max_waiting it is kept."""
+def test_a_lone_servers_switch_is_taken_when_it_adds_capacity_not_when_it_saves(
+    monkeypatch,
+) -> None:
+    """One server: TP8 -> TP2 + TP4 (a saving) stopped the only pool for 60 s at a time; the
+    way back up, TP2 -> TP8 (capacity the demand needs), must still be taken (review)."""
     import asyncio
 
     from adapters.serving.base import PoolSpec
@@ -67,20 +69,60 @@ def test_the_window_keeps_a_pool_with_a_long_queue_instead_of_draining_it(monkey
 
     comp = compose(config_from_mapping({"plant": {"rack": {"n_servers": 1}}}), dry_run=True)
     d = dry_runtime(comp).daemon
-    q = PoolSpec("q", 2, (0, 1), 0)
+    tp8 = PoolSpec("big", 8, tuple(range(8)), 0)
+    tp2, tp4 = PoolSpec("s2", 2, (0, 1), 0), PoolSpec("s4", 4, (4, 5, 6, 7), 0)
+
+    def decide(current, steps, final):
+        for p in current:
+            d.jobs.add_pool(p.pool_id, p.tp, p.gpu_indices, d.capacity_tokens_per_s[p.tp])
+            d.jobs.set_ready(p.pool_id, 0.0)
+        plan = SwitchPlan(steps, [], final)
+        monkeypatch.setattr(tp_layer, "plan_switch", lambda **kw: plan)
+        out = tp_layer.decide_window(d, 0.0, [0], current, initial=False)
+        for p in current:
+            d.jobs.remove_pool(p.pool_id)
+        return out
+
+    down = [PlanStep("drain_stop", tp8), PlanStep("start", tp2), PlanStep("start", tp4)]
+    plan, info = decide([tp8], down, [tp2, tp4])
+    assert plan is None and info["output"]["not_taken"] == "stops_serving"
+    up = [PlanStep("drain_stop", tp2), PlanStep("start", tp8)]
+    plan, info = decide([tp2], up, [tp8])
+    assert plan is not None and "not_taken" not in info["output"]
+    asyncio.run(comp.aclose())
+
+
+def test_the_window_keeps_a_pool_whose_queue_would_outlast_the_drain_timeout(monkeypatch) -> None:
+    """After an idle stretch a TP4 pool held 13,708 jobs and finished ~5 a second: its drain
+    timed out (600 s, holding the switch lock) at every window. A pool whose queue would
+    outlast serving.drain_timeout_s at its own rate is kept; a short queue still drains."""
+    import asyncio
+
+    from adapters.serving.base import PoolSpec
+    from daemon.compose import compose
+    from daemon.config import config_from_mapping
+    from daemon.controllers.smart_switch import PlanStep, SwitchPlan, expected_drain_s
+    from tests.runtimes import dry_runtime
+
+    assert expected_drain_s(13708, 5000, 1000.0) == 13708 * 1000.0 / 5000
+    assert expected_drain_s(10, 0, 1000.0) is None and expected_drain_s(0, 0, 0.0) == 0.0
+
+    comp = compose(config_from_mapping({"plant": {"rack": {"n_servers": 2}}}), dry_run=True)
+    d = dry_runtime(comp).daemon
+    q = PoolSpec("q", 4, (4, 5, 6, 7), 0)
+    other = PoolSpec("o", 8, tuple(range(8, 16)), 1)
+    for p in (q, other):
+        d.jobs.add_pool(p.pool_id, p.tp, p.gpu_indices, d.capacity_tokens_per_s[p.tp])
+        d.jobs.set_ready(p.pool_id, 0.0)
     new = PoolSpec("n", 8, tuple(range(8)), 0)
-    other = PoolSpec("o", 4, (4, 5, 6, 7), 0)
-    staged = SwitchPlan(
-        [PlanStep("drain_stop", q), PlanStep("drain_stop", other), PlanStep("start", new)],
-        [],
-        [new],
-    )
-    monkeypatch.setattr(tp_layer, "plan_switch", lambda **kw: staged)
-    d.waiting_by_pool = {"q": 13708.0}
-    plan, info = tp_layer.decide_window(d, 0.0, [0], [q, other], initial=False)
-    assert plan is None and info["output"]["kept_queued"] == ["q"]  # nothing else can move
-    assert "kept q (over 64 jobs waiting" in info["reason"]
-    d.waiting_by_pool = {"q": 10.0}
-    plan, info = tp_layer.decide_window(d, 0.0, [0], [q, other], initial=False)
-    assert "kept_queued" not in info["output"]
+    plan = SwitchPlan([PlanStep("drain_stop", q), PlanStep("start", new)], [other], [new, other])
+    monkeypatch.setattr(tp_layer, "plan_switch", lambda **kw: plan)
+    e = d.jobs.pools["q"]
+    e.in_flight, e.finished = 13708, 5000  # over 1000 s: 5 jobs/s, 2742 s to drain
+    out, info = tp_layer.decide_window(d, 1000.0, [0, 1], [q, other], initial=False)
+    assert out is None and info["output"]["kept_undrainable"] == ["q"]
+    assert "its queue would outlast serving.drain_timeout_s (600 s)" in info["reason"]
+    e.in_flight = 100  # 20 s at that rate: drained
+    out, info = tp_layer.decide_window(d, 1000.0, [0, 1], [q, other], initial=False)
+    assert out is not None and "kept_undrainable" not in info["output"]
     asyncio.run(comp.aclose())

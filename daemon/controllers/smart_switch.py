@@ -295,3 +295,14 @@ def without_drains_of(plan: SwitchPlan, pinned: set[str]) -> SwitchPlan:
         plan.reason,
         dict(plan.unplaced),
     )
+
+
+def expected_drain_s(in_flight: int, finished: int, served_s: float) -> float | None:
+    """Seconds a pool needs to finish its ``in_flight`` jobs at the rate it has finished jobs
+    (``finished`` over the ``served_s`` it has been serving); None before a minute of serving
+    or a first finished job (no rate to judge by)."""
+    if in_flight <= 0:
+        return 0.0
+    if finished <= 0 or served_s < 60.0:
+        return None
+    return in_flight * served_s / finished

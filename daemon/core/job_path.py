@@ -55,6 +55,8 @@ class PoolEntry:
     clock_mhz: int = 0
     temp_offset_k: float = 0.0
     index: int = -1  # dense integer id (batch path)
+    finished: int = 0  # jobs it finished since it became ready
+    ready_s: float = 0.0  # when it last became ready (daemon clock, s)
 
 
 @dataclass(slots=True)
@@ -132,6 +134,8 @@ class JobPath:
 
     def set_ready(self, pool_id: str, now_s: float) -> None:
         p = self.pools[pool_id]
+        if not p.ready:  # its serving rate counts from here (a drain undone keeps it)
+            p.ready_s, p.finished = now_s, 0
         p.ready = True
         p.draining = False
         self._apply(p, p.arbiter.current_clock_mhz)
@@ -355,6 +359,7 @@ class JobPath:
         if pool is None:
             return
         pool.in_flight -= 1
+        pool.finished += 1
         self._apply(pool, pool.arbiter.job_finished(job_id, now_s))
 
     def tick(self, now_s: float) -> None:
@@ -449,7 +454,9 @@ class JobPath:
             p = self.by_index[pi] if pi >= 0 else None
             if p is None:
                 continue
-            p.in_flight -= sum(levels.values())
+            n = sum(levels.values())
+            p.in_flight -= n
+            p.finished += n
             self._apply(p, p.arbiter.jobs_finished(levels, now_s))
 
     def reclassify_batch(self, job_ids: np.ndarray, classes: np.ndarray, now_s: float) -> int:

@@ -76,15 +76,11 @@ async def pool_waiting(d: Daemon) -> tuple[float, int]:
     pool whose stats cannot be read counts as a pool with none waiting."""
     pools = [p for p in d.jobs.pools.values() if p.ready and not p.draining]
     waiting = 0.0
-    by_pool: dict[str, float] = {}
     for p in pools:
         try:
-            w = (await d.a.serving.scrape(p.pool_id)).waiting
+            waiting += (await d.a.serving.scrape(p.pool_id)).waiting
         except ServingError:
             continue
-        by_pool[p.pool_id] = w
-        waiting += w
-    d.waiting_by_pool = by_pool  # the TP window keeps pools with long queues (tp_layer)
     return waiting, len(pools)
 
 

@@ -130,7 +130,6 @@ class Daemon:
         self._observed_from_s: float | None = None  # first observed arrival or finish
         self._window_pending = False  # a TP re-plan was asked for while a switch ran
         self._guard = GuardState()
-        self.waiting_by_pool: dict[str, float] = {}  # jobs waiting per pool, last scrape
         self.pressure_boost_frac = cfg.sizing.queue_guard_boost_frac
         self.tp_scale_in = ScaleInStabiliser(cfg.tp.scale_in_stabilization_s)
         self.sizing_scale_in = ScaleInStabiliser(cfg.sizing.scale_in_stabilization_s)

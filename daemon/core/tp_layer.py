@@ -17,7 +17,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from adapters.serving.base import PoolSpec
-from daemon.controllers.smart_switch import plan_switch, stops_serving, without_drains_of
+from daemon.controllers.smart_switch import (
+    expected_drain_s,
+    plan_switch,
+    stops_serving,
+    without_drains_of,
+)
 from daemon.controllers.tp_select import decide_tp_window_from_config, modes_from_profile
 from daemon.controllers.tp_thermal import clocked_gpu_power, thermal_modes
 from daemon.core.policy import whole_server_mix
@@ -71,6 +76,38 @@ def static_counts(d: Daemon, servers: list[int]) -> dict[int, int]:
     return {m: per.get(m, 0) * len(servers) for m in d.cfg.tp.modes}
 
 
+def _keep_undrainable(d: Daemon, now_s: float, plan: Any, info, out) -> Any:
+    """``plan`` without the drains that would not finish within ``serving.drain_timeout_s`` at
+    the rate each pool has been finishing jobs (:func:`expected_drain_s`): such a drain held the
+    switch for the whole timeout at every window (a dry-run pool then serves on; a vLLM pool is
+    stopped with its queue). The pool moves at a later window, once its queue is shorter."""
+    timeout_s = d.cfg.serving.drain_timeout_s
+    slow: dict[str, float] = {}
+    for p in plan.stops:
+        e = d.jobs.pools.get(p.pool_id)
+        if e is None or not e.ready:
+            continue
+        est = expected_drain_s(e.in_flight, e.finished, now_s - e.ready_s)
+        if est is not None and est > timeout_s:
+            slow[p.pool_id] = est
+    if not slow:
+        return plan
+    kept = ", ".join(f"{i} ({slow[i]:.0f} s)" for i in sorted(slow))
+    info["reason"] = (
+        f"{info['reason']}; kept {kept}: its queue would outlast serving.drain_timeout_s "
+        f"({timeout_s:g} s) at the rate it finishes jobs"
+    )
+    out["kept_undrainable"] = sorted(slow)
+    return without_drains_of(plan, set(slow))
+
+
+def _adds_capacity(d: Daemon, plan: Any) -> bool:
+    """Whether ``plan``'s pools serve more tokens/s than the pools it stops and keeps now."""
+    cap = d.capacity_tokens_per_s
+    before = sum(cap[p.tp] for p in plan.keep) + sum(cap[p.tp] for p in plan.stops)
+    return sum(cap[p.tp] for p in plan.final_pools) > before
+
+
 def decide_window(
     d: Daemon, now_s: float, servers: list[int], current: list[PoolSpec], initial: bool
 ) -> tuple[Any, dict[str, Any]]:
@@ -122,26 +159,17 @@ def decide_window(
     if not plan.feasible:
         feasible = False
         info["reason"] = f"{info['reason']}; placement: {plan.reason}"
-    limit = d.cfg.tp.drain_max_waiting
-    waiting = d.waiting_by_pool
-    pinned = {
-        s.pool.pool_id
-        for s in plan.steps
-        if s.kind == "drain_stop" and limit is not None and waiting.get(s.pool.pool_id, 0) > limit
-    }
-    if pinned and not initial:
-        plan = without_drains_of(plan, pinned)
-        info["reason"] = (
-            f"{info['reason']}; kept {', '.join(sorted(pinned))} (over {limit:g} jobs waiting: "
-            "its drain would not finish; it moves once its queue is short)"
-        )
-        out["kept_queued"] = sorted(pinned)
+    if not initial:
+        plan = _keep_undrainable(d, now_s, plan, info, out)
     changed = bool(plan.steps)
-    if changed and not initial and stops_serving(plan, current):
-        changed = False  # never leave the rack without a serving pool for a TP change
+    ready = [p for p in current if (e := d.jobs.pools.get(p.pool_id)) is not None and e.ready]
+    if changed and not initial and stops_serving(plan, ready) and not _adds_capacity(d, plan):
+        # a switch that saves energy never leaves the rack serving nothing; one that adds
+        # capacity the demand needs (TP2 -> TP8 on a lone server) pays the restart gap
+        changed = False
         info["reason"] = (
             f"{info['reason']}; switch not taken: it would drain every serving pool before its "
-            "successor is up (no idle GPUs to start it on)"
+            "successor is up (no idle GPUs to start it on) and adds no capacity"
         )
         out["not_taken"] = "stops_serving"
     out["steps"] = len(plan.steps) if changed else 0
