@@ -156,7 +156,10 @@ class Metrics:
             ok=rec.ok,
             prompt_tokens=rec.prompt_tokens,
             ttft_s=rec.ttft_s if rec.stream else None,  # a whole response: its first byte is last
-            client_error=400 <= rec.status < 500 and rec.status not in (408, 429),
+            # the pool refused it as the client's error (a 4xx passed back); a disconnect
+            # (499), a timeout (408) or a throttle (429) is a failure
+            client_error=(rec.error or "").startswith("upstream_status_4")
+            and rec.status not in (408, 429),
         )
 
     def observe_decision(self, d: Decision) -> None:

@@ -223,15 +223,17 @@ def test_ttft_is_of_streamed_requests_and_pool_4xx_is_rejected_not_failed():
     m = Metrics()
     m.observe_record(_record())
     m.observe_record(_record(stream=False, ttft_s=3.0))  # a whole response: no TTFT
-    m.observe_record(_record(ok=False, status=400, ttft_s=None))  # the client's error
-    m.observe_record(_record(ok=False, status=429, ttft_s=None))  # the pool's
-    m.observe_record(_record(ok=False, status=502, ttft_s=None))
+    pool_4xx = {"ok": False, "ttft_s": None, "error": "upstream_status_400", "status": 400}
+    m.observe_record(_record(**pool_4xx))  # the client's error, as the pool says
+    m.observe_record(_record(ok=False, status=429, ttft_s=None, error="upstream_status_429"))
+    m.observe_record(_record(ok=False, status=502, ttft_s=None, error="upstream_status_502"))
+    m.observe_record(_record(ok=False, status=499, ttft_s=None, error="client_disconnected"))
     s = _samples(m)
     assert _value(s, "coolserve_request_ttft_seconds_count", **{"class": "S"}) == 1
     assert _value(s, "coolserve_request_ttft_seconds_bucket", **{"class": "S", "le": "0.025"}) == 1
     assert _value(s, "coolserve_request_latency_seconds_count", **{"class": "S"}) == 2
     assert _value(s, "coolserve_request_rejected_total", pool="p") == 1
-    assert _value(s, "coolserve_request_failures_total", pool="p") == 2
+    assert _value(s, "coolserve_request_failures_total", pool="p") == 3  # 429, 502, disconnect
 
 
 def test_a_gpu_without_an_energy_counter_has_no_energy_series(rt, monkeypatch):

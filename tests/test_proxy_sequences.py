@@ -65,7 +65,11 @@ def _sse(ev: dict) -> bytes:
     return b"data: " + json.dumps(ev).encode() + b"\n\n"
 
 
-async def test_n_choices_count_once_for_class_progress_and_history(stack):  # noqa: F811
+async def test_n_choices_are_counted_whole_and_not_learned(stack):  # noqa: F811
+    """usage sums the sequences, so no one length is known: progress and the class use all of
+    them (an upper bound on the longest: no job below the clock it needs), and the client
+    history learns nothing from it (review: the mean hid a sequence cut at max_tokens)."""
+
     class Spy:
         def __init__(self) -> None:
             self.observed: list = []
@@ -87,11 +91,10 @@ async def test_n_choices_count_once_for_class_progress_and_history(stack):  # no
     body = {"model": MODEL, "prompt": "hi", "n": 2, "stream": True, "user": "bob"}
     st, _, raw = await _post(stack.proxy_url + "/v1/completions", body)
     assert st == 200 and raw.endswith(b"data: [DONE]\n\n")
-    assert progress and max(progress) <= 60  # tokens of one sequence, not 120 events
-    assert spy.observed == [("bob", 60)]
+    assert max(progress) > 60  # both sequences' events
+    assert spy.observed == []
     rec = stack.records[-1]
-    assert rec.generated_tokens == 120  # the demand: both sequences
-    assert rec.job_class == JobClass.S  # 60 tokens per sequence: still short (< 100)
+    assert rec.generated_tokens == 120 and rec.job_class == JobClass.M  # 120 tokens: M
 
 
 async def test_the_sim_pool_refuses_what_it_cannot_time(stack):  # noqa: F811

@@ -536,8 +536,7 @@ class ProxyApp:
 
     async def _stream(self, st: _State, resp: aiohttp.ClientResponse, send: Callable) -> None:
         tail = b""
-        seqs = st.req.sequences  # n > 1 or a batch of prompts: one event per sequence per token
-        every = self.progress_every * seqs
+        every = self.progress_every
         next_progress = every
         job_id = st.job.job_id
         readany = resp.content.readany
@@ -571,7 +570,9 @@ class ProxyApp:
                 if data:
                     await send({"type": "http.response.body", "body": data, "more_body": True})
                 if st.events >= next_progress:
-                    self.router.progress(job_id, st.events // seqs)
+                    # all sequences' events (n > 1, a batch of prompts): an upper bound on the
+                    # longest one, so no job runs below the clock its longest output needs
+                    self.router.progress(job_id, st.events)
                     next_progress = st.events + every
         except (aiohttp.ClientError, TimeoutError, OSError) as e:
             if not st.started:
@@ -620,13 +621,14 @@ class ProxyApp:
         if st.admitted:
             st.admitted = False
             self.router.finish(st.job.job_id, self._now_s(), prompt, gen, ok)
-        per_seq = gen // st.req.sequences  # the class is of one sequence's length
-        cut = st.req.max_tokens is not None and per_seq >= st.req.max_tokens  # length unknown
-        if ok and st.req.client_id is not None and st.usage is not None and not cut:
+        cut = st.req.max_tokens is not None and gen >= st.req.max_tokens  # true length unknown
+        # several sequences (n > 1, a batch): usage sums them, so no one length is known
+        learn = st.req.sequences == 1 and not cut
+        if ok and st.req.client_id is not None and st.usage is not None and learn:
             observe = getattr(self.classifier, "observe", None)
             if observe is not None:
                 try:
-                    observe(st.req.client_id, per_seq)
+                    observe(st.req.client_id, gen)
                 except Exception:
                     log.exception("proxy: classifier.observe failed")
         self._record(st, ok)
@@ -664,9 +666,8 @@ class ProxyApp:
         prompt, gen = self._tokens(st)
         now = self._now_s()
         jc = st.adm.job_class if st.adm else None
-        if jc is not None:  # the class at the end: grown by what one sequence generated
-            per_seq = gen // st.req.sequences
-            jc = max(jc, combine_class(st.job.prompt_tokens, generated_class(per_seq)))
+        if jc is not None:  # the class at the end: grown by what the job generated
+            jc = max(jc, combine_class(st.job.prompt_tokens, generated_class(gen)))
         rec = RequestRecord(
             job_id=st.job.job_id,
             endpoint=st.req.endpoint,

@@ -39,10 +39,13 @@ groups:
           summary: "a GPU is above 80 C (limits.gpu_hard_max_c default) on {{ $labels.instance }}"
           description: "Set the threshold to your limits.gpu_hard_max_c. The daemon enters safe mode on its own (coldest supply, most airflow, lowest clocks); a GPU staying there means the rack needs attention."
       - alert: CoolserveRequestFailures
+        # "or ... * 0": no request succeeded yet (no coolserve_requests_total series), so
+        # that every request failing still fires
         expr: >
           sum by (instance) (rate(coolserve_request_failures_total[5m]))
-          / (sum by (instance) (rate(coolserve_requests_total[5m]))
-             + sum by (instance) (rate(coolserve_request_failures_total[5m]))) > 0.05
+          / (sum by (instance) (rate(coolserve_request_failures_total[5m]))
+             + (sum by (instance) (rate(coolserve_requests_total[5m]))
+                or sum by (instance) (rate(coolserve_request_failures_total[5m])) * 0)) > 0.05
         for: 5m
         labels: {severity: warning}
         annotations:
