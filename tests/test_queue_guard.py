@@ -187,19 +187,40 @@ def test_a_queue_that_clears_in_time_or_a_mild_one_is_not_escalated():
     assert [t for t, d in mild if d.replan] == [5.0]
 
 
+def _escalating(g) -> None:
+    """What an escalation reads beyond the re-plan: overrides, the profile, the stabiliser."""
+    from daemon.controllers.scale_in import ScaleInStabiliser
+    from daemon.profile import load_default_profile
+
+    g.overrides = type("O", (), {"servers": None})()
+    g.gpus_per_server = 8
+    g.profile = load_default_profile()
+    g.sizing_scale_in = ScaleInStabiliser(1800.0)
+
+
 def test_an_escalating_re_plan_adds_servers_beyond_sizing():
     g = _Guarded(sized=3)
     g.n_servers = 10
     g.active_servers = [i < 4 for i in range(10)]
     g._target_servers = list(g.active_servers)
-    g.overrides = type("O", (), {"servers": None})()
-    g.gpus_per_server = 8
+    _escalating(g)
     g._guard = GuardState(
         ticks_over=1, boost_until_s=400.0, replanned_s=0.0, replanned_waiting=400.0
     )
 
     asyncio.run(run_queue_guard(g, 300.0))  # 400 waiting > 4 x 32: severe, no shorter
     assert g.calls == [("servers", 6), ("spawn", "_wake_then_window")]  # 4 + ceil(4 x 0.5)
+    # held by the scale-in stabilisation: the next sizing within 30 min sizes 6 at least
+    from daemon.controllers.sizing import size_cluster
+    from daemon.core.sizing_layer import server_capacity_tokens
+
+    c8 = server_capacity_tokens(g, 1800.0)
+    held, _ = g.sizing_scale_in.plan(1000.0, 0.0)
+    dec = size_cluster(
+        forecast_tokens_30min=held, c8_tokens_per_30min=c8, n_available=10, headroom_frac=0.45,
+        min_servers=1, gpus_per_server=8, current_servers=None, hysteresis_frac=0.05,
+    )  # fmt: skip
+    assert dec.n_servers == 6
 
 
 def test_an_escalation_sizes_for_the_capacity_the_queue_shows_is_missing():
@@ -227,8 +248,7 @@ def test_an_escalation_sizes_for_the_capacity_the_queue_shows_is_missing():
     g = _Guarded(sized=3)
     g.active_servers = [i < 4 for i in range(10)]
     g._target_servers = list(g.active_servers)
-    g.overrides = type("O", (), {"servers": None})()
-    g.gpus_per_server = 8
+    _escalating(g)
     g.jobs.finished = 400
     g._guard = GuardState(
         1, 400.0, replanned_s=0.0, replanned_waiting=400.0, replanned_finished=100

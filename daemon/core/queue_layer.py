@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 from adapters.serving.base import ServingError
 from daemon.controllers.queue_boost import BoostState, decide_boost, expected_wait_s
 from daemon.controllers.queue_guard import decide_queue_guard
+from daemon.core.sizing_layer import hold_servers
 
 if TYPE_CHECKING:
     from daemon.core.service import Daemon
@@ -141,6 +142,7 @@ async def run_queue_guard(d: Daemon, now: float) -> None:
                     {"n_servers": more, "gpu_budget": more * d.gpus_per_server},
                     reason="queue guard escalation: the queue outlasted the last re-plan",
                 )
+                hold_servers(d, now, more)  # the next sizing keeps them for its period
                 n = more
         if n > sum(d._target_servers):
             # raise the target even when those servers are still on (being released): the

@@ -42,6 +42,14 @@ def _override(d: Daemon) -> int | None:
     return None if o is None else max(1, min(d.n_servers, o))
 
 
+def hold_servers(d: Daemon, now_s: float, n: int) -> None:
+    """Remember ``n`` servers as a demand the scale-in stabilisation holds (the demand that
+    sizes exactly ``n`` at ``sizing.headroom_frac``): a size set outside the periodic decision
+    (the queue guard's escalation) is not undone by the next one within the period."""
+    c = server_capacity_tokens(d, d.cfg.sizing.period_s)
+    d.sizing_scale_in.plan(now_s, n * c / (1.0 + d.cfg.sizing.headroom_frac))
+
+
 def decide_servers(d: Daemon, initial: bool = False) -> int:
     """The number of servers to keep on for the next sizing period (a ``sizing`` decision)."""
     now = d.clock.now_s() if d._has_loop() else 0.0
