@@ -542,7 +542,7 @@ class CoolserveConfig(_Section):
                 )
             sp = cu.supply_setpoint
             for name in ("supply_min_c", "supply_max_c"):  # a limit off the register's grid
-                why = _off_grid(getattr(lim, name), sp.unit, sp.scale)  # is rounded past
+                why = _off_grid(getattr(lim, name), sp.unit, sp.scale, name == "supply_max_c")
                 if why:
                     raise ValueError(f"limits.{name} {why}")
             low_pct = 100.0 * lim.airflow_min_m3s / cu.max_airflow_m3s
@@ -557,21 +557,25 @@ class CoolserveConfig(_Section):
         return self
 
 
-def _off_grid(limit_c: float, unit: str, scale: float) -> str | None:
-    """Why a supply limit (deg C) is not a step of a setpoint register in ``unit`` (C or F)
-    with ``scale`` raw counts per unit, or None (also for other units)."""
+def _off_grid(limit_c: float, unit: str, scale: float, upper: bool) -> str | None:
+    """Why setpoints within a supply limit (deg C; ``upper``: a maximum) can be written past it
+    by a setpoint register in ``unit`` (C or F) with ``scale`` raw counts per unit (writes round
+    to the nearest step), or None (also for other units). A maximum whose raw value lies less
+    than half a step above a step is safe: every setpoint below it rounds to that step or lower
+    (and a minimum likewise below a step)."""
     if unit not in ("C", "F"):
         return None
     to_raw = (lambda c: c * scale) if unit == "C" else (lambda c: (c * 9 / 5 + 32) * scale)
     from_raw = (lambda r: r / scale) if unit == "C" else (lambda r: (r / scale - 32) * 5 / 9)
     raw = to_raw(limit_c)
-    if abs(raw - round(raw)) <= 1e-6:
+    past = raw - math.floor(raw) if upper else math.ceil(raw) - raw  # towards the outside
+    if abs(raw - round(raw)) <= 1e-6 or past < 0.5 - 1e-9:
         return None
-    steps = " and ".join(f"{from_raw(r):.4g} C" for r in (math.floor(raw), math.ceil(raw)))
+    steps = " and ".join(f"{from_raw(r):.6g} C" for r in (math.floor(raw), math.ceil(raw)))
     return (
-        f"({limit_c:g} C) is not a step of the unit's supply setpoint register (scale "
-        f"{scale:g} per {unit}): a setpoint there would be rounded to the next step, past the "
-        f"limit; the steps around it are {steps}"
+        f"({limit_c:g} C) lies between two steps of the unit's supply setpoint register (scale "
+        f"{scale:g} per {unit}): a setpoint near it would be rounded to the step "
+        f"{'above' if upper else 'below'}, past the limit; the steps around it are {steps}"
     )
 
 

@@ -175,7 +175,7 @@ def test_yaml_merge_keys_and_unhashable_keys_still_load_or_fail_cleanly(tmp_path
 def test_supply_limits_must_lie_on_a_modbus_units_setpoint_grid():
     """26.6 C on a whole-degree register: 27 C would be written (round half to even)."""
     env = {"COOLSERVE__COOLING_UNIT__ADAPTER": "modbus", "COOLSERVE__LIMITS__SUPPLY_MAX_C": "26.6"}
-    with pytest.raises(ConfigError, match=r"limits.supply_max_c \(26.6 C\) is not a step"):
+    with pytest.raises(ConfigError, match=r"limits.supply_max_c \(26.6 C\) lies between two steps"):
         load_config(None, environ=env)
     env["COOLSERVE__COOLING_UNIT__SUPPLY_SETPOINT__SCALE"] = "10"  # tenths: 266 is a step
     env["COOLSERVE__COOLING_UNIT__SUPPLY_SETPOINT__REGISTER_NUMBER"] = "40020"
@@ -191,8 +191,15 @@ def test_supply_limits_on_a_fahrenheit_register_are_checked_on_its_grid():
         "COOLSERVE__LIMITS__SUPPLY_MIN_C": "20",  # 68 F: a step
         "COOLSERVE__LIMITS__SUPPLY_MAX_C": "27",
     }
-    with pytest.raises(ConfigError, match=r"supply_max_c \(27 C\).*per F\).*26.67 C and 27.22 C"):
+    with pytest.raises(ConfigError, match=r"supply_max_c \(27 C\).*per F\).*26.6667 C and 27.2222 C"):
         load_config(None, environ=env)
     env["COOLSERVE__LIMITS__SUPPLY_MAX_C"] = str((80 - 32) * 5 / 9)  # 80 F exactly
     ok = load_config(None, environ=env)
     assert ok.limits.supply_max_c == pytest.approx(26.6667, abs=1e-3)
+    # 26.67 C is 80.006 F: every setpoint below it rounds to 80 F or less, so it is safe (the
+    # first version refused it, and the value its own message suggested; review)
+    env["COOLSERVE__LIMITS__SUPPLY_MAX_C"] = "26.67"
+    assert load_config(None, environ=env).limits.supply_max_c == 26.67
+    env["COOLSERVE__LIMITS__SUPPLY_MIN_C"] = "18"  # 64.4 F: setpoints near it round to 64 F
+    with pytest.raises(ConfigError, match=r"supply_min_c \(18 C\).*rounded to the step below"):
+        load_config(None, environ=env)
