@@ -571,11 +571,12 @@ def _off_grid(limit_c: float, unit: str, scale: float, upper: bool) -> str | Non
     past = raw - math.floor(raw) if upper else math.ceil(raw) - raw  # towards the outside
     if abs(raw - round(raw)) <= 1e-6 or past < 0.5 - 1e-9:
         return None
-    steps = " and ".join(f"{from_raw(r):.6g} C" for r in (math.floor(raw), math.ceil(raw)))
+    safe = from_raw(math.floor(raw) if upper else math.ceil(raw))
     return (
         f"({limit_c:g} C) lies between two steps of the unit's supply setpoint register (scale "
         f"{scale:g} per {unit}): a setpoint near it would be rounded to the step "
-        f"{'above' if upper else 'below'}, past the limit; the steps around it are {steps}"
+        f"{'above' if upper else 'below'}, past the limit; the step {'below' if upper else 'above'}"
+        f" it, {safe:.6g} C, is safe"
     )
 
 
