@@ -191,7 +191,8 @@ def test_supply_limits_on_a_fahrenheit_register_are_checked_on_its_grid():
         "COOLSERVE__LIMITS__SUPPLY_MIN_C": "20",  # 68 F: a step
         "COOLSERVE__LIMITS__SUPPLY_MAX_C": "27",
     }
-    with pytest.raises(ConfigError, match=r"supply_max_c \(27 C\).*per F\).*the step below it, 26.6667 C, is safe"):
+    safe = r"supply_max_c \(27 C\).*per F\).*the step below it, 26.6667 C, is safe"
+    with pytest.raises(ConfigError, match=safe):
         load_config(None, environ=env)
     env["COOLSERVE__LIMITS__SUPPLY_MAX_C"] = str((80 - 32) * 5 / 9)  # 80 F exactly
     ok = load_config(None, environ=env)
