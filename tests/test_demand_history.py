@@ -42,10 +42,15 @@ def test_history_forecaster_feeds_each_bucket_once_and_reads_only_new_ones() -> 
     seen: list[float] = []
     real = f.impl.observe
     f.impl.observe = lambda t, c, g, duration_s=None: (seen.append(t), real(t, c, g, duration_s))
+    asked: list = []
+    steps = h.complete_steps
+    h.complete_steps = lambda now_s, since_s=None: (asked.append(since_s), steps(now_s, since_s))[1]
     for k in range(6):
         h.observe(k * 600.0 + 5.0, 1000.0, 100.0)
         f(k * 600.0 + 6.0, 1800.0)
     f(6 * 600.0, 1800.0)
     assert seen == [k * 600.0 for k in range(6)]
+    # each read starts where the last feed ended (it re-read every bucket ever observed)
+    assert asked[:3] == [None, None, 600.0] and asked[-1] == 5 * 600.0
     tokens, source = f(6 * 600.0, 1800.0)
     assert source == "persistence" and tokens == pytest.approx(3 * 1100.0)

@@ -118,7 +118,7 @@ async def run_queue_guard(d: Daemon, now: float) -> None:
             "escalate": g.escalate,
         },
         reason="the queue outlasted the last re-plan: re-planning with more servers"
-        if g.escalate
+        if g.escalate and d.overrides.servers is None
         else "jobs queueing beyond the guard: re-planning with boosted demand",
     )
     if not g.replan:
