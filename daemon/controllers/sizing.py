@@ -10,7 +10,7 @@ spare, so a forecast hovering at a boundary does not flap servers on and off eve
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 from daemon.config import ConfigError, SizingConfig
@@ -33,6 +33,22 @@ def c8_tokens_per_period(tp8_capacity_tokens_per_s: float, period_s: float = 180
     return tp8_capacity_tokens_per_s * period_s
 
 
+def server_degrees(
+    modes: Sequence[int], profiled: Iterable[int], gpus_per_server: int
+) -> list[int]:
+    """The TP degrees a whole server can run: allowed by ``tp.modes``, in the profile, dividing
+    ``gpus_per_server``. A ConfigError naming ``tp.modes`` when there is none."""
+    have = set(profiled)
+    fit = [m for m in modes if m in have and m > 0 and gpus_per_server % m == 0]
+    if not fit:
+        has = ", ".join(map(str, sorted(have)))
+        raise ConfigError(
+            f"tp.modes {list(modes)}: no TP degree the profile has ({has}) divides "
+            f"plant.rack.gpus_per_server ({gpus_per_server})"
+        )
+    return fit
+
+
 def server_capacity_tokens_per_s(
     capacity_by_tp: Mapping[int, float], modes: Sequence[int], gpus_per_server: int
 ) -> float:
@@ -44,12 +60,7 @@ def server_capacity_tokens_per_s(
     server (one TP4 pool; TP8 does not fit it). A ConfigError naming ``tp.modes`` when no
     degree qualifies.
     """
-    fit = [m for m in modes if m in capacity_by_tp and m > 0 and gpus_per_server % m == 0]
-    if not fit:
-        raise ConfigError(
-            f"tp.modes {list(modes)}: no profiled TP degree divides plant.rack.gpus_per_server "
-            f"({gpus_per_server}): no server capacity to size by"
-        )
+    fit = server_degrees(modes, capacity_by_tp, gpus_per_server)
     if 8 in fit:
         return capacity_by_tp[8] * (gpus_per_server // 8)
     return max(capacity_by_tp[m] * (gpus_per_server // m) for m in fit)

@@ -11,6 +11,7 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 from daemon.config import ConfigError
+from daemon.controllers.sizing import server_degrees
 
 SizingMode = Literal["forecast", "all", "static"]
 TpMode = Literal["milp", "static"]
@@ -70,14 +71,7 @@ def whole_server_mix(
     ``{8: 1}`` on the default rack; ``{2: 4}`` with ``tp.modes: [2]``. A :class:`ConfigError`
     naming ``tp.modes`` when no degree qualifies (no static mix could serve anything).
     """
-    fit = [m for m in modes if m in profiled and m > 0 and gpus_per_server % m == 0]
-    if not fit:
-        has = ", ".join(map(str, profiled))
-        raise ConfigError(
-            f"tp.modes {list(modes)}: no TP degree the profile has ({has}) divides "
-            f"plant.rack.gpus_per_server ({gpus_per_server}): no static pool mix"
-        )
-    m = max(fit)
+    m = max(server_degrees(modes, profiled, gpus_per_server))
     return {m: gpus_per_server // m}
 
 
