@@ -68,3 +68,23 @@ def test_a_servers_override_wins_before_any_forecast_exists():
         assert rec.output["n_servers"] == 2 and "operator override: 2 servers" in rec.reason
     finally:
         asyncio.run(comp.aclose())
+
+
+def test_the_backlog_after_the_day_is_reported_not_billed():
+    """A burst at the end of the day: its tail is spent after the billed day (audit: +10.7 % of
+    coolserve's energy on a burst trace went unreported)."""
+    import numpy as np
+
+    from simplant.traces import Trace
+
+    cfg = config_from_mapping({"plant": {"rack": {"n_servers": 1}}})
+    prof = load_default_profile()
+    n = 3000  # all in the last 10 s of a 10-min day
+    arrival = np.sort(590.0 + 10.0 * np.random.default_rng(0).random(n))
+    tr = Trace(arrival, np.full(n, 500), np.full(n, 300), "test burst")
+    res = run_policy(cfg, COOLSERVE, tr, SimOptions(seed=0), prof)  # the day ends at 605 s
+    m = res.metrics
+    assert m["backlog_tail_s"] > 10.0 and m["backlog_tail_energy_wh"] > 0.0
+    quiet = Trace(np.array([1.0]), np.array([10]), np.array([5]), "test quiet")
+    q = run_policy(cfg, COOLSERVE, quiet, SimOptions(seed=0), prof).metrics
+    assert q["backlog_tail_s"] == 0.0 and q["backlog_tail_energy_wh"] == 0.0

@@ -342,10 +342,19 @@ async def _run(
         if "counts" in d.output
     ]
     ex = np.array([s.exhaust_c for s in samples]) if samples else np.zeros((0, r.n_servers))
+    # after the day: finishing its backlog (not billed above; reported so that a policy that
+    # leaves one is seen to)
+    tail_wh = (
+        world.compute_energy_j / 3600.0 - energy_wh[0]
+        + world.cooling_energy_j / 3600.0 - energy_wh[1]
+        + world.fan_energy_j / 3600.0 - energy_wh[2]
+    )  # fmt: skip
     metrics = {
         "compute_energy_wh": energy_wh[0],
         "cooling_energy_wh": energy_wh[1],
         "fan_energy_wh": energy_wh[2],
+        "backlog_tail_energy_wh": max(0.0, tail_wh),
+        "backlog_tail_s": max(0.0, t - horizon),
         "mean_gpu_temp_c": world.mean_gpu_temp_c,
         "max_gpu_temp_c": world.max_gpu_temp_c,
         "latency_p50_s": float(np.median(lat_done)) if lat_done.size else float("nan"),
