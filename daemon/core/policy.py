@@ -41,6 +41,8 @@ class Policy:
     prompt_lanes: bool = False
     # job priority (config priority.mode) sent to vLLM instead of first come, first served
     job_priority: bool = False
+    # why a derived policy is weaker than its name says (best-static when nothing fits the limits)
+    note: str | None = None
 
     def with_(self, **kw: object) -> Policy:
         return replace(self, **kw)  # type: ignore[arg-type]

@@ -9,6 +9,7 @@ power that keep every thermal limit at the peak's heat. It then never changes an
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -25,6 +26,8 @@ from daemon.profile import Profile
 from simplant.gpu_power import gpu_power_w
 from simplant.thermal import ZonalRack
 from simplant.traces import Trace
+
+log = logging.getLogger("coolserve.sim")
 
 
 def peak_window_tokens(trace: Trace, window_s: float) -> float:
@@ -72,7 +75,7 @@ def derive_best_static(cfg: CoolserveConfig, profile: Profile, trace: Trace) -> 
     u_peak = min(1.0, peak / max(dec.capacity_tokens, 1e-9))
     p_gpu = float(gpu_power_w(clock, u_peak, gp))
     heat = np.where(on[:, None], p_gpu, 0.0) * np.ones((1, r.gpus_per_server))
-    best = (lim.supply_min_c, lim.airflow_max_m3s)
+    best = (lim.supply_min_c, lim.airflow_max_m3s)  # the safest, if nothing keeps the limits
     best_w = math.inf
     for supply in np.arange(lim.supply_min_c, lim.supply_max_c + 1e-9, 0.5):
         for flow in np.linspace(lim.airflow_min_m3s, lim.airflow_max_m3s, 22):
@@ -84,8 +87,18 @@ def derive_best_static(cfg: CoolserveConfig, profile: Profile, trace: Trace) -> 
             )
             if ok and ss.cooling_power_w < best_w:
                 best_w, best = ss.cooling_power_w, (float(supply), float(flow))
+    note = None
+    if not math.isfinite(best_w):  # (a peak over the MILP's headroom is normal: not noted)
+        note = (
+            "no fixed setpoint keeps every thermal limit at the peak's heat "
+            f"(limits.gpu_max_c {lim.gpu_max_c:g} C, cold_max_c {lim.cold_max_c:g} C): it runs "
+            "at the coldest supply and most airflow and violates them; comparisons against it "
+            "are against a configuration that breaks the limits"
+        )
+        log.warning("best-static: %s", note)
     return Policy(
         "best-static",
+        note=note,
         sizing="static",
         static_servers=servers,
         tp="static",
