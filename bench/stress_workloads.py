@@ -13,7 +13,8 @@ in a subprocess:
 * ``one_server``: the default synthetic day's first 3 h on ``deploy/coolserve.yaml`` (one
   8-GPU server, simulated adapters);
 * ``one_server_ramp``: ``deploy/coolserve.yaml`` with a prior of 1,000 tokens/s, 0.5 req/s for
-  1 h, then 5 req/s for 3 h (the lone server must switch up from a small pool).
+  1 h, then 5 req/s for 3 h (the lone server must switch up from a small pool);
+* ``one_server_overload``: the same with 10 req/s, more than even TP8 serves.
 
 Last line of stdout with ``--json``: one JSON object, a key per scenario, each ``{policy:
 {"compute_energy_wh", "latency_p50_s", "latency_p99_s", "slo_attainment",
@@ -35,7 +36,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = ("burst", "idle", "short", "long", "one_server", "one_server_ramp")
+SCENARIOS = (
+    "burst", "idle", "short", "long", "one_server", "one_server_ramp", "one_server_overload"
+)  # fmt: skip
 KEYS = ("compute_energy_wh", "latency_p50_s", "latency_p99_s", "slo_attainment", "dropped_requests")
 
 
@@ -69,9 +72,9 @@ def make_trace(name: str, path: Path) -> float:
         t, c, g = _traffic(rng, 6 * 3600.0, 5400.0, 40.0)
         _write(path, np.r_[[0.0, 1.0, 2.0], t], np.r_[[500] * 3, c], np.r_[[50] * 3, g])
         return 7.5
-    if name == "one_server_ramp":
+    if name.startswith("one_server_"):
         t, c, g = _traffic(rng, 0.0, 3600.0, 0.5)
-        t2, c2, g2 = _traffic(rng, 3600.0, 3 * 3600.0, 5.0)
+        t2, c2, g2 = _traffic(rng, 3600.0, 3 * 3600.0, 5.0 if name.endswith("ramp") else 10.0)
         _write(path, np.r_[t, t2], np.r_[c, c2], np.r_[g, g2])
         return 4.0
     n = rng.poisson((40 if name == "short" else 10) * 3600)
@@ -91,12 +94,12 @@ def run(name: str, tmp: Path) -> dict[str, object]:
     else:
         trace = tmp / f"{name}.csv"
         hours = make_trace(name, trace)
-        if name == "one_server_ramp":
+        if name.startswith("one_server_"):
             cmd += ["--config", str(ROOT / "deploy" / "coolserve.yaml")]
         cmd += ["simulate", "--trace", str(trace), "--hours", f"{hours:g}"]
     cmd += ["--policies", "baseline,coolserve", "--json", "--quiet", "--workers", "1"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    if name == "one_server_ramp":
+    if name.startswith("one_server_"):
         env["COOLSERVE__FORECASTER__PRIOR_TOKENS_PER_S"] = "1000"
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
     if p.returncode != 0:

@@ -16,7 +16,12 @@ def _derive(limits: dict):
 
 def test_a_feasible_best_static_has_no_note():
     p, cfg = _derive({})
-    assert p.note is None and cfg.limits.supply_min_c <= p.static_supply_c
+    assert p.note is None
+    # a setpoint that keeps the limits was found: not the fallback to the safest one
+    assert (p.static_supply_c, p.static_airflow_m3s) != (
+        cfg.limits.supply_min_c,
+        cfg.limits.airflow_max_m3s,
+    )
 
 
 def test_no_setpoint_within_the_limits_is_noted_not_silent(caplog):

@@ -118,11 +118,51 @@ def test_the_window_keeps_a_pool_whose_queue_would_outlast_the_drain_timeout(mon
     plan = SwitchPlan([PlanStep("drain_stop", q), PlanStep("start", new)], [other], [new, other])
     monkeypatch.setattr(tp_layer, "plan_switch", lambda **kw: plan)
     e = d.jobs.pools["q"]
-    e.in_flight, e.finished = 13708, 5000  # over 1000 s: 5 jobs/s, 2742 s to drain
-    out, info = tp_layer.decide_window(d, 1000.0, [0, 1], [q, other], initial=False)
+    d._target_servers = [True, False]  # a server is left to add: the guard can add capacity
+
+    def window(in_flight: int, finished: int, now_s: float):
+        e.in_flight, e.finished = in_flight, finished
+        return tp_layer.decide_window(d, now_s, [0, 1], [q, other], initial=False)
+
+    out, info = window(13708, 5000, 1000.0)  # over 1000 s: 5 jobs/s, 2742 s to drain
     assert out is None and info["output"]["kept_undrainable"] == ["q"]
     assert "its queue would outlast serving.drain_timeout_s (600 s)" in info["reason"]
-    e.in_flight = 100  # 20 s at that rate: drained
-    out, info = tp_layer.decide_window(d, 1000.0, [0, 1], [q, other], initial=False)
+    out, info = window(100, 5000, 1000.0)  # 20 s at that rate: drained
     assert out is not None and "kept_undrainable" not in info["output"]
+    # a full rack: the added capacity needs q's GPUs and no server is left to add (review: a
+    # lone server under sustained overload was kept on its small pool for good)
+    d._target_servers = [True, True]
+    out, info = window(13708, 5000, 1000.0)
+    assert out is not None and "no server is left to add" in info["reason"]
+    asyncio.run(comp.aclose())
+
+
+def test_a_pool_that_is_not_ready_does_not_count_as_serving(monkeypatch) -> None:
+    """A restarting pool cannot take the drained pool's requests: the plan that drains the
+    only ready one (and adds nothing) is refused (review: the filter was untested)."""
+    import asyncio
+
+    from adapters.serving.base import PoolSpec
+    from daemon.compose import compose
+    from daemon.config import config_from_mapping
+    from daemon.controllers.smart_switch import PlanStep, SwitchPlan
+    from tests.runtimes import dry_runtime
+
+    comp = compose(config_from_mapping({"plant": {"rack": {"n_servers": 2}}}), dry_run=True)
+    d = dry_runtime(comp).daemon
+    big = PoolSpec("big", 8, tuple(range(8)), 0)
+    down = PoolSpec("restarting", 8, tuple(range(8, 16)), 1)
+    small = PoolSpec("s2", 2, (0, 1), 0)
+    for p in (big, down):
+        d.jobs.add_pool(p.pool_id, p.tp, p.gpu_indices, d.capacity_tokens_per_s[p.tp])
+    d.jobs.set_ready("big", 0.0)  # "restarting" is not ready
+    plan = SwitchPlan(
+        [PlanStep("drain_stop", big), PlanStep("start", small)], [down], [small, down]
+    )
+    monkeypatch.setattr(tp_layer, "plan_switch", lambda **kw: plan)
+    out, info = tp_layer.decide_window(d, 0.0, [0, 1], [big, down], initial=False)
+    assert out is None and info["output"]["not_taken"] == "stops_serving"
+    d.jobs.set_ready("restarting", 0.0)  # now it serves: the switch may run
+    out, info = tp_layer.decide_window(d, 0.0, [0, 1], [big, down], initial=False)
+    assert out is not None
     asyncio.run(comp.aclose())

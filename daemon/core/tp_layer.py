@@ -78,9 +78,14 @@ def static_counts(d: Daemon, servers: list[int]) -> dict[int, int]:
 
 def _keep_undrainable(d: Daemon, now_s: float, plan: Any, info, out) -> Any:
     """``plan`` without the drains that would not finish within ``serving.drain_timeout_s`` at
-    the rate each pool has been finishing jobs (:func:`expected_drain_s`): such a drain held the
-    switch for the whole timeout at every window (a dry-run pool then serves on; a vLLM pool is
-    stopped with its queue). The pool moves at a later window, once its queue is shorter."""
+    the rate each pool has finished jobs since it became ready (:func:`expected_drain_s`; an
+    average: after idle hours it overstates the drain, with long jobs queued it understates
+    it; a rate over the last window was tried and did worse on the idle scenario, see
+    docs/tp-and-sizing.md): such a drain held the switch for the whole timeout at every window
+    (a dry-run pool then serves on; a vLLM pool is stopped with its queue). The pool moves at a
+    later window, once its queue is shorter, or at once when the plan's added
+    capacity needs its GPUs and no server is left to add (a lone or full rack: under sustained
+    overload its queue would only grow)."""
     timeout_s = d.cfg.serving.drain_timeout_s
     slow: dict[str, float] = {}
     for p in plan.stops:
@@ -92,13 +97,22 @@ def _keep_undrainable(d: Daemon, now_s: float, plan: Any, info, out) -> Any:
             slow[p.pool_id] = est
     if not slow:
         return plan
+    kept_plan = without_drains_of(plan, set(slow))
+    full = sum(d._target_servers) >= d.n_servers or d.policy.sizing != "forecast"
+    if full and _adds_capacity(d, plan) and not _adds_capacity(d, kept_plan):
+        info["reason"] = (
+            f"{info['reason']}; draining {', '.join(sorted(slow))} although its queue may "
+            "outlast serving.drain_timeout_s: the added capacity needs its GPUs and no server "
+            "is left to add"
+        )
+        return plan
     kept = ", ".join(f"{i} ({slow[i]:.0f} s)" for i in sorted(slow))
     info["reason"] = (
         f"{info['reason']}; kept {kept}: its queue would outlast serving.drain_timeout_s "
         f"({timeout_s:g} s) at the rate it finishes jobs"
     )
     out["kept_undrainable"] = sorted(slow)
-    return without_drains_of(plan, set(slow))
+    return kept_plan
 
 
 def _adds_capacity(d: Daemon, plan: Any) -> bool:
