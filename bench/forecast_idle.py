@@ -39,6 +39,7 @@ CSV = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "servegen
 CSV = CSV / "servegen_language_10min.csv"
 STEP_S = 600.0
 DAY = 144  # 10-min steps
+UNGUARDED = ForecasterConfig(max_step_ratio=None, max_window_dip=None)  # both checks off
 
 
 def _scenario(s, resume: int, idle_steps: int, cfg: ForecasterConfig):
@@ -66,8 +67,7 @@ def run(idle_hours: list[float], model_name: str) -> dict[str, object]:
     out: dict[str, object] = {"resume_points": len(resumes)}
     for h in idle_hours:
         row: dict[str, object] = {}
-        off = ForecasterConfig(max_step_ratio=None, max_window_dip=None)
-        for name, cfg in (("guarded", ForecasterConfig()), ("unguarded", off)):
+        for name, cfg in (("guarded", ForecasterConfig()), ("unguarded", UNGUARDED)):
             p30, y30, p5, y5, src = [], [], [], [], []
             for r in resumes:
                 (a, b, c), (d, e) = _scenario(s, r, round(h * 6), cfg)
@@ -96,8 +96,7 @@ def troughs(factors: list[float]) -> dict[str, object]:
         amp = np.log(f) / 2
         level = 1e8 * np.exp(amp * np.sin(2 * np.pi * k / DAY) + 0.15 * rng.standard_normal(n))
         row: dict[str, object] = {}
-        off = ForecasterConfig(max_step_ratio=None, max_window_dip=None)
-        for name, cfg in (("guarded", ForecasterConfig()), ("unguarded", off)):
+        for name, cfg in (("guarded", ForecasterConfig()), ("unguarded", UNGUARDED)):
             fc = Forecaster.from_config(cfg)
             p, y, q, src = [], [], [], []
             for i in range(n - 3):

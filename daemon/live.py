@@ -440,7 +440,6 @@ class LiveRuntime:
         from daemon.proxy.server import ServerHandle
 
         p = self.cfg.proxy
-        recorder = self._record_request
         if self.classifier is None:  # the configured one (daemon.classify), else the length rule
             from daemon.proxy.classifier import classifier_from_config
 
@@ -453,7 +452,7 @@ class LiveRuntime:
             DaemonJobRouter(self.daemon, exclude_for_s=p.exclude_for_s),
             [self.cfg.serving.served_model_name],
             classifier=self.classifier,
-            recorder=recorder,
+            recorder=self.metrics.observe_record,
             config=p,
             honor_client_priority=self.cfg.priority.honor_client_priority,
         )
@@ -464,9 +463,6 @@ class LiveRuntime:
         except OSError as e:
             raise StartupError("proxy", f"cannot listen on {p.host}:{p.port}: {e.strerror}") from e
         self.proxy_url = self._proxy_server.url
-
-    def _record_request(self, rec: Any) -> None:
-        self.metrics.observe_record(rec)
 
     def hurry(self) -> None:
         """Stop without waiting for the proxy's requests in flight (a second signal)."""

@@ -487,15 +487,17 @@ def test_live_proxy_routes_through_the_daemon(tmp_path):
         assert type(rt.classifier).__name__ == "AsyncClassifierAdapter"  # cfg.classifier
         pool = c.get("/status").json()["pools"][0]
         assert pool["base_url"].startswith("http://127.0.0.1:")
-        r = httpx.post(
-            rt.proxy_url + "/v1/chat/completions",
-            json={
+
+        def chat(stream: bool) -> httpx.Response:
+            body = {
                 "model": cfg.serving.served_model_name,
                 "messages": [{"role": "user", "content": "hello"}],
                 "max_tokens": 4,
-            },
-            timeout=30,
-        )
+                "stream": stream,
+            }
+            return httpx.post(rt.proxy_url + "/v1/chat/completions", json=body, timeout=30)
+
+        r = chat(stream=False)
         assert r.status_code == 200, r.text
         assert c.get("/status").json()["jobs"] == {"admitted": 1, "finished": 1}
         text = c.get("/metrics").text
@@ -503,16 +505,7 @@ def test_live_proxy_routes_through_the_daemon(tmp_path):
         assert 'coolserve_request_latency_seconds_count{class="S"} 1.0' in text
         # a whole response has no TTFT of its own (its first byte is its last); a stream has
         assert 'coolserve_request_ttft_seconds_count{class="S"}' not in text
-        r = httpx.post(
-            rt.proxy_url + "/v1/chat/completions",
-            json={
-                "model": cfg.serving.served_model_name,
-                "messages": [{"role": "user", "content": "hello"}],
-                "max_tokens": 4,
-                "stream": True,
-            },
-            timeout=30,
-        )
+        r = chat(stream=True)
         assert r.status_code == 200, r.text
         text = c.get("/metrics").text
         assert 'coolserve_request_ttft_seconds_count{class="S"} 1.0' in text

@@ -45,6 +45,17 @@ def _in_service(rt: LiveRuntime) -> list[str]:
     return sorted(p.pool_id for p in rt.daemon.jobs.pools.values() if p.ready)
 
 
+def _first_spec(rt: LiveRuntime) -> PoolSpec:
+    """The spec of the first pool in service."""
+    old = rt.daemon.jobs.pools[_in_service(rt)[0]]
+    return PoolSpec(old.pool_id, old.tp, old.gpu_indices, old.gpu_indices[0] // 8)
+
+
+def _run_plan(d, steps: list, final: list) -> Any:
+    """Execute a hand-made switch plan of ``steps`` ending in ``final`` pools."""
+    return d._execute(SwitchPlan(steps=steps, keep=[], final_pools=final), initial=False)
+
+
 def test_a_crashed_pool_leaves_dispatch_and_returns_when_healthy() -> None:
     async def body(rt: LiveRuntime):
         serving, jobs = rt.daemon.a.serving, rt.daemon.jobs
@@ -120,10 +131,9 @@ def test_a_pool_that_fails_to_start_is_stopped_and_the_old_pool_keeps_serving(
     async def body(rt: LiveRuntime):
         d = rt.daemon
         serving = d.a.serving
-        old_id = _in_service(rt)[0]
-        old = d.jobs.pools[old_id]
-        old_spec = PoolSpec(old_id, old.tp, old.gpu_indices, old.gpu_indices[0] // 8)
-        new_spec = PoolSpec("tp2-new", 2, old.gpu_indices[:2], old_spec.server)
+        old_spec = _first_spec(rt)
+        old_id = old_spec.pool_id
+        new_spec = PoolSpec("tp2-new", 2, old_spec.gpu_indices[:2], old_spec.server)
         ready = serving.wait_ready
 
         async def crash_new(pool_id: str, timeout_s: float):
@@ -132,12 +142,8 @@ def test_a_pool_that_fails_to_start_is_stopped_and_the_old_pool_keeps_serving(
             return await ready(pool_id, timeout_s)
 
         monkeypatch.setattr(serving, "wait_ready", crash_new)
-        plan = SwitchPlan(
-            steps=[PlanStep("start", new_spec), PlanStep("drain_stop", old_spec)],
-            keep=[],
-            final_pools=[new_spec],
-        )
-        await d._execute(plan, initial=False)
+        steps = [PlanStep("start", new_spec), PlanStep("drain_stop", old_spec)]
+        await _run_plan(d, steps, [new_spec])
         backend_ids = {s.spec.pool_id for s in serving.pools()}
         return old_id, backend_ids, set(d.jobs.pools), d.decisions.tail("switch", 5)
 
@@ -183,21 +189,16 @@ def test_a_pool_that_does_not_drain_serves_on_and_nothing_starts_on_its_gpus(mon
     async def body(rt: LiveRuntime):
         d = rt.daemon
         serving = d.a.serving
-        old_id = _in_service(rt)[0]
-        old = d.jobs.pools[old_id]
-        old_spec = PoolSpec(old_id, old.tp, old.gpu_indices, old.gpu_indices[0] // 8)
-        new_spec = PoolSpec("tp8-new", 8, old.gpu_indices, old_spec.server)
+        old_spec = _first_spec(rt)
+        old_id = old_spec.pool_id
+        new_spec = PoolSpec("tp8-new", 8, old_spec.gpu_indices, old_spec.server)
 
         async def timed_out(pool_id: str, timeout_s: float):
             raise ServingError(f"pool {pool_id} still has 943 jobs after {timeout_s:.0f} s drain")
 
         monkeypatch.setattr(serving, "drain_and_stop", timed_out)
-        plan = SwitchPlan(
-            steps=[PlanStep("drain_stop", old_spec), PlanStep("start", new_spec)],
-            keep=[],
-            final_pools=[new_spec],
-        )
-        await d._execute(plan, initial=False)
+        steps = [PlanStep("drain_stop", old_spec), PlanStep("start", new_spec)]
+        await _run_plan(d, steps, [new_spec])
         return old_id, _in_service(rt), set(d.jobs.pools), d.decisions.tail("switch", 2)
 
     old_id, in_service, job_pools, recs = _run(body)
